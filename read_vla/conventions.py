@@ -1,0 +1,69 @@
+"""Project-wide conventions shared by every room (``DESIGN.md``): commands, poses, placeholder tokens.
+
+This module imports nothing of the project so that ``data`` and ``model`` can both use it.
+"""
+
+from __future__ import annotations
+
+NUM_POSES = 8  # K: future poses per trajectory
+POSE_DT = 0.5  # seconds between poses; pose k is at POSE_DT * (k + 1)
+
+# NAVSIM's one-hot order of the driving command.
+COMMANDS = ("turn left", "go straight", "turn right", "unknown")
+
+# Case-insensitive synonyms accepted from users and record files.
+COMMAND_SYNONYMS = {
+    "turn left": "turn left",
+    "left": "turn left",
+    "go left": "turn left",
+    "go straight": "go straight",
+    "straight": "go straight",
+    "forward": "go straight",
+    "go forward": "go straight",
+    "keep straight": "go straight",
+    "turn right": "turn right",
+    "right": "turn right",
+    "go right": "turn right",
+    "unknown": "unknown",
+    "none": "unknown",
+}
+
+RISK_TOKEN = "<|risk_{}|>"  # risk latent placeholder i (Z_r)
+TRAJ_TOKEN = "<|traj_{}|>"  # trajectory query placeholder m (Z_a)
+
+
+def normalize_command(command: str) -> str:
+    """Return the canonical command string for ``command`` (case-insensitive synonyms allowed).
+
+    Raises:
+        ValueError: naming the accepted commands when ``command`` is not one of them.
+    """
+    if not isinstance(command, str):
+        raise ValueError(f"command must be a string, got {type(command).__name__}")
+    key = " ".join(command.strip().lower().replace("_", " ").split())
+    if key not in COMMAND_SYNONYMS:
+        raise ValueError(
+            f"unknown command {command!r}; use one of {', '.join(repr(c) for c in COMMANDS)} "
+            f"(synonyms: left, straight, right)"
+        )
+    return COMMAND_SYNONYMS[key]
+
+
+def command_index(command: str) -> int:
+    """Index of ``command`` in NAVSIM's one-hot order (left, forward, right, unknown)."""
+    return COMMANDS.index(normalize_command(command))
+
+
+def risk_tokens(num_risk_tokens: int) -> list[str]:
+    """The ``num_risk_tokens`` risk-latent placeholder strings, in order."""
+    return [RISK_TOKEN.format(i) for i in range(num_risk_tokens)]
+
+
+def traj_tokens(num_queries: int) -> list[str]:
+    """The ``num_queries`` trajectory-query placeholder strings, in order."""
+    return [TRAJ_TOKEN.format(i) for i in range(num_queries)]
+
+
+def placeholder_tokens(num_risk_tokens: int, num_queries: int) -> list[str]:
+    """Risk tokens then trajectory queries: the assistant turn of every prompt."""
+    return risk_tokens(num_risk_tokens) + traj_tokens(num_queries)

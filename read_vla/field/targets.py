@@ -1,0 +1,211 @@
+"""Targets for the field constraints: rasterised masks, the kinematic rollout, residual scales.
+
+Rasterisation rule (both boxes and polygons): a cell counts when its **centre** lies inside
+the shape, boundary included. A 1 m raster is meant for the field losses; exact geometry
+(scoring, drivable-area checks) uses the polygons themselves.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from .grid import FieldGrid
+
+
+def _as_tensor(value, name: str, dtype=torch.float32) -> torch.Tensor:
+    if isinstance(value, torch.Tensor):
+        tensor = value.to(dtype)
+    else:
+        tensor = torch.as_tensor(np.asarray(value, dtype=np.float64), dtype=dtype)
+    if not torch.isfinite(tensor).all():
+        raise ValueError(f"{name} contains NaN or Inf")
+    return tensor
+
+
+def points_in_boxes(points: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
+    """Whether each point lies inside each rotated box (boundary included).
+
+    Args:
+        points: ``(P, 2)`` of ``(x, y)``.
+        boxes: ``(N, 5)`` of ``(x, y, heading, length, width)``; length runs along the heading.
+
+    Returns:
+        ``(N, P)`` bool.
+    """
+    dx = points[None, :, 0] - boxes[:, None, 0]  # (N, P)
+    dy = points[None, :, 1] - boxes[:, None, 1]
+    cos, sin = torch.cos(boxes[:, None, 2]), torch.sin(boxes[:, None, 2])
+    along = dx * cos + dy * sin
+    across = -dx * sin + dy * cos
+    # A tiny slack keeps centres that lie exactly on an edge inside despite rounding.
+    eps = 1e-5
+    return (along.abs() <= boxes[:, None, 3] * 0.5 + eps) & (across.abs() <= boxes[:, None, 4] * 0.5 + eps)
+
+
+def rasterize_boxes(boxes, grid: FieldGrid, valid=None) -> torch.Tensor:
+    """Occupancy masks of rotated boxes, one mask per slice.
+
+    Args:
+        boxes: ``(T, N, 5)`` boxes ``(x, y, heading, length, width)`` per slice (a ``(N, 5)``
+            input is treated as a single slice). ``N`` may be 0.
+        grid: the field grid.
+        valid: optional ``(T, N)`` bool; invalid boxes are ignored.
+
+    Returns:
+        ``(T, H, W)`` bool, True where a cell centre lies inside any valid box of that slice.
+    """
+    boxes = _as_tensor(boxes, "boxes")
+    if boxes.dim() == 2:
+        boxes = boxes[None]
+    if boxes.dim() != 3 or boxes.shape[-1] != 5:
+        raise ValueError(
+            f"boxes must have shape (T, N, 5) of (x, y, heading, length, width), got {tuple(boxes.shape)}"
+        )
+    T, N, _ = boxes.shape
+    if valid is None:
+        valid_t = torch.ones(T, N, dtype=torch.bool)
+    else:
+        valid_t = torch.as_tensor(np.asarray(valid), dtype=torch.bool).reshape(T, N) if N else torch.zeros(
+            T, 0, dtype=torch.bool
+        )
+    if (boxes[..., 3:] < 0).any():
+        raise ValueError("boxes have a negative length or width (columns 3 and 4)")
+    H, W = grid.height, grid.width
+    out = torch.zeros(T, H * W, dtype=torch.bool)
+    if N == 0:
+        return out.reshape(T, H, W)
+    centers = grid.cell_centers().reshape(-1, 2)  # (HW, 2)
+    for t in range(T):
+        keep = valid_t[t]
+        if not keep.any():
+            continue
+        b = boxes[t][keep]
+        inside = points_in_boxes(centers, b)  # (n, HW)
+        out[t] = inside.any(dim=0)
+    return out.reshape(T, H, W)
+
+
+def points_in_polygon(points: torch.Tensor, polygon: torch.Tensor) -> torch.Tensor:
+    """Even-odd point-in-polygon test; points on an edge count as inside.
+
+    Args:
+        points: ``(P, 2)``.
+        polygon: ``(V, 2)`` vertices, open or closed (the last vertex may repeat the first).
+
+    Returns:
+        ``(P,)`` bool.
+    """
+    poly = polygon.to(torch.float64)
+    pts = points.to(torch.float64)
+    a = poly
+    b = torch.roll(poly, shifts=-1, dims=0)
+    px, py = pts[:, None, 0], pts[:, None, 1]  # (P, 1)
+    ax, ay, bx, by = a[None, :, 0], a[None, :, 1], b[None, :, 0], b[None, :, 1]  # (1, V)
+    straddles = (ay > py) != (by > py)
+    denom = torch.where(by == ay, torch.ones_like(by), by - ay)
+    x_cross = ax + (py - ay) * (bx - ax) / denom
+    crossings = (straddles & (px < x_cross)).sum(dim=1)
+    inside = crossings % 2 == 1
+    # Boundary: distance from the point to each segment is (numerically) zero.
+    ex, ey = bx - ax, by - ay
+    seg_len2 = (ex * ex + ey * ey).clamp_min(1e-18)
+    s = (((px - ax) * ex + (py - ay) * ey) / seg_len2).clamp(0.0, 1.0)
+    dist2 = (ax + s * ex - px) ** 2 + (ay + s * ey - py) ** 2
+    on_edge = (dist2 <= 1e-12).any(dim=1)
+    return inside | on_edge
+
+
+def rasterize_polygons(polygons: Sequence, grid: FieldGrid) -> torch.Tensor:
+    """Union of filled polygons as a ``(H, W)`` bool mask (cell centre inside any polygon).
+
+    Args:
+        polygons: a sequence of ``(V, 2)`` vertex arrays in the ego frame (V >= 3). An empty
+            sequence gives an all-False mask.
+        grid: the field grid.
+    """
+    H, W = grid.height, grid.width
+    centers = grid.cell_centers().reshape(-1, 2)
+    mask = torch.zeros(H * W, dtype=torch.bool)
+    for index, polygon in enumerate(polygons):
+        poly = _as_tensor(polygon, f"polygons[{index}]", dtype=torch.float64)
+        if poly.dim() != 2 or poly.shape[-1] != 2 or poly.shape[0] < 3:
+            raise ValueError(f"polygons[{index}] must have shape (V >= 3, 2), got {tuple(poly.shape)}")
+        lo, hi = poly.min(dim=0).values, poly.max(dim=0).values
+        near = (
+            (centers[:, 0] >= lo[0])
+            & (centers[:, 0] <= hi[0])
+            & (centers[:, 1] >= lo[1])
+            & (centers[:, 1] <= hi[1])
+        )
+        if not near.any():
+            continue
+        idx = near.nonzero().squeeze(1)
+        mask[idx] |= points_in_polygon(centers[idx], poly)
+    return mask.reshape(H, W)
+
+
+def constant_velocity_rollout(velocity: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
+    """Constant-velocity positions ``p_kin(t) = v * t`` (Sec. 3.2, kinematic residual).
+
+    Args:
+        velocity: ``(B, 2)`` ego velocity ``(vx, vy)`` in m/s, ego frame.
+        times: ``(K,)`` query times in seconds.
+
+    Returns:
+        ``(B, K, 2)`` positions in metres.
+    """
+    if velocity.dim() != 2 or velocity.shape[-1] != 2:
+        raise ValueError(f"velocity must have shape (B, 2), got {tuple(velocity.shape)}")
+    if times.dim() != 1:
+        raise ValueError(f"times must have shape (K,), got {tuple(times.shape)}")
+    times = times.to(device=velocity.device, dtype=velocity.dtype)
+    return velocity[:, None, :] * times[None, :, None]
+
+
+def kinematic_residuals(trajectories: torch.Tensor, velocities: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
+    """``r_t = ||p_kin(t) - p_gt(t)||``: ``(N, K)`` from trajectories ``(N, K, >=2)`` and velocities ``(N, 2)``."""
+    p_kin = constant_velocity_rollout(velocities, times)
+    return torch.linalg.vector_norm(p_kin - trajectories[..., :2], dim=-1)
+
+
+def residual_scales(
+    trajectories,
+    velocities,
+    q: float = 0.9,
+    times=None,
+    min_scale: float = 0.1,
+) -> torch.Tensor:
+    """Per-slice scale ``s_t`` of the kinematic residual: its ``q``-quantile over a training set.
+
+    Args:
+        trajectories: ``(N, K, 3)`` (or ``(N, K, 2)``) expert poses.
+        velocities: ``(N, 2)`` ego velocities.
+        q: quantile in (0, 1]; the paper uses the 90th percentile.
+        times: ``(K,)`` pose times; default ``0.5 * (k + 1)``.
+        min_scale: floor in metres so a set with no deviation at some slice (e.g. all
+            stationary at t=0.5 s) does not divide by zero.
+
+    Returns:
+        ``(K,)`` float32 scales in metres.
+    """
+    traj = _as_tensor(trajectories, "trajectories", dtype=torch.float64)
+    vel = _as_tensor(velocities, "velocities", dtype=torch.float64)
+    if traj.dim() != 3 or traj.shape[-1] < 2:
+        raise ValueError(f"trajectories must have shape (N, K, 3), got {tuple(traj.shape)}")
+    if vel.shape != (traj.shape[0], 2):
+        raise ValueError(f"velocities must have shape ({traj.shape[0]}, 2), got {tuple(vel.shape)}")
+    if traj.shape[0] == 0:
+        raise ValueError("residual_scales needs at least one trajectory")
+    if not 0.0 < q <= 1.0:
+        raise ValueError(f"q must lie in (0, 1], got {q}")
+    K = traj.shape[1]
+    if times is None:
+        times = 0.5 * (torch.arange(K, dtype=torch.float64) + 1)
+    else:
+        times = _as_tensor(times, "times", dtype=torch.float64)
+    residual = kinematic_residuals(traj, vel, times)  # (N, K)
+    scale = torch.quantile(residual, q, dim=0)
+    return scale.clamp_min(min_scale).to(torch.float32)

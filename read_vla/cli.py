@@ -32,7 +32,7 @@ def _run_field_demo(args) -> None:
     out = Path(args.out)
     if out.exists() and not args.overwrite:
         raise CLIError(f"{out} exists; pass --overwrite to replace it")
-    from read_vla.viz import field_demo
+    from read_vla.viz.field import field_demo
 
     field_demo(out)
     print(f"wrote {out}")

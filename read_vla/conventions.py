@@ -67,3 +67,18 @@ def traj_tokens(num_queries: int) -> list[str]:
 def placeholder_tokens(num_risk_tokens: int, num_queries: int) -> list[str]:
     """Risk tokens then trajectory queries: the assistant turn of every prompt."""
     return risk_tokens(num_risk_tokens) + traj_tokens(num_queries)
+
+
+def add_placeholder_tokens(tokenizer, num_risk_tokens: int, num_queries: int) -> tuple[list[int], list[int]]:
+    """Add the risk and trajectory placeholders to ``tokenizer`` as special tokens (idempotent).
+
+    Returns:
+        ``(risk_ids, traj_ids)``: the token ids, in placeholder order. A model whose
+        embedding matrix is smaller than ``len(tokenizer)`` afterwards must be resized.
+    """
+    tokens = placeholder_tokens(num_risk_tokens, num_queries)
+    missing = [t for t in tokens if t not in tokenizer.get_vocab()]
+    if missing:
+        tokenizer.add_special_tokens({"additional_special_tokens": missing}, replace_extra_special_tokens=False)
+    ids = tokenizer.convert_tokens_to_ids(tokens)
+    return ids[:num_risk_tokens], ids[num_risk_tokens:]

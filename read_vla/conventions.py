@@ -79,6 +79,8 @@ def add_placeholder_tokens(tokenizer, num_risk_tokens: int, num_queries: int) ->
     tokens = placeholder_tokens(num_risk_tokens, num_queries)
     missing = [t for t in tokens if t not in tokenizer.get_vocab()]
     if missing:
-        tokenizer.add_special_tokens({"additional_special_tokens": missing}, replace_extra_special_tokens=False)
+        tokenizer.add_special_tokens(
+            {"additional_special_tokens": missing}, replace_extra_special_tokens=False
+        )
     ids = tokenizer.convert_tokens_to_ids(tokens)
     return ids[:num_risk_tokens], ids[num_risk_tokens:]

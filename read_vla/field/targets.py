@@ -68,8 +68,10 @@ def rasterize_boxes(boxes, grid: FieldGrid, valid=None) -> torch.Tensor:
     if valid is None:
         valid_t = torch.ones(T, N, dtype=torch.bool)
     else:
-        valid_t = torch.as_tensor(np.asarray(valid), dtype=torch.bool).reshape(T, N) if N else torch.zeros(
-            T, 0, dtype=torch.bool
+        valid_t = (
+            torch.as_tensor(np.asarray(valid), dtype=torch.bool).reshape(T, N)
+            if N
+            else torch.zeros(T, 0, dtype=torch.bool)
         )
     if (boxes[..., 3:] < 0).any():
         raise ValueError("boxes have a negative length or width (columns 3 and 4)")
@@ -165,7 +167,9 @@ def constant_velocity_rollout(velocity: torch.Tensor, times: torch.Tensor) -> to
     return velocity[:, None, :] * times[None, :, None]
 
 
-def kinematic_residuals(trajectories: torch.Tensor, velocities: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
+def kinematic_residuals(
+    trajectories: torch.Tensor, velocities: torch.Tensor, times: torch.Tensor
+) -> torch.Tensor:
     """``r_t = ||p_kin(t) - p_gt(t)||``: ``(N, K)`` from trajectories ``(N, K, >=2)`` and velocities ``(N, 2)``."""
     p_kin = constant_velocity_rollout(velocities, times)
     return torch.linalg.vector_norm(p_kin - trajectories[..., :2], dim=-1)

@@ -1,0 +1,455 @@
+"""The continuous Gaussian risk field of Eq. (1)-(2).
+
+``R(x, y, t_k) = sum_ij w_ijk G_ijk(x, y)`` with ``G_ijk`` the normalised axis-aligned 2-D
+Gaussian centred on cell ``(i, j)`` with scales ``(sigma_x, sigma_y)``.
+
+Fast path and its truncation bound
+----------------------------------
+Every Gaussian is evaluated **exactly along y** (all ``W`` columns) and cut off along x at
+``r`` rows from its centre. Write ``s = sigma_max / resolution``. At any point the field is
+at least the peak ``w / (2 pi sigma_x sigma_y)`` of every single source (all terms are
+non-negative and each source's centre is a grid cell), so the dropped mass satisfies
+
+    |R_fast - R| / max R  <=  E(r) = 2 * sum_{n>=0} exp(-(r + 1/2 + n)^2 / (2 s^2)) * (1 + sqrt(2 pi) s)
+
+(the first factor bounds the sum of the x-profiles beyond ``r + 1/2`` cells, the second
+bounds the sum of a unit-peak y-profile over all columns). ``truncation_radius`` returns the
+smallest ``r`` with ``E(r) <= tolerance``; the default ``tolerance = 5e-5`` gives ``r = 15``
+for ``sigma_max = 3 m`` on a 1 m grid, half the 1e-4 the tests demand.
+
+Grid sampling is then one batched matrix product per source row: for source row ``i`` the
+``(2r+1, W)`` matrix of weighted x-profiles times the ``(W, W)`` matrix of y-profiles gives
+the contribution to target rows ``i - r .. i + r``. Work is ``B T H (2r+1) W^2`` multiply-adds
+in BLAS. Slices are processed in chunks and the backward pass is analytic, recomputing each
+chunk's profiles, so memory stays near one chunk's profiles (a few MB) even in training.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import torch
+
+from .grid import FieldGrid
+
+_SQRT_2PI = math.sqrt(2.0 * math.pi)
+
+
+# ---------------------------------------------------------------------------- the bound
+def truncation_bound(radius: int, sigma_max: float, resolution: float) -> float:
+    """``E(r)``: the bound on the relative error of cutting every Gaussian at ``radius`` rows."""
+    s = sigma_max / resolution
+    tail = sum(math.exp(-((radius + 0.5 + n) ** 2) / (2.0 * s * s)) for n in range(0, 400))
+    return 2.0 * tail * (1.0 + _SQRT_2PI * s)
+
+
+@lru_cache(maxsize=64)
+def truncation_radius(sigma_max: float, resolution: float, tolerance: float = 5e-5) -> int:
+    """Smallest row radius ``r`` whose truncation bound ``E(r)`` is at most ``tolerance``."""
+    if tolerance <= 0:
+        raise ValueError(f"tolerance must be positive, got {tolerance}")
+    radius = 0
+    while truncation_bound(radius, sigma_max, resolution) > tolerance:
+        radius += 1
+    return radius
+
+
+# ---------------------------------------------------------------------------- checks
+def _check_params(grid: FieldGrid, weight, sigma_x, sigma_y) -> None:
+    expected = (grid.num_slices, grid.height, grid.width)
+    for name, tensor in (("weight", weight), ("sigma_x", sigma_x), ("sigma_y", sigma_y)):
+        if not isinstance(tensor, torch.Tensor):
+            raise TypeError(
+                f"{name} must be a torch.Tensor of shape (B, T, H, W), got {type(tensor).__name__}"
+            )
+        if tensor.dim() != 4 or tuple(tensor.shape[1:]) != expected:
+            raise ValueError(
+                f"{name} must have shape (B, {expected[0]}, {expected[1]}, {expected[2]}) for this grid "
+                f"(B, T, H, W), got {tuple(tensor.shape)}"
+            )
+    if not (weight.shape == sigma_x.shape == sigma_y.shape):
+        raise ValueError(
+            f"weight, sigma_x and sigma_y must share one shape, got {tuple(weight.shape)}, "
+            f"{tuple(sigma_x.shape)}, {tuple(sigma_y.shape)}"
+        )
+
+
+def _check_range(name: str, tensor: torch.Tensor, low: float, high: float, slack: float) -> None:
+    lo, hi = torch.aminmax(tensor.detach())
+    lo, hi = float(lo), float(hi)
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise ValueError(f"{name} contains NaN or Inf")
+    if lo < low - slack or hi > high + slack:
+        raise ValueError(f"{name} must lie in [{low}, {high}], got values in [{lo:.6g}, {hi:.6g}]")
+
+
+# ---------------------------------------------------------------------------- grid sampling
+# exp(-30) ~ 9e-14: arguments are capped there so the vectorised exp never enters its slow
+# underflow path and no denormal reaches the matrix product. A capped term exceeds its true
+# value by at most exp(-30) of its source's peak: H * W * exp(-30) < 1e-9 of the maximum in
+# all, which the bound in the module docstring absorbs.
+_MAX_EXPONENT = 30.0
+# Weights below this are treated as exactly 0 (their products would be denormal).
+_TINY_WEIGHT = 1e-20
+# Target size of one chunk's (n, H, W, W) y-profile tensor.
+_CHUNK_BYTES = 3e6
+
+
+def _row_terms(weight, sigma_x, radius: int, resolution: float):
+    """Small factors of one chunk: ``scale = w / (2 pi sx sy)`` is applied by the caller."""
+    dtype, device = weight.dtype, weight.device
+    row_offsets = (torch.arange(-radius, radius + 1, device=device, dtype=dtype) * resolution) ** 2  # (D,)
+    arg_x = row_offsets * (0.5 / sigma_x**2).unsqueeze(-1)  # (n, H, W, D)
+    px = torch.exp(-arg_x.clamp(max=_MAX_EXPONENT))
+    return row_offsets, arg_x, px
+
+
+def _col_terms(sigma_y, resolution: float):
+    """The ``(n, H, W_src, W_dst)`` y-profiles and the squared column offsets ``(W, W)``."""
+    W = sigma_y.shape[-1]
+    cols = torch.arange(W, device=sigma_y.device, dtype=sigma_y.dtype) * resolution
+    col_offsets = (cols[None, :] - cols[:, None]) ** 2  # (W, W): [j, q] = (y_q - y_j)^2
+    arg_y = col_offsets * (0.5 / sigma_y**2).unsqueeze(-1)  # (n, H, W, W)
+    py = arg_y.clamp(max=_MAX_EXPONENT).neg_().exp_()
+    return col_offsets, arg_y, py
+
+
+def _chunk_forward(weight, sigma_x, sigma_y, radius: int, resolution: float) -> torch.Tensor:
+    """Field at every cell centre for a chunk of slices: params and result ``(n, H, W)``."""
+    n, H, W = weight.shape
+    D = 2 * radius + 1
+    weight = weight * (weight > _TINY_WEIGHT)
+    # Both normalisers depend on the source cell only, so they go into the small factor.
+    scale = weight / (2.0 * math.pi * sigma_x * sigma_y)  # (n, H, W)
+    _, _, px = _row_terms(weight, sigma_x, radius, resolution)  # (n, H, W, D)
+    a = (scale.unsqueeze(-1) * px).transpose(2, 3)  # (n, H, D, W): [source row i, offset d, source col j]
+    _, _, py = _col_terms(sigma_y, resolution)  # (n, H, W_src, W_dst)
+    out = torch.matmul(a, py)  # (n, H, D, W_dst): source row i's share of target row i + d - r
+    # Shift-add: target row p collects source row p - (d - r) at offset d.
+    padded = out.new_zeros(n, H + 2 * radius, W)
+    for d in range(D):
+        padded[:, d : d + H] += out[:, :, d]
+    return padded[:, radius : radius + H]
+
+
+def _chunk_backward(weight, sigma_x, sigma_y, grad, radius: int, resolution: float):
+    """Analytic gradients of ``_chunk_forward`` with respect to its three inputs, ``(n, H, W)`` each."""
+    D = 2 * radius + 1
+    keep = weight > _TINY_WEIGHT
+    w0 = weight * keep
+    norm = 1.0 / (2.0 * math.pi * sigma_x * sigma_y)
+    scale = w0 * norm  # (n, H, W)
+    row_offsets, arg_x, px = _row_terms(weight, sigma_x, radius, resolution)  # (n, H, W, D)
+    col_offsets, arg_y, py = _col_terms(sigma_y, resolution)  # (n, H, W, W)
+    # d out / d arg is -value where the exponent is not capped, 0 where it is.
+    g_out = torch.nn.functional.pad(grad, (0, 0, radius, radius)).unfold(1, D, 1)  # (n, H, W_dst, D)
+    g_out = g_out.transpose(2, 3)  # (n, H, D, W_dst): [i, d, q] = grad[i + d - r, q]
+    g_a = torch.matmul(g_out, py.transpose(-1, -2))  # (n, H, D, W_src)
+    m = py.mul_(col_offsets).masked_fill_(arg_y >= _MAX_EXPONENT, 0.0)  # py * (y_q - y_j)^2, in place
+    g_m = torch.matmul(g_out, m.transpose(-1, -2))  # (n, H, D, W_src)
+    a = scale.unsqueeze(-2) * px.transpose(2, 3)  # (n, H, D, W)
+    g_inv_y = -(a * g_m).sum(dim=2)  # (n, H, W): d/d(1 / (2 sy^2))
+    g_scale = (g_a * px.transpose(2, 3)).sum(dim=2)  # (n, H, W)
+    dpx = px * row_offsets * (arg_x < _MAX_EXPONENT)  # (n, H, W, D)
+    g_inv_x = -(g_a.transpose(2, 3) * dpx).sum(dim=-1) * scale  # (n, H, W)
+    g_weight = g_scale * norm * keep
+    g_sigma_x = -g_scale * scale / sigma_x - g_inv_x / sigma_x**3
+    g_sigma_y = -g_scale * scale / sigma_y - g_inv_y / sigma_y**3
+    return g_weight, g_sigma_x, g_sigma_y
+
+
+class _SampleGrid(torch.autograd.Function):
+    """Grid sampling with an analytic backward that recomputes the profiles chunk by chunk.
+
+    Only the three parameter tensors are kept for backward, so memory stays at one chunk's
+    profiles whether or not gradients are needed. Double backward is not supported.
+    """
+
+    @staticmethod
+    def forward(ctx, weight, sigma_x, sigma_y, radius: int, resolution: float, chunk: int):
+        ctx.save_for_backward(weight, sigma_x, sigma_y)
+        ctx.radius, ctx.resolution, ctx.chunk = radius, resolution, chunk
+        parts = [
+            _chunk_forward(
+                weight[s : s + chunk], sigma_x[s : s + chunk], sigma_y[s : s + chunk], radius, resolution
+            )
+            for s in range(0, weight.shape[0], chunk)
+        ]
+        return torch.cat(parts, dim=0)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):
+        weight, sigma_x, sigma_y = ctx.saved_tensors
+        grad = grad.contiguous()
+        grads = [torch.empty_like(weight), torch.empty_like(sigma_x), torch.empty_like(sigma_y)]
+        c = ctx.chunk
+        for s in range(0, weight.shape[0], c):
+            parts = _chunk_backward(
+                weight[s : s + c],
+                sigma_x[s : s + c],
+                sigma_y[s : s + c],
+                grad[s : s + c],
+                ctx.radius,
+                ctx.resolution,
+            )
+            for out, part in zip(grads, parts):
+                out[s : s + c] = part
+        return grads[0], grads[1], grads[2], None, None, None
+
+
+# ---------------------------------------------------------------------------- the field
+class GaussianRiskField:
+    """A risk field given by per-cell Gaussian weights and scales (Eq. 1-2).
+
+    Args:
+        grid: the ``FieldGrid`` the parameters live on.
+        weight: ``(B, T, H, W)`` in [0, 1].
+        sigma_x: ``(B, T, H, W)`` scale along x in metres, within ``[sigma_min, sigma_max]``.
+        sigma_y: ``(B, T, H, W)`` scale along y in metres, within ``[sigma_min, sigma_max]``.
+        sigma_min, sigma_max: the allowed sigma range; ``sigma_max`` sets the truncation radius.
+        tolerance: relative truncation bound ``E(r)`` of the fast path (see the module docstring).
+        validate: check value ranges (one host sync); shapes are always checked.
+
+    All evaluation runs in float32 whatever the parameters' dtype (bf16 inputs are upcast).
+    """
+
+    def __init__(
+        self,
+        grid: FieldGrid,
+        weight: torch.Tensor,
+        sigma_x: torch.Tensor,
+        sigma_y: torch.Tensor,
+        sigma_min: float = 0.25,
+        sigma_max: float = 3.0,
+        tolerance: float = 5e-5,
+        validate: bool = True,
+    ) -> None:
+        if not isinstance(grid, FieldGrid):
+            raise TypeError(f"grid must be a FieldGrid, got {type(grid).__name__}")
+        if not 0 < sigma_min <= sigma_max:
+            raise ValueError(
+                f"need 0 < sigma_min <= sigma_max, got sigma_min={sigma_min}, sigma_max={sigma_max}"
+            )
+        _check_params(grid, weight, sigma_x, sigma_y)
+        compute = torch.float64 if weight.dtype == torch.float64 else torch.float32
+        self.grid = grid
+        self.weight = weight.to(compute)
+        self.sigma_x = sigma_x.to(compute)
+        self.sigma_y = sigma_y.to(compute)
+        self.sigma_min = float(sigma_min)
+        self.sigma_max = float(sigma_max)
+        self.tolerance = float(tolerance)
+        if validate:
+            # Low-precision rounding may step just outside the ranges; anything further is a bug.
+            low_precision = weight.dtype in (torch.bfloat16, torch.float16)
+            slack = 1e-2 if low_precision else 1e-6
+            _check_range("sigma_x", self.sigma_x, sigma_min, sigma_max, slack * sigma_max)
+            _check_range("sigma_y", self.sigma_y, sigma_min, sigma_max, slack * sigma_max)
+            _check_range("weight", self.weight, 0.0, 1.0, slack)
+        self.weight = self.weight.clamp(0.0, 1.0)
+        self.sigma_x = self.sigma_x.clamp(self.sigma_min, self.sigma_max)
+        self.sigma_y = self.sigma_y.clamp(self.sigma_min, self.sigma_max)
+        self.radius = min(truncation_radius(self.sigma_max, grid.resolution, self.tolerance), grid.height - 1)
+
+    @property
+    def batch_size(self) -> int:
+        return self.weight.shape[0]
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.weight.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.weight.device
+
+    def parameters(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(weight, sigma_x, sigma_y)`` as used for evaluation."""
+        return self.weight, self.sigma_x, self.sigma_y
+
+    # ------------------------------------------------------------------ C = R at cell centres
+    def sample_grid(self, chunk_slices: int | None = None) -> torch.Tensor:
+        """The field at every cell centre, ``C`` in the paper.
+
+        Args:
+            chunk_slices: how many ``(b, t)`` slices to evaluate at once; the default keeps
+                one chunk's y-profiles within ``_CHUNK_BYTES`` (about a core's L2 cache), which
+                measured fastest on CPU.
+
+        Returns:
+            ``(B, T, H, W)`` in the compute dtype (float32 unless the parameters are float64).
+        """
+        B, T, H, W = self.weight.shape
+        w = self.weight.reshape(B * T, H, W)
+        sx = self.sigma_x.reshape(B * T, H, W)
+        sy = self.sigma_y.reshape(B * T, H, W)
+        if chunk_slices is None:
+            chunk_slices = max(1, int(_CHUNK_BYTES // (H * W * W * w.element_size())))
+        out = _SampleGrid.apply(w, sx, sy, self.radius, self.grid.resolution, chunk_slices)
+        return out.reshape(B, T, H, W)
+
+    # ------------------------------------------------------------------ continuous queries
+    def query(self, points: torch.Tensor, slice_index: torch.Tensor) -> torch.Tensor:
+        """The field at arbitrary points of given slices.
+
+        Args:
+            points: ``(B, N, 2)`` of ``(x, y)`` in metres, anywhere (inside or outside the grid).
+            slice_index: ``(B, N)`` long, slice ``k`` in ``[0, T)`` for each point.
+
+        Returns:
+            ``(B, N)``, differentiable with respect to the points and all three parameters.
+        """
+        B, T, H, W = self.weight.shape
+        if points.dim() != 3 or points.shape[0] != B or points.shape[-1] != 2:
+            raise ValueError(f"points must have shape (B={B}, N, 2), got {tuple(points.shape)}")
+        N = points.shape[1]
+        if slice_index.shape != (B, N):
+            raise ValueError(f"slice_index must have shape (B={B}, N={N}), got {tuple(slice_index.shape)}")
+        if slice_index.dtype in (torch.float16, torch.bfloat16, torch.float32, torch.float64):
+            raise TypeError("slice_index must be an integer tensor; use query_times for continuous time")
+        if N == 0:
+            return points.new_zeros(B, 0, dtype=self.dtype)
+        if int(slice_index.min()) < 0 or int(slice_index.max()) >= T:
+            raise ValueError(
+                f"slice_index must lie in [0, {T}), got values in "
+                f"[{int(slice_index.min())}, {int(slice_index.max())}]"
+            )
+        pts = points.to(self.dtype)
+        res = self.grid.resolution
+        r = self.radius
+        # Source rows within r of the point's nearest row; rows outside the grid are masked.
+        u = (pts[..., 0] - self.grid.x_min) / res - 0.5  # continuous row coordinate
+        nearest = torch.round(u.detach()).long()  # (B, N)
+        offsets = torch.arange(-r, r + 1, device=pts.device)
+        rows = nearest[..., None] + offsets  # (B, N, D)
+        inside = (rows >= 0) & (rows < H)
+        rows_c = rows.clamp(0, H - 1)
+        b_idx = torch.arange(B, device=pts.device)[:, None, None]
+        k_idx = slice_index.to(pts.device)[..., None]
+        w = self.weight[b_idx, k_idx, rows_c]  # (B, N, D, W)
+        sx = self.sigma_x[b_idx, k_idx, rows_c]
+        sy = self.sigma_y[b_idx, k_idx, rows_c]
+        x_src = self.grid.x_min + (rows_c.to(self.dtype) + 0.5) * res  # (B, N, D)
+        y_src = self.grid.y_centers(device=pts.device, dtype=self.dtype)  # (W,)
+        dx = pts[..., 0, None, None] - x_src[..., None]  # (B, N, D, 1)
+        dy = pts[..., 1, None, None] - y_src  # (B, N, 1, W)
+        exponent = (0.5 * ((dx / sx) ** 2 + (dy / sy) ** 2)).clamp(max=_MAX_EXPONENT)
+        w = w * (w > _TINY_WEIGHT)
+        contrib = (w * torch.exp(-exponent) / (2.0 * math.pi * sx * sy)).sum(dim=-1)  # (B, N, D)
+        return (contrib * inside).sum(dim=-1)
+
+    def query_times(self, points: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
+        """The field at points and continuous times, linear between neighbouring slices.
+
+        Times before the first slice or after the last are clamped to it (the field has no
+        slice at t = 0). Gradients flow to the points and parameters, not to ``times``.
+
+        Args:
+            points: ``(B, N, 2)``.
+            times: ``(B, N)`` seconds.
+
+        Returns:
+            ``(B, N)``.
+        """
+        T = self.grid.num_slices
+        if times.shape != points.shape[:2]:
+            raise ValueError(f"times must have shape {tuple(points.shape[:2])}, got {tuple(times.shape)}")
+        s = self.grid.time_to_slice(times.detach().to(self.dtype)).clamp(0.0, T - 1.0)
+        lower = torch.floor(s).long().clamp(0, T - 1)
+        upper = (lower + 1).clamp(max=T - 1)
+        frac = s - lower.to(s.dtype)
+        v_lo = self.query(points, lower)
+        v_hi = self.query(points, upper)
+        return v_lo * (1.0 - frac) + v_hi * frac
+
+    def query_trajectory(self, trajectory: torch.Tensor) -> torch.Tensor:
+        """Risk at each pose of ``trajectory (B, K, >=2)``, pose ``k`` at slice ``k``: ``(B, K)``."""
+        B, K = trajectory.shape[:2]
+        if K != self.grid.num_slices:
+            raise ValueError(
+                f"trajectory has {K} poses but the field has {self.grid.num_slices} slices; "
+                "use query_times for other sampling"
+            )
+        index = torch.arange(K, device=trajectory.device).expand(B, K)
+        return self.query(trajectory[..., :2], index)
+
+    def detach(self) -> GaussianRiskField:
+        """A copy whose parameters carry no autograd history."""
+        return GaussianRiskField(
+            self.grid,
+            self.weight.detach(),
+            self.sigma_x.detach(),
+            self.sigma_y.detach(),
+            self.sigma_min,
+            self.sigma_max,
+            self.tolerance,
+            validate=False,
+        )
+
+    def __getitem__(self, index) -> GaussianRiskField:
+        """The field of a subset of the batch (``index`` an int, slice or index tensor)."""
+        if isinstance(index, int):
+            index = slice(index, index + 1)
+        return GaussianRiskField(
+            self.grid,
+            self.weight[index],
+            self.sigma_x[index],
+            self.sigma_y[index],
+            self.sigma_min,
+            self.sigma_max,
+            self.tolerance,
+            validate=False,
+        )
+
+
+# ---------------------------------------------------------------------------- exact reference
+def dense_field(
+    grid: FieldGrid,
+    weight: torch.Tensor,
+    sigma_x: torch.Tensor,
+    sigma_y: torch.Tensor,
+    points: torch.Tensor | None = None,
+    slice_index: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Exact Eq. (2): every Gaussian summed at every point, in float64, one slice at a time.
+
+    Args:
+        grid, weight, sigma_x, sigma_y: as for ``GaussianRiskField`` (no range checks).
+        points: optional ``(B, N, 2)``; when omitted the field is evaluated at every cell centre.
+        slice_index: ``(B, N)`` long, required with ``points``.
+
+    Returns:
+        ``(B, T, H, W)`` without points, ``(B, N)`` with them; float64, differentiable.
+    """
+    _check_params(grid, weight, sigma_x, sigma_y)
+    B, T, H, W = weight.shape
+    w = weight.to(torch.float64).reshape(B, T, H * W)
+    sx = sigma_x.to(torch.float64).reshape(B, T, H * W)
+    sy = sigma_y.to(torch.float64).reshape(B, T, H * W)
+    centers = grid.cell_centers(device=weight.device, dtype=torch.float64).reshape(H * W, 2)
+
+    def evaluate(query: torch.Tensor, b: int, t: int) -> torch.Tensor:  # query (P, 2) -> (P,)
+        dx = query[:, None, 0] - centers[None, :, 0]
+        dy = query[:, None, 1] - centers[None, :, 1]
+        g = torch.exp(-0.5 * ((dx / sx[b, t]) ** 2 + (dy / sy[b, t]) ** 2)) / (
+            2 * math.pi * sx[b, t] * sy[b, t]
+        )
+        return g @ w[b, t]
+
+    if points is None:
+        out = [[evaluate(centers, b, t) for t in range(T)] for b in range(B)]
+        return torch.stack([torch.stack(row) for row in out]).reshape(B, T, H, W)
+    if slice_index is None:
+        raise ValueError("dense_field needs slice_index (B, N) together with points")
+    pts = points.to(torch.float64)
+    values = []
+    for b in range(B):
+        row = pts.new_zeros(pts.shape[1])
+        for t in range(T):
+            sel = slice_index[b] == t
+            if sel.any():
+                row = row.index_put((sel.nonzero().squeeze(1),), evaluate(pts[b][sel], b, t))
+        values.append(row)
+    return torch.stack(values)

@@ -1,0 +1,257 @@
+"""The five partial constraints of Sec. 3.2 and their weighted sum.
+
+Every loss returns a scalar and is safe on empty masks: it returns an exact 0 that stays
+connected to the graph (so distributed training sees a gradient for every parameter),
+never NaN.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import torch
+
+from .gaussian import GaussianRiskField
+from .targets import constant_velocity_rollout
+
+
+def _zero_like(values: torch.Tensor) -> torch.Tensor:
+    return values.sum() * 0.0
+
+
+def _check_mask(name: str, mask: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
+    if tuple(mask.shape) != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {tuple(mask.shape)}")
+    return mask.to(device=mask.device, dtype=torch.bool)
+
+
+def non_drivable_loss(
+    values: torch.Tensor, non_drivable: torch.Tensor | None, r0: float = 1.0
+) -> torch.Tensor:
+    """Eq. (3): the time-averaged field should reach ``r0`` on non-drivable cells.
+
+    Args:
+        values: ``(B, T, H, W)`` grid samples ``C``.
+        non_drivable: ``(B, H, W)`` bool mask (``None`` or all False: the loss is 0).
+        r0: target risk.
+
+    Returns:
+        Scalar: mean over every masked cell of the batch of ``(mean_t C - r0)^2``.
+    """
+    if non_drivable is None:
+        return _zero_like(values)
+    B, T, H, W = values.shape
+    mask = _check_mask("non_drivable", non_drivable, (B, H, W))
+    count = mask.sum()
+    if int(count) == 0:
+        return _zero_like(values)
+    mean_t = values.float().mean(dim=1)  # (B, H, W)
+    return ((mean_t - r0) ** 2 * mask).sum() / count
+
+
+def agent_loss(values: torch.Tensor, agent_occupancy: torch.Tensor | None, r0: float = 1.0) -> torch.Tensor:
+    """Eq. (4): the field should reach ``r0`` on cells covered by future agent boxes.
+
+    Args:
+        values: ``(B, T, H, W)`` grid samples.
+        agent_occupancy: ``(B, T, H, W)`` bool, cells covered at slice ``k``.
+        r0: target risk.
+
+    Returns:
+        Scalar: mean over masked (cell, slice) pairs of ``(C - r0)^2``.
+    """
+    if agent_occupancy is None:
+        return _zero_like(values)
+    mask = _check_mask("agent_occupancy", agent_occupancy, tuple(values.shape))
+    count = mask.sum()
+    if int(count) == 0:
+        return _zero_like(values)
+    return ((values.float() - r0) ** 2 * mask).sum() / count
+
+
+def sparsity_loss(values: torch.Tensor) -> torch.Tensor:
+    """Eq. (5): the mean of ``C`` over every cell and slice (and the batch)."""
+    return values.float().mean()
+
+
+def expert_path_loss(field: GaussianRiskField, trajectory: torch.Tensor) -> torch.Tensor:
+    """Eq. (6): the field should vanish on the expert's waypoints.
+
+    Args:
+        field: the predicted field, ``T`` slices.
+        trajectory: ``(B, K, 3)`` expert poses, ``K == T``; pose ``k`` is queried at slice ``k``.
+
+    Returns:
+        Scalar: mean over the batch and poses of ``R(x_k, y_k, t_k)^2``.
+    """
+    _check_trajectory(field, trajectory)
+    risk = field.query_trajectory(trajectory.to(field.dtype))  # (B, K)
+    return (risk**2).mean()
+
+
+def turn_weights(trajectory: torch.Tensor, turn_scale: float = 0.5) -> torch.Tensor:
+    """Per-sample down-weighting of the residual constraint for intentional turns.
+
+    ``w_b = exp(-(|psi_K| / turn_scale)^2)`` with ``psi_K`` the heading of the last expert pose
+    (relative to the current heading, so it is the total heading change).
+
+    Args:
+        trajectory: ``(B, K, 3)``.
+        turn_scale: radians; a turn of this size keeps weight ``1/e``.
+
+    Returns:
+        ``(B,)`` in (0, 1].
+    """
+    if turn_scale <= 0:
+        raise ValueError(f"turn_scale must be positive, got {turn_scale}")
+    dpsi = trajectory[:, -1, 2].abs()
+    return torch.exp(-((dpsi / turn_scale) ** 2))
+
+
+def kinematic_residual_loss(
+    field: GaussianRiskField,
+    trajectory: torch.Tensor,
+    velocity: torch.Tensor,
+    residual_scale: torch.Tensor,
+    turn_scale: float = 0.5,
+) -> torch.Tensor:
+    """Eq. (7): on the constant-velocity rollout, the field should match the normalised residual.
+
+    ``p_kin(t_k) = v t_k``, ``r_k = ||p_kin(t_k) - p_gt(t_k)||``, target
+    ``clamp(r_k / s_k, 0, 1)``, matched at ``R(p_kin(t_k), t_k)``; each sample is weighted by
+    ``turn_weights``.
+
+    Args:
+        field: the predicted field.
+        trajectory: ``(B, K, 3)`` expert poses, ``K == T``.
+        velocity: ``(B, 2)`` ego velocity in m/s.
+        residual_scale: ``(K,)`` or ``(B, K)`` training-set scales ``s_k`` in metres (> 0).
+        turn_scale: see ``turn_weights``.
+
+    Returns:
+        Scalar: mean over the batch of ``w_b * mean_k (R(p_kin, t_k) - target_k)^2``.
+    """
+    _check_trajectory(field, trajectory)
+    B, K = trajectory.shape[:2]
+    if velocity.shape != (B, 2):
+        raise ValueError(f"velocity must have shape ({B}, 2), got {tuple(velocity.shape)}")
+    scale = residual_scale.to(device=trajectory.device, dtype=field.dtype)
+    if scale.shape == (K,):
+        scale = scale.expand(B, K)
+    if scale.shape != (B, K):
+        raise ValueError(
+            f"residual_scale must have shape ({K},) or ({B}, {K}), got {tuple(residual_scale.shape)}"
+        )
+    if (scale <= 0).any():
+        raise ValueError("residual_scale must be positive; compute it with read_vla.field.residual_scales")
+    traj = trajectory.to(field.dtype)
+    times = field.grid.slice_times(device=traj.device, dtype=field.dtype)
+    p_kin = constant_velocity_rollout(velocity.to(field.dtype), times)  # (B, K, 2)
+    residual = torch.linalg.vector_norm(p_kin - traj[..., :2], dim=-1)  # (B, K)
+    target = (residual / scale).clamp(0.0, 1.0)
+    index = torch.arange(K, device=traj.device).expand(B, K)
+    risk = field.query(p_kin, index)  # (B, K)
+    weight = turn_weights(traj, turn_scale)  # (B,)
+    return (weight * ((risk - target) ** 2).mean(dim=1)).mean()
+
+
+def _check_trajectory(field: GaussianRiskField, trajectory: torch.Tensor) -> None:
+    B, T = field.batch_size, field.grid.num_slices
+    if (
+        trajectory.dim() != 3
+        or trajectory.shape[0] != B
+        or trajectory.shape[1] != T
+        or trajectory.shape[2] < 2
+    ):
+        raise ValueError(
+            f"trajectory must have shape (B={B}, K={T}, 3) matching the field's batch and slices, "
+            f"got {tuple(trajectory.shape)}"
+        )
+
+
+# ---------------------------------------------------------------------------- the sum
+@dataclass(frozen=True)
+class FieldLossWeights:
+    """Weights of the five constraints (Eq. 8); a weight of 0 removes its term (ablation rows)."""
+
+    ndr: float = 1.0  # lambda_n, static (non-drivable) constraint
+    agent: float = 1.0  # lambda_a, dynamic (future agent boxes) constraint
+    reg: float = 0.5  # lambda_r, global sparsity prior (the paper's best)
+    gt: float = 1.0  # lambda_g, demonstrated-path constraint
+    res: float = 1.0  # lambda_k, kinematic-residual constraint
+    r0: float = 1.0  # target risk on non-drivable and agent cells
+    turn_scale: float = 0.5  # radians, heading change that scales the residual weight by 1/e
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"FieldLossWeights.{f.name} must be a finite number, got {value!r}")
+            if value < 0:
+                raise ValueError(f"FieldLossWeights.{f.name} must be >= 0, got {value}")
+        if self.turn_scale <= 0:
+            raise ValueError(f"FieldLossWeights.turn_scale must be positive, got {self.turn_scale}")
+
+
+@dataclass
+class FieldTargets:
+    """What the constraints are measured against, for a batch of ``B`` scenes."""
+
+    trajectory: torch.Tensor  # (B, K, 3) expert poses
+    velocity: torch.Tensor  # (B, 2) ego velocity, m/s
+    residual_scale: torch.Tensor  # (K,) or (B, K) training-set 90th-percentile residuals, m
+    non_drivable: torch.Tensor | None = None  # (B, H, W) bool
+    agent_occupancy: torch.Tensor | None = None  # (B, T, H, W) bool
+
+
+PART_NAMES = ("ndr", "agent", "reg", "gt", "res")
+
+
+def field_loss(
+    field: GaussianRiskField, targets: FieldTargets, weights: FieldLossWeights | None = None
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """``L_field = sum_name lambda_name * L_name`` (Eq. 8).
+
+    Terms whose weight is 0 are left out of the total; they are still reported in ``parts``
+    (computed without gradient) when the grid samples are needed anyway or they are cheap,
+    and as 0 otherwise.
+
+    Returns:
+        ``(total, parts)``: scalar total and a dict with every term by name
+        (``ndr``, ``agent``, ``reg``, ``gt``, ``res``).
+    """
+    weights = weights or FieldLossWeights()
+    grid_terms_on = any(getattr(weights, n) > 0 for n in ("ndr", "agent", "reg"))
+    parts: dict[str, torch.Tensor] = {}
+    if grid_terms_on:
+        values = field.sample_grid()
+        parts["ndr"] = non_drivable_loss(values, targets.non_drivable, weights.r0)
+        parts["agent"] = agent_loss(values, targets.agent_occupancy, weights.r0)
+        parts["reg"] = sparsity_loss(values)
+    else:
+        zero = field.weight.sum() * 0.0
+        parts.update(ndr=zero, agent=zero, reg=zero)
+
+    def point_term(name: str, fn):
+        if getattr(weights, name) > 0:
+            return fn()
+        with torch.no_grad():
+            return fn()
+
+    parts["gt"] = point_term("gt", lambda: expert_path_loss(field, targets.trajectory))
+    parts["res"] = point_term(
+        "res",
+        lambda: kinematic_residual_loss(
+            field, targets.trajectory, targets.velocity, targets.residual_scale, weights.turn_scale
+        ),
+    )
+    total = field.weight.sum() * 0.0
+    for name in PART_NAMES:
+        w = getattr(weights, name)
+        if w > 0:
+            total = total + w * parts[name]
+    parts = {
+        name: (parts[name] if getattr(weights, name) > 0 else parts[name].detach()) for name in PART_NAMES
+    }
+    return total, parts

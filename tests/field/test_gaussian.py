@@ -1,0 +1,199 @@
+import math
+
+import pytest
+import torch
+
+from read_vla.field import FieldGrid, GaussianRiskField, dense_field, truncation_radius
+from read_vla.field.gaussian import truncation_bound
+
+SMALL = FieldGrid(x_max=40.0, y_min=-16.0, y_max=16.0, num_slices=2)
+
+
+def random_params(grid, batch=2, sigma_min=0.25, sigma_max=3.0, seed=0, dtype=torch.float32):
+    gen = torch.Generator().manual_seed(seed)
+    shape = (batch, grid.num_slices, grid.height, grid.width)
+    weight = torch.rand(shape, generator=gen, dtype=dtype)
+    sx = sigma_min + (sigma_max - sigma_min) * torch.rand(shape, generator=gen, dtype=dtype)
+    sy = sigma_min + (sigma_max - sigma_min) * torch.rand(shape, generator=gen, dtype=dtype)
+    return weight, sx, sy
+
+
+def test_truncation_radius_is_smallest_meeting_the_bound():
+    r = truncation_radius(3.0, 1.0, 5e-5)
+    assert r == 15
+    assert truncation_bound(r, 3.0, 1.0) <= 5e-5 < truncation_bound(r - 1, 3.0, 1.0)
+    assert truncation_radius(1.0, 1.0, 5e-5) < r
+
+
+def test_single_gaussian_matches_closed_form():
+    grid = SMALL
+    weight = torch.zeros(1, 2, grid.height, grid.width)
+    sx = torch.full_like(weight, 1.3)
+    sy = torch.full_like(weight, 0.7)
+    weight[0, 1, 12, 20] = 0.8  # centre (12.5, 4.5)
+    field = GaussianRiskField(grid, weight, sx, sy)
+    points = torch.tensor([[[12.5, 4.5], [13.7, 4.1], [10.0, 5.5], [12.5, 9.0]]])
+    expected = [
+        0.8
+        / (2 * math.pi * 1.3 * 0.7)
+        * math.exp(-((x - 12.5) ** 2) / (2 * 1.3**2) - (y - 4.5) ** 2 / (2 * 0.7**2))
+        for x, y in points[0].tolist()
+    ]
+    values = field.query(points, torch.ones(1, 4, dtype=torch.long))
+    assert torch.allclose(values[0], torch.tensor(expected), rtol=1e-5, atol=1e-9)
+    grid_values = field.sample_grid()
+    assert torch.allclose(grid_values[0, 1, 12, 20], torch.tensor(expected[0]), rtol=1e-5)
+    assert grid_values[0, 0].abs().max() == 0
+
+
+@pytest.mark.parametrize("sigma_range", [(0.25, 3.0), (0.25, 0.25), (3.0, 3.0), (0.5, 1.5)])
+def test_grid_sampling_matches_dense_reference(sigma_range):
+    lo, hi = sigma_range
+    weight, sx, sy = random_params(SMALL, sigma_min=lo, sigma_max=hi)
+    field = GaussianRiskField(SMALL, weight, sx, sy, sigma_min=0.25, sigma_max=3.0)
+    fast = field.sample_grid().double()
+    exact = dense_field(SMALL, weight, sx, sy)
+    assert (fast - exact).abs().max() <= 1e-4 * exact.max()
+
+
+def test_grid_sampling_on_default_grid_matches_dense():
+    grid = FieldGrid(num_slices=1)
+    weight, sx, sy = random_params(grid, batch=1, seed=3)
+    fast = GaussianRiskField(grid, weight, sx, sy).sample_grid().double()
+    exact = dense_field(grid, weight, sx, sy)
+    assert (fast - exact).abs().max() <= 1e-4 * exact.max()
+
+
+def test_worst_case_truncation_stays_within_stated_bound():
+    # Every source at full weight and the widest sigma maximises the dropped tails.
+    grid = FieldGrid(num_slices=1)
+    weight = torch.ones(1, 1, 80, 64)
+    sigma = torch.full_like(weight, 3.0)
+    field = GaussianRiskField(grid, weight, sigma, sigma)
+    error = (field.sample_grid().double() - dense_field(grid, weight, sigma, sigma)).abs().max()
+    assert error <= truncation_bound(field.radius, 3.0, 1.0) * field.sample_grid().max()
+
+
+def test_query_matches_dense_inside_border_and_outside():
+    weight, sx, sy = random_params(SMALL, seed=1)
+    field = GaussianRiskField(SMALL, weight, sx, sy)
+    pts = torch.tensor(
+        [
+            [0.0, 0.0],  # rear border
+            [39.999, 15.999],  # front-left corner
+            [20.3, -16.0],  # right border
+            [-5.0, 3.0],  # behind the grid
+            [44.0, -20.0],  # beyond the front-right corner
+            [120.0, 0.0],  # far away: zero
+            [17.21, 2.63],
+            [5.5, -7.5],  # a cell centre
+        ]
+    )
+    points = pts.expand(2, -1, -1).contiguous()
+    index = torch.tensor([[0, 1, 0, 1, 0, 1, 1, 0], [1, 0, 1, 0, 1, 0, 0, 1]])
+    fast = field.query(points, index).double()
+    exact = dense_field(SMALL, weight, sx, sy, points, index)
+    assert (fast - exact).abs().max() <= 1e-4 * field.sample_grid().max()
+    assert fast[:, 5].abs().max() < 1e-12
+
+
+def test_query_at_cell_centres_equals_grid_samples():
+    weight, sx, sy = random_params(SMALL, batch=1, seed=2)
+    field = GaussianRiskField(SMALL, weight, sx, sy)
+    centers = SMALL.cell_centers().reshape(1, -1, 2)
+    index = torch.ones(1, centers.shape[1], dtype=torch.long)
+    assert torch.allclose(field.query(centers, index), field.sample_grid()[:, 1].reshape(1, -1), atol=1e-6)
+
+
+def test_field_integrates_to_total_weight():
+    grid = FieldGrid(x_max=10.0, y_min=-5.0, y_max=5.0, num_slices=1)
+    weight, sx, sy = random_params(grid, batch=1, sigma_min=0.5, sigma_max=1.5, seed=4)
+    field = GaussianRiskField(grid, weight, sx, sy, sigma_max=1.5)
+    h = 0.2
+    xs = torch.arange(-9.0, 19.0, h) + h / 2
+    ys = torch.arange(-14.0, 14.0, h) + h / 2
+    gx, gy = torch.meshgrid(xs, ys, indexing="ij")
+    points = torch.stack([gx, gy], -1).reshape(1, -1, 2)
+    values = field.query(points, torch.zeros(1, points.shape[1], dtype=torch.long))
+    assert torch.allclose(values.double().sum() * h * h, weight.double().sum(), rtol=1e-4)
+
+
+def test_query_times_interpolates_between_slices():
+    weight, sx, sy = random_params(SMALL, seed=5)
+    field = GaussianRiskField(SMALL, weight, sx, sy)
+    points = torch.tensor([[[10.2, 1.3], [25.0, -3.3]]]).expand(2, -1, -1)
+    v0 = field.query(points, torch.zeros(2, 2, dtype=torch.long))
+    v1 = field.query(points, torch.ones(2, 2, dtype=torch.long))
+    at = lambda t: field.query_times(points, torch.full((2, 2), t))  # noqa: E731
+    assert torch.allclose(at(0.5), v0) and torch.allclose(at(1.0), v1)
+    assert torch.allclose(at(0.6), 0.8 * v0 + 0.2 * v1, atol=1e-7)
+    assert torch.allclose(at(0.1), v0) and torch.allclose(at(3.0), v1)  # clamped outside the slices
+
+
+def test_gradients_match_finite_differences():
+    grid = FieldGrid(x_max=7.0, y_min=-2.0, y_max=2.0, num_slices=2)
+    weight, sx, sy = random_params(grid, batch=1, sigma_min=0.4, sigma_max=1.9, seed=6, dtype=torch.float64)
+    weight.requires_grad_()
+    sx.requires_grad_()
+    sy.requires_grad_()
+
+    def grid_values(w, a, b):
+        # Radius 3 < H - 1 = 6: the cut-off is active, so the analytic backward of the fast path is tested.
+        return GaussianRiskField(grid, w, a, b, sigma_max=2.0, tolerance=4.0).sample_grid(chunk_slices=1)
+
+    assert torch.autograd.gradcheck(grid_values, (weight, sx, sy))
+    # Points away from half-cell rows: the row window of the cut-off moves there.
+    points = torch.tensor([[[3.3, 1.2], [6.9, -1.8], [8.2, 3.0], [-1.1, 0.3]]], dtype=torch.float64)
+    points.requires_grad_()
+    index = torch.tensor([[0, 1, 1, 0]])
+
+    def queried(p, w, a, b):
+        return GaussianRiskField(grid, w, a, b, sigma_max=2.0).query(p, index)
+
+    assert torch.autograd.gradcheck(queried, (points, weight, sx, sy))
+
+
+def test_float32_grid_gradients_agree_with_float64_autograd_on_dense():
+    weight, sx, sy = random_params(SMALL, batch=1, seed=7, dtype=torch.float64)
+    params = [t.clone().requires_grad_() for t in (weight, sx, sy)]
+    probe = torch.randn(1, 2, SMALL.height, SMALL.width, dtype=torch.float64)
+    (dense_field(SMALL, *params) * probe).sum().backward()
+    fast = [t.float().requires_grad_() for t in (weight, sx, sy)]
+    (GaussianRiskField(SMALL, *fast).sample_grid() * probe.float()).sum().backward()
+    for exact, approx in zip(params, fast):
+        assert (approx.grad.double() - exact.grad).abs().max() <= 1e-3 * exact.grad.abs().max()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_extreme_parameters_are_finite(dtype):
+    shape = (1, 2, SMALL.height, SMALL.width)
+    for w in (0.0, 1.0):
+        for sigma in (0.25, 3.0):
+            weight = torch.full(shape, w, dtype=dtype, requires_grad=True)
+            s = torch.full(shape, sigma, dtype=dtype, requires_grad=True)
+            field = GaussianRiskField(SMALL, weight, s, s)
+            values = field.sample_grid()
+            assert values.dtype == torch.float32
+            q = field.query(torch.tensor([[[3.0, 1.0], [300.0, 0.0]]]), torch.zeros(1, 2, dtype=torch.long))
+            (values.sum() + q.sum()).backward()
+            for t in (values, q, weight.grad, s.grad):
+                assert torch.isfinite(t.float()).all()
+
+
+def test_bad_inputs_raise_clear_errors():
+    weight, sx, sy = random_params(SMALL)
+    with pytest.raises(ValueError, match=r"sigma_x must have shape \(B, 2, 40, 32\)"):
+        GaussianRiskField(SMALL, weight, sx[:, :, :10], sy)
+    with pytest.raises(ValueError, match=r"sigma_y must lie in \[0.25, 3.0\]"):
+        GaussianRiskField(SMALL, weight, sx, sy * 0.01)
+    with pytest.raises(ValueError, match=r"weight must lie in \[0.0, 1.0\]"):
+        GaussianRiskField(SMALL, weight + 1.5, sx, sy)
+    with pytest.raises(ValueError, match=r"for this grid"):
+        GaussianRiskField(FieldGrid(), weight, sx, sy)
+    field = GaussianRiskField(SMALL, weight, sx, sy)
+    with pytest.raises(ValueError, match=r"points must have shape \(B=2, N, 2\)"):
+        field.query(torch.zeros(2, 3), torch.zeros(2, 3, dtype=torch.long))
+    with pytest.raises(ValueError, match=r"slice_index must lie in \[0, 2\)"):
+        field.query(torch.zeros(2, 3, 2), torch.full((2, 3), 2))
+    with pytest.raises(TypeError, match="integer tensor"):
+        field.query(torch.zeros(2, 3, 2), torch.zeros(2, 3))

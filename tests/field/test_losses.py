@@ -1,0 +1,184 @@
+import math
+
+import pytest
+import torch
+
+from read_vla.field import (
+    FieldGrid,
+    FieldLossWeights,
+    FieldTargets,
+    GaussianRiskField,
+    agent_loss,
+    expert_path_loss,
+    field_loss,
+    kinematic_residual_loss,
+    non_drivable_loss,
+    sparsity_loss,
+    turn_weights,
+)
+
+GRID = FieldGrid(x_max=20.0, y_min=-8.0, y_max=8.0, num_slices=8)
+
+
+def blank_field(batch=1, sigma=1.0):
+    shape = (batch, GRID.num_slices, GRID.height, GRID.width)
+    return torch.zeros(shape), torch.full(shape, sigma), torch.full(shape, sigma)
+
+
+def straight(batch=1, speed=4.0):
+    t = GRID.slice_times()
+    traj = torch.zeros(batch, 8, 3)
+    traj[..., 0] = speed * t
+    return traj
+
+
+def test_non_drivable_loss_uses_time_average():
+    values = torch.zeros(1, 2, 3, 3)
+    values[0, 0, 0, 0], values[0, 1, 0, 0] = 0.2, 0.6  # mean 0.4
+    values[0, :, 1, 1] = 1.0
+    mask = torch.zeros(1, 3, 3, dtype=torch.bool)
+    mask[0, 0, 0] = mask[0, 1, 1] = True
+    assert torch.isclose(non_drivable_loss(values, mask), torch.tensor(((0.4 - 1) ** 2 + 0.0) / 2))
+    assert torch.isclose(non_drivable_loss(values, mask, r0=0.5), torch.tensor((0.1**2 + 0.5**2) / 2))
+
+
+def test_agent_loss_is_mean_over_masked_cells_and_slices():
+    values = torch.tensor([[[[0.5, 0.0]], [[0.0, 0.9]]]])  # (1, 2, 1, 2)
+    mask = torch.tensor([[[[True, False]], [[False, True]]]])
+    assert torch.isclose(agent_loss(values, mask), torch.tensor((0.25 + 0.01) / 2))
+
+
+def test_empty_masks_give_zero_not_nan():
+    values = torch.rand(2, 8, 4, 4, requires_grad=True)
+    for loss in (
+        non_drivable_loss(values, torch.zeros(2, 4, 4, dtype=torch.bool)),
+        agent_loss(values, torch.zeros(2, 8, 4, 4, dtype=torch.bool)),
+        non_drivable_loss(values, None),
+        agent_loss(values, None),
+    ):
+        assert loss.item() == 0.0
+        (grad,) = torch.autograd.grad(loss, values)
+        assert torch.equal(grad, torch.zeros_like(values))
+
+
+def test_sparsity_is_the_mean():
+    values = torch.arange(16.0).reshape(1, 1, 4, 4)
+    assert sparsity_loss(values).item() == 7.5
+
+
+def test_expert_path_loss_single_gaussian():
+    w, sx, sy = blank_field()
+    traj = straight()
+    # A unit Gaussian centred on cell (4, 8) = (4.5, 0.5) at slice 1; pose 1 is at (4.0, 0.0).
+    w[0, 1, 4, 8] = 1.0
+    field = GaussianRiskField(GRID, w, sx, sy)
+    r = math.exp(-(0.5**2 + 0.5**2) / 2) / (2 * math.pi)
+    assert torch.isclose(expert_path_loss(field, traj), torch.tensor(r**2 / 8), rtol=1e-5)
+
+
+def test_kinematic_residual_on_zero_field_is_weighted_target_energy():
+    w, sx, sy = blank_field(batch=2)
+    field = GaussianRiskField(GRID, w, sx, sy)
+    t = GRID.slice_times()
+    velocity = torch.tensor([[4.0, 0.0], [4.0, 0.0]])
+    traj = straight(2)
+    traj[0, :, 1] = 0.5 * t  # lateral drift: residual 0.5 t
+    traj[1, :, 1] = 0.5 * t
+    traj[1, :, 2] = torch.linspace(0.0, 0.5, 8)  # the same drift with a heading change of 0.5 rad
+    scale = torch.full((8,), 1.5)
+    expected_0 = ((0.5 * t / 1.5).clamp(0, 1) ** 2).mean()
+    expected = (expected_0 * 1.0 + expected_0 * math.exp(-1.0)) / 2
+    loss = kinematic_residual_loss(field, traj, velocity, scale, turn_scale=0.5)
+    assert torch.isclose(loss, expected, rtol=1e-6)
+
+
+def test_kinematic_residual_matches_field_value_on_rollout():
+    w, sx, sy = blank_field()
+    w[0, 0, 1, 8] = 1.0  # centre (1.5, 0.5); the rollout's pose 0 is (1.0, 0.0)
+    field = GaussianRiskField(GRID, w, sx, sy)
+    velocity = torch.tensor([[2.0, 0.0]])
+    traj = straight(speed=2.0)
+    r = math.exp(-0.25) / (2 * math.pi)
+    loss = kinematic_residual_loss(field, traj, velocity, torch.ones(8))
+    assert torch.isclose(loss, torch.tensor(r**2 / 8), rtol=1e-5)
+
+
+def test_turn_weights_closed_form():
+    traj = torch.zeros(3, 8, 3)
+    traj[1, -1, 2] = 0.5
+    traj[2, -1, 2] = -1.0
+    expected = torch.tensor([1.0, math.exp(-1.0), math.exp(-4.0)])
+    assert torch.allclose(turn_weights(traj, 0.5), expected)
+
+
+def _targets(batch=2):
+    gen = torch.Generator().manual_seed(0)
+    non_drivable = torch.zeros(batch, GRID.height, GRID.width, dtype=torch.bool)
+    non_drivable[:, :, :3] = True
+    occupancy = torch.zeros(batch, 8, GRID.height, GRID.width, dtype=torch.bool)
+    occupancy[:, :, 10:12, 7:9] = True
+    traj = straight(batch)
+    traj[:, :, 1] = 0.1 * torch.randn(batch, 8, generator=gen)
+    return FieldTargets(
+        traj, torch.tensor([[4.0, 0.2]] * batch), torch.full((8,), 1.0), non_drivable, occupancy
+    )
+
+
+def _field(batch=2, requires_grad=False):
+    gen = torch.Generator().manual_seed(1)
+    shape = (batch, 8, GRID.height, GRID.width)
+    w = torch.rand(shape, generator=gen).requires_grad_(requires_grad)
+    s = (0.5 + torch.rand(shape, generator=gen)).requires_grad_(requires_grad)
+    return GaussianRiskField(GRID, w, s, s), w
+
+
+def test_field_loss_is_weighted_sum_of_named_parts():
+    field, w = _field(requires_grad=True)
+    targets = _targets()
+    weights = FieldLossWeights(ndr=2.0, agent=0.5, reg=0.25, gt=3.0, res=1.5)
+    total, parts = field_loss(field, targets, weights)
+    assert set(parts) == {"ndr", "agent", "reg", "gt", "res"}
+    expected = (
+        2.0 * parts["ndr"]
+        + 0.5 * parts["agent"]
+        + 0.25 * parts["reg"]
+        + 3.0 * parts["gt"]
+        + 1.5 * parts["res"]
+    )
+    assert torch.isclose(total, expected)
+    values = field.sample_grid()
+    assert torch.isclose(parts["ndr"], non_drivable_loss(values, targets.non_drivable))
+    assert torch.isclose(parts["gt"], expert_path_loss(field, targets.trajectory))
+    total.backward()
+    assert torch.isfinite(w.grad).all() and w.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("name", ["ndr", "agent", "reg", "gt", "res"])
+def test_zeroing_a_weight_removes_its_term(name):
+    field, _ = _field()
+    targets = _targets()
+    full_total, full_parts = field_loss(field, targets, FieldLossWeights())
+    weights = FieldLossWeights(**{name: 0.0})
+    total, parts = field_loss(field, targets, weights)
+    removed = getattr(FieldLossWeights(), name) * full_parts[name]
+    assert torch.isclose(total, full_total - removed, atol=1e-6)
+    assert not parts[name].requires_grad
+
+
+def test_field_loss_without_grid_terms_skips_grid_sampling():
+    field, _ = _field()
+    total, parts = field_loss(field, _targets(), FieldLossWeights(ndr=0, agent=0, reg=0))
+    assert parts["ndr"].item() == parts["agent"].item() == parts["reg"].item() == 0.0
+    assert torch.isclose(total, parts["gt"] + parts["res"])
+
+
+def test_loss_weight_validation_and_shape_errors():
+    with pytest.raises(ValueError, match="FieldLossWeights.reg must be >= 0"):
+        FieldLossWeights(reg=-1.0)
+    field, _ = _field()
+    with pytest.raises(ValueError, match=r"trajectory must have shape \(B=2, K=8, 3\)"):
+        expert_path_loss(field, torch.zeros(2, 6, 3))
+    with pytest.raises(ValueError, match=r"non_drivable must have shape \(2, 20, 16\)"):
+        non_drivable_loss(field.sample_grid(), torch.zeros(2, 80, 64, dtype=torch.bool))
+    with pytest.raises(ValueError, match="residual_scale must be positive"):
+        kinematic_residual_loss(field, straight(2), torch.zeros(2, 2), torch.zeros(8))

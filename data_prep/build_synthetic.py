@@ -1,0 +1,56 @@
+"""Build a dataset of procedural driving scenes (``read_vla.data.synthetic``), nothing downloaded.
+
+    python data_prep/build_synthetic.py --num-scenes 2000 --seed 0 --out data/synthetic
+
+Train, validation and test use disjoint scene seeds (``read_vla.data.builders.scene_seed``).
+The output folder appears only when the build succeeds, and an existing one is replaced
+only with ``--overwrite``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--num-scenes", type=int, required=True, help="scenes in all splits together")
+    parser.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
+    parser.add_argument("--out", required=True, help="output dataset folder")
+    parser.add_argument(
+        "--val-fraction", type=float, default=0.1, help="share of scenes for validation (0.1)"
+    )
+    parser.add_argument("--test-fraction", type=float, default=0.1, help="share of scenes for test (0.1)")
+    parser.add_argument("--num-proc", type=int, default=1, help="worker processes (default 1)")
+    parser.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    parser.add_argument("--format", choices=("arrow", "parquet"), default="arrow", help="storage format")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    return parser.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    from read_vla.data.builders import build_synthetic
+
+    try:
+        report = build_synthetic(
+            args.out,
+            args.num_scenes,
+            seed=args.seed,
+            val_fraction=args.val_fraction,
+            test_fraction=args.test_fraction,
+            num_proc=args.num_proc,
+            overwrite=args.overwrite,
+            format=args.format,
+            progress=not args.no_progress,
+        )
+    except (ValueError, OSError) as error:
+        print(f"build_synthetic: error: {error}", file=sys.stderr)
+        return 2
+    print(report.summary())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

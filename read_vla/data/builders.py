@@ -1,0 +1,433 @@
+"""Builders that write scene datasets: the synthetic world and user records (JSONL + images).
+
+Both stream rows from worker processes into Arrow files, compute the statistics of the
+train split on the way (``read_vla.data.statistics``), and write the result to a temporary
+folder beside ``out`` that is renamed into place only when the build succeeds: a failed or
+interrupted build leaves nothing, and an existing ``out`` is replaced only with
+``overwrite=True``.
+
+Output layout (``format="arrow"``, loadable with ``datasets.load_from_disk`` or
+``read_vla.data.load_scenes``)::
+
+    out/dataset_dict.json, out/train/, out/validation/, out/test/   (non-empty splits only)
+    out/statistics.json     dataset statistics of the train split
+    out/build.json          what was built, from what, and the split sizes
+    out/rejects.jsonl       records build_from_records skipped, with line, field and reason
+
+With ``format="parquet"`` the splits are ``out/<split>/<split>-00000-of-0000N.parquet``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import multiprocessing
+import shutil
+import tempfile
+from collections import Counter
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import closing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from read_vla.data.records import SPLITS, RecordError, RecordLimits, parse_record_line, record_to_row
+from read_vla.data.schema import SCHEMA_VERSION, encode_row, scene_features
+from read_vla.data.statistics import STATISTICS_FILE, DatasetStatistics, StatisticsAccumulator
+
+FORMATS = ("arrow", "parquet")
+REJECTS_FILE = "rejects.jsonl"
+BUILD_FILE = "build.json"
+PARQUET_SHARD_ROWS = 5000  # rows per Parquet shard
+
+
+@dataclass
+class BuildReport:
+    """What a build wrote."""
+
+    out: Path  # the dataset directory
+    split_sizes: dict[str, int]  # scenes per split
+    statistics: DatasetStatistics  # of the train split
+    num_rejected: int = 0  # records skipped (build_from_records with skip_invalid)
+    reject_reasons: dict[str, int] = field(default_factory=dict)  # skipped records per field
+    rejects_path: Path | None = None  # rejects.jsonl, when anything was skipped
+
+    def summary(self) -> str:
+        sizes = ", ".join(f"{name} {count}" for name, count in self.split_sizes.items())
+        text = f"wrote {sum(self.split_sizes.values())} scenes to {self.out} ({sizes})"
+        if self.num_rejected:
+            reasons = ", ".join(f"{name}: {count}" for name, count in sorted(self.reject_reasons.items()))
+            text += f"; rejected {self.num_rejected} record(s) ({reasons}), see {self.rejects_path}"
+        return text
+
+
+# ---------------------------------------------------------------------------- output folder
+def _check_out(out: Path, overwrite: bool) -> None:
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out} exists; pass --overwrite (overwrite=True) to replace it")
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"{out} exists and is not a directory; remove it or choose another --out")
+
+
+def _commit(result: Path, out: Path) -> None:
+    """Move the finished ``result`` folder to ``out``, replacing an old ``out`` only at the end."""
+    if out.exists():
+        old = out.with_name(f".{out.name}.old-{result.parent.name}")
+        out.rename(old)
+        result.rename(out)
+        shutil.rmtree(old)
+    else:
+        result.rename(out)
+
+
+class _SplitWriters:
+    """One Arrow file per split in a staging folder, written row by row."""
+
+    def __init__(self, staging: Path):
+        from datasets.arrow_writer import ArrowWriter
+
+        self._features = scene_features()
+        self._paths = {split: staging / f"{split}.arrow" for split in SPLITS}
+        self._writers = {
+            split: ArrowWriter(features=self._features, path=str(p)) for split, p in self._paths.items()
+        }
+        self.sizes = dict.fromkeys(SPLITS, 0)
+
+    def write(self, split: str, encoded_row: dict) -> None:
+        self._writers[split].write(encoded_row)
+        self.sizes[split] += 1
+
+    def finish(self, result: Path, format: str) -> None:
+        from datasets import Dataset, DatasetDict
+
+        for writer in self._writers.values():
+            writer.finalize()
+        splits = {s: Dataset.from_file(str(self._paths[s])) for s in SPLITS if self.sizes[s]}
+        if format == "arrow":
+            DatasetDict(splits).save_to_disk(str(result))
+            return
+        result.mkdir()
+        for split, dataset in splits.items():
+            (result / split).mkdir()
+            shards = max(1, -(-len(dataset) // PARQUET_SHARD_ROWS))
+            for index in range(shards):
+                name = f"{split}-{index:05d}-of-{shards:05d}.parquet"
+                dataset.shard(shards, index, contiguous=True).to_parquet(str(result / split / name))
+
+
+def _write_metadata(result: Path, statistics: DatasetStatistics, build_info: dict) -> None:
+    statistics.to_json(result / STATISTICS_FILE)
+    (result / BUILD_FILE).write_text(json.dumps(build_info, indent=2) + "\n")
+
+
+def _imap(function: Callable, items: Iterable, num_proc: int, chunksize: int) -> Iterator:
+    """``map`` in order, in ``num_proc`` worker processes when ``num_proc > 1``."""
+    if num_proc <= 1:
+        yield from map(function, items)
+        return
+    with multiprocessing.get_context().Pool(num_proc) as pool:
+        yield from pool.imap(function, items, chunksize=chunksize)
+
+
+def _progress(total: int, desc: str, enabled: bool):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, unit="scene", disable=not enabled, dynamic_ncols=True)
+
+
+def _check_common(num_proc: int, format: str) -> None:
+    if not isinstance(num_proc, int) or num_proc < 1:
+        raise ValueError(f"num_proc must be a positive integer, got {num_proc!r}")
+    if format not in FORMATS:
+        raise ValueError(f"format must be one of {', '.join(FORMATS)}, got {format!r}")
+
+
+# ---------------------------------------------------------------------------- synthetic
+def split_sizes(num_scenes: int, val_fraction: float, test_fraction: float) -> dict[str, int]:
+    """Scenes per split: validation and test get their rounded fraction, train the rest (>= 1)."""
+    if not isinstance(num_scenes, int) or num_scenes < 1:
+        raise ValueError(f"num_scenes must be a positive integer, got {num_scenes!r}")
+    for name, value in (("val_fraction", val_fraction), ("test_fraction", test_fraction)):
+        if not 0.0 <= value < 1.0:
+            raise ValueError(f"{name} must lie in [0, 1), got {value}")
+    num_val = round(num_scenes * val_fraction)
+    num_test = round(num_scenes * test_fraction)
+    num_train = num_scenes - num_val - num_test
+    if num_train < 1:
+        raise ValueError(
+            f"val_fraction={val_fraction} and test_fraction={test_fraction} leave no training scene "
+            f"out of {num_scenes}; lower them or build more scenes"
+        )
+    return {"train": num_train, "validation": num_val, "test": num_test}
+
+
+def scene_seed(seed: int, split: str, index: int) -> int:
+    """Seed of scene ``index`` of ``split``: independent streams per (seed, split), disjoint across splits.
+
+    Derived with ``numpy.random.SeedSequence`` so that nearby base seeds do not share scenes
+    and a validation scene never reappears in train, whatever the split sizes.
+    """
+    state = np.random.SeedSequence([seed, SPLITS.index(split), index]).generate_state(2, dtype=np.uint32)
+    return int(state[0]) << 31 ^ int(state[1])  # 63 bits
+
+
+def _encode_image(image) -> dict:
+    buffer = io.BytesIO()
+    image.save(buffer, format="PNG", compress_level=1)  # fast; PNG stays lossless at any level
+    return {"bytes": buffer.getvalue(), "path": None}
+
+
+def _synthetic_task(task: tuple) -> tuple[str, dict]:
+    from read_vla.data.synthetic import make_scene
+
+    split, seed, config = task
+    row = make_scene(seed, config)
+    row = dict(row, image=_encode_image(row["image"]))
+    return split, encode_row(row)
+
+
+def build_synthetic(
+    out,
+    num_scenes: int,
+    *,
+    seed: int = 0,
+    val_fraction: float = 0.1,
+    test_fraction: float = 0.1,
+    config=None,
+    num_proc: int = 1,
+    overwrite: bool = False,
+    format: str = "arrow",
+    progress: bool = True,
+) -> BuildReport:
+    """Build a synthetic scene dataset with train/validation/test splits of disjoint seeds.
+
+    Args:
+        out: output directory (created; see the module docstring for its layout).
+        num_scenes: scenes in all splits together.
+        seed: base seed; scene seeds come from ``scene_seed(seed, split, index)``.
+        val_fraction, test_fraction: shares of ``num_scenes`` for validation and test.
+        config: ``read_vla.data.synthetic`` world configuration (``None`` = defaults).
+        num_proc: worker processes generating scenes.
+        overwrite: replace an existing ``out``.
+        format: ``"arrow"`` (``save_to_disk``) or ``"parquet"`` shards.
+        progress: show a progress bar.
+
+    Returns:
+        The ``BuildReport``.
+    """
+    out = Path(out)
+    _check_common(num_proc, format)
+    sizes = split_sizes(num_scenes, val_fraction, test_fraction)
+    _check_out(out, overwrite)
+    tasks = [(split, scene_seed(seed, split, i), config) for split in SPLITS for i in range(sizes[split])]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix=f".{out.name}.build-", dir=out.parent))
+    try:
+        writers = _SplitWriters(work)
+        accumulator = StatisticsAccumulator()
+        results = _imap(_synthetic_task, tasks, num_proc, chunksize=8)
+        with _progress(len(tasks), "synthetic scenes", progress) as bar, closing(results):
+            for split, encoded in results:
+                writers.write(split, encoded)
+                if split == "train":
+                    accumulator.add(encoded)
+                bar.update()
+        result = work / "result"
+        writers.finish(result, format)
+        statistics = accumulator.compute(split_sizes=sizes)
+        _write_metadata(
+            result,
+            statistics,
+            {
+                "builder": "synthetic",
+                "schema_version": SCHEMA_VERSION,
+                "num_scenes": num_scenes,
+                "seed": seed,
+                "split_sizes": sizes,
+                "config": repr(config) if config is not None else None,
+                "format": format,
+            },
+        )
+        _commit(result, out)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return BuildReport(out=out, split_sizes=sizes, statistics=statistics)
+
+
+# ---------------------------------------------------------------------------- records
+def hashed_split(key: str, val_fraction: float, test_fraction: float) -> str:
+    """Deterministic split of ``key`` (a log name or token): the same key always lands in the same split."""
+    value = int.from_bytes(hashlib.sha256(key.encode()).digest()[:8], "big") / 2.0**64  # uniform in [0, 1)
+    if value < test_fraction:
+        return "test"
+    if value < test_fraction + val_fraction:
+        return "validation"
+    return "train"
+
+
+def _record_task(task: tuple) -> dict:
+    line, text, image_root, default_token, limits = task
+    try:
+        record = parse_record_line(text, line)
+        if record is None:
+            return {"line": line, "blank": True}
+        explicit_split = record.get("split") is not None
+        row, split = record_to_row(record, image_root, line=line, default_token=default_token, limits=limits)
+    except RecordError as error:
+        return {"line": line, "error": error.to_dict(), "text": text}
+    return {"line": line, "row": encode_row(row), "split": split if explicit_split else None, "text": text}
+
+
+def _read_lines(path: Path) -> Iterator[tuple[int, str]]:
+    with path.open(encoding="utf-8") as handle:
+        yield from enumerate(handle, start=1)
+
+
+def _reject_entry(error: dict, text: str) -> dict:
+    try:
+        record = json.loads(text)
+    except json.JSONDecodeError:
+        record = text.rstrip("\n")
+    return {**error, "record": record}
+
+
+def build_from_records(
+    records,
+    image_root,
+    out,
+    *,
+    skip_invalid: bool = False,
+    overwrite: bool = False,
+    num_proc: int = 1,
+    val_fraction: float = 0.0,
+    test_fraction: float = 0.0,
+    limits: RecordLimits | None = None,
+    format: str = "arrow",
+    progress: bool = True,
+) -> BuildReport:
+    """Build a scene dataset from a JSONL file of records (``read_vla.data.records``).
+
+    Every record is validated. By default the first bad record (in file order) stops the
+    build with a ``RecordError`` naming the file, line, field and reason, and nothing is
+    written. With ``skip_invalid`` bad records go to ``out/rejects.jsonl`` with their reason.
+
+    Records go to the split they name (``"split"``); the others are assigned by a hash of
+    their ``log_name`` (or their token when it is empty) with ``val_fraction`` and
+    ``test_fraction``, so every scene of a log lands in the same split.
+
+    Args:
+        records: the JSONL file.
+        image_root: directory every record's ``image`` path is relative to.
+        out: output directory.
+        skip_invalid: skip bad records instead of stopping.
+        overwrite: replace an existing ``out``.
+        num_proc: worker processes validating records and reading images.
+        val_fraction, test_fraction: hashed split shares for records without ``split``.
+        limits: physical plausibility bounds (``RecordLimits``).
+        format: ``"arrow"`` or ``"parquet"``.
+        progress: show a progress bar.
+
+    Returns:
+        The ``BuildReport``.
+
+    Raises:
+        FileNotFoundError: when ``records`` or ``image_root`` does not exist.
+        RecordError: at the first bad record unless ``skip_invalid``.
+        ValueError: when no valid training record is left.
+    """
+    records, image_root, out = Path(records), Path(image_root), Path(out)
+    _check_common(num_proc, format)
+    split_sizes(1_000_000, val_fraction, test_fraction)  # validates the fractions
+    if not records.is_file():
+        raise FileNotFoundError(f"records file {records} does not exist")
+    if not image_root.is_dir():
+        raise FileNotFoundError(f"image root {image_root} is not a directory")
+    _check_out(out, overwrite)
+    limits = limits or RecordLimits()
+    with records.open(encoding="utf-8") as handle:
+        total = sum(1 for _ in handle)
+    stem = records.stem
+    tasks = ((line, text, str(image_root), f"{stem}-{line}", limits) for line, text in _read_lines(records))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix=f".{out.name}.build-", dir=out.parent))
+    try:
+        result = work / "result"
+        writers = _SplitWriters(work)
+        accumulator = StatisticsAccumulator()
+        first_line: dict[str, int] = {}
+        rejects: list[dict] = []
+        results = _imap(_record_task, tasks, num_proc, chunksize=16)
+        with _progress(total, f"records {records.name}", progress) as bar, closing(results):
+            for item in results:
+                bar.update()
+                if item.get("blank"):
+                    continue
+                error = item.get("error")
+                if error is None:
+                    row = item["row"]
+                    if row["token"] in first_line:
+                        error = RecordError(
+                            f"duplicate token {row['token']!r} (first on line {first_line[row['token']]}); "
+                            "tokens must be unique",
+                            "token",
+                            item["line"],
+                        ).to_dict()
+                if error is not None:
+                    if not skip_invalid:
+                        raise RecordError(
+                            f"{error['reason']} (pass --skip-invalid to skip bad records)",
+                            error["field"],
+                            error["line"],
+                            file=records,
+                        )
+                    rejects.append(_reject_entry(error, item["text"]))
+                    continue
+                first_line[row["token"]] = item["line"]
+                split = item["split"] or hashed_split(
+                    row["log_name"] or row["token"], val_fraction, test_fraction
+                )
+                writers.write(split, row)
+                if split == "train":
+                    accumulator.add(row)
+        if not accumulator:
+            raise ValueError(
+                f"{records}: no valid training record "
+                f"({sum(writers.sizes.values())} kept in other splits, {len(rejects)} rejected)"
+            )
+        writers.finish(result, format)
+        sizes = {split: count for split, count in writers.sizes.items() if count}
+        statistics = accumulator.compute(split_sizes=sizes)
+        reasons = Counter(str(r["field"]) for r in rejects)
+        _write_metadata(
+            result,
+            statistics,
+            {
+                "builder": "records",
+                "schema_version": SCHEMA_VERSION,
+                "records": str(records.resolve()),
+                "image_root": str(image_root.resolve()),
+                "split_sizes": sizes,
+                "num_rejected": len(rejects),
+                "limits": {"max_speed": limits.max_speed, "max_acceleration": limits.max_acceleration},
+                "format": format,
+            },
+        )
+        rejects_path = None
+        if rejects:
+            with (result / REJECTS_FILE).open("w", encoding="utf-8") as handle:
+                for entry in rejects:
+                    handle.write(json.dumps(entry) + "\n")
+            rejects_path = out / REJECTS_FILE
+        _commit(result, out)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return BuildReport(
+        out=out,
+        split_sizes=sizes,
+        statistics=statistics,
+        num_rejected=len(rejects),
+        reject_reasons=dict(reasons),
+        rejects_path=rejects_path,
+    )

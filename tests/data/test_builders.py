@@ -1,0 +1,219 @@
+"""Builders: all-or-nothing output, first-bad-record errors, rejects, splits, statistics, the scripts."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from read_vla.data.builders import build_from_records, hashed_split, scene_seed, split_sizes
+from read_vla.data.io import load_scenes
+from read_vla.data.records import RecordError
+from tests.data.test_records import good_record, straight_trajectory
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def write_records(path: Path, records: list, raw_lines: dict | None = None) -> Path:
+    """Write ``records`` as JSONL; ``raw_lines`` maps 1-based line numbers to verbatim text."""
+    lines = [json.dumps(r) for r in records]
+    for number, text in (raw_lines or {}).items():
+        lines[number - 1] = text
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.fixture
+def workspace(tmp_path):
+    images = tmp_path / "images"
+    images.mkdir()
+    for i in range(3):
+        Image.fromarray(np.full((32, 48, 3), 60 * i, dtype=np.uint8)).save(images / f"{i}.png")
+    return tmp_path
+
+
+def records_for(count: int, **overrides) -> list:
+    return [
+        good_record(token=f"t{i}", image=f"{i % 3}.png", trajectory=straight_trajectory(1.0 + i), **overrides)
+        for i in range(count)
+    ]
+
+
+def leftovers(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
+
+
+def test_records_build_round_trips_rows_and_writes_statistics(workspace):
+    records = records_for(5)
+    records[1]["command"] = "RIGHT"
+    write_records(workspace / "r.jsonl", records)
+    report = build_from_records(
+        workspace / "r.jsonl", workspace / "images", workspace / "out", progress=False
+    )
+    assert report.split_sizes == {"train": 5} and report.num_rejected == 0
+    train, stats = load_scenes(workspace / "out", "train")
+    assert train["token"] == [f"t{i}" for i in range(5)]
+    assert train[1]["command"] == "turn right"
+    np.testing.assert_allclose(train[4]["trajectory"], straight_trajectory(5.0), rtol=1e-6)
+    image = np.asarray(train[2]["image"])
+    assert image.shape == (32, 48, 3) and (image == 120).all()
+    assert stats.num_scenes == 5 and stats.command_counts["turn right"] == 1
+    build = json.loads((workspace / "out" / "build.json").read_text())
+    assert build["builder"] == "records" and build["split_sizes"] == {"train": 5}
+    assert leftovers(workspace) == []
+
+
+def test_first_bad_record_stops_the_build_and_writes_nothing(workspace):
+    records = records_for(6)
+    records[4]["image"] = "missing.png"
+    write_records(workspace / "r.jsonl", records, raw_lines={3: "{not json"})
+    with pytest.raises(RecordError) as info:
+        build_from_records(workspace / "r.jsonl", workspace / "images", workspace / "out", progress=False)
+    assert info.value.line == 3 and info.value.field is None
+    assert str(info.value).startswith(f"{workspace / 'r.jsonl'} line 3: not valid JSON")
+    assert "--skip-invalid" in str(info.value)
+    assert not (workspace / "out").exists() and leftovers(workspace) == []
+
+
+def test_skip_invalid_writes_rejects_with_reasons(workspace):
+    records = records_for(6)
+    records[1]["command"] = "north"
+    records[4]["trajectory"] = straight_trajectory()[:5]
+    records[5]["token"] = "t0"  # duplicate of line 1
+    write_records(workspace / "r.jsonl", records)
+    report = build_from_records(
+        workspace / "r.jsonl", workspace / "images", workspace / "out", skip_invalid=True, progress=False
+    )
+    assert report.split_sizes == {"train": 3} and report.num_rejected == 3
+    assert report.reject_reasons == {"command": 1, "trajectory": 1, "token": 1}
+    rejects = [json.loads(line) for line in (workspace / "out" / "rejects.jsonl").read_text().splitlines()]
+    assert [(r["line"], r["field"]) for r in rejects] == [(2, "command"), (5, "trajectory"), (6, "token")]
+    assert "first on line 1" in rejects[2]["reason"] and rejects[0]["record"]["command"] == "north"
+    assert "rejected 3 record(s)" in report.summary()
+
+
+def test_existing_output_is_kept_unless_overwrite(workspace):
+    write_records(workspace / "r.jsonl", records_for(2))
+    args = (workspace / "r.jsonl", workspace / "images", workspace / "out")
+    build_from_records(*args, progress=False)
+    write_records(workspace / "r.jsonl", records_for(3))
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        build_from_records(*args, progress=False)
+    assert len(load_scenes(workspace / "out", "train")[0]) == 2
+    build_from_records(*args, overwrite=True, progress=False)
+    assert len(load_scenes(workspace / "out", "train")[0]) == 3
+    assert leftovers(workspace) == []
+
+
+def test_failed_overwrite_keeps_the_old_output(workspace):
+    write_records(workspace / "r.jsonl", records_for(2))
+    args = (workspace / "r.jsonl", workspace / "images", workspace / "out")
+    build_from_records(*args, progress=False)
+    write_records(workspace / "r.jsonl", records_for(2, command="sideways"))
+    with pytest.raises(RecordError):
+        build_from_records(*args, overwrite=True, progress=False)
+    assert len(load_scenes(workspace / "out", "train")[0]) == 2
+
+
+def test_splits_follow_the_split_field_else_a_hash_of_the_log(workspace):
+    records = records_for(12)
+    for i, record in enumerate(records):
+        record["log_name"] = f"log{i % 4}"
+    records[0]["split"] = "test"
+    write_records(workspace / "r.jsonl", records)
+    report = build_from_records(
+        workspace / "r.jsonl",
+        workspace / "images",
+        workspace / "out",
+        val_fraction=0.3,
+        test_fraction=0.3,
+        progress=False,
+    )
+    splits, _ = load_scenes(workspace / "out")
+    logs = {name: set(ds["log_name"]) for name, ds in splits.items()}
+    expected = {f"log{k}": hashed_split(f"log{k}", 0.3, 0.3) for k in range(4)}
+    for name, names in logs.items():
+        for log in names:
+            assert expected[log] == name or (log == "log0" and name == "test")
+    assert "t0" in splits["test"]["token"]
+    assert sum(report.split_sizes.values()) == 12
+
+
+def test_num_proc_gives_the_same_dataset(workspace):
+    write_records(workspace / "r.jsonl", records_for(9))
+    one = build_from_records(workspace / "r.jsonl", workspace / "images", workspace / "a", progress=False)
+    two = build_from_records(
+        workspace / "r.jsonl", workspace / "images", workspace / "b", num_proc=2, progress=False
+    )
+    a, b = load_scenes(one.out, "train")[0], load_scenes(two.out, "train")[0]
+    assert a.to_dict() == b.to_dict()
+    assert one.statistics == two.statistics
+
+
+def test_parquet_output_loads_the_same(workspace):
+    write_records(workspace / "r.jsonl", records_for(4))
+    build_from_records(workspace / "r.jsonl", workspace / "images", workspace / "a", progress=False)
+    build_from_records(
+        workspace / "r.jsonl", workspace / "images", workspace / "p", format="parquet", progress=False
+    )
+    assert sorted(p.name for p in (workspace / "p" / "train").iterdir()) == ["train-00000-of-00001.parquet"]
+    arrow, _ = load_scenes(workspace / "a", "train")
+    parquet, _ = load_scenes(workspace / "p", "train", cache_dir=workspace / "cache")
+    assert arrow.to_dict() == parquet.to_dict()
+
+
+def test_split_sizes_and_seeds():
+    assert split_sizes(100, 0.1, 0.05) == {"train": 85, "validation": 10, "test": 5}
+    with pytest.raises(ValueError, match="leave no training scene"):
+        split_sizes(2, 0.5, 0.5)
+    seeds = {
+        split: {scene_seed(0, split, i) for i in range(500)} for split in ("train", "validation", "test")
+    }
+    assert all(len(s) == 500 for s in seeds.values())
+    assert not (seeds["train"] & seeds["validation"]) and not (seeds["train"] & seeds["test"])
+    assert scene_seed(0, "train", 3) == scene_seed(0, "train", 3) != scene_seed(1, "train", 3)
+    assert scene_seed(1, "train", 0) != scene_seed(0, "train", 1)  # nearby seeds do not share scenes
+
+
+def run_script(*args) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, *map(str, args)], cwd=REPO, capture_output=True, text=True, timeout=120
+    )
+
+
+def test_build_from_records_script(workspace):
+    write_records(workspace / "r.jsonl", records_for(3))
+    script = REPO / "data_prep" / "build_from_records.py"
+    common = [
+        "--records",
+        workspace / "r.jsonl",
+        "--image-root",
+        workspace / "images",
+        "--out",
+        workspace / "out",
+    ]
+    done = run_script(script, *common)
+    assert done.returncode == 0, done.stderr
+    assert "wrote 3 scenes" in done.stdout
+    again = run_script(script, *common)
+    assert again.returncode == 2 and "--overwrite" in again.stderr
+    write_records(
+        workspace / "bad.jsonl", records_for(3), raw_lines={2: json.dumps(good_record(command="up"))}
+    )
+    bad = run_script(
+        script,
+        "--records",
+        workspace / "bad.jsonl",
+        "--image-root",
+        workspace / "images",
+        "--out",
+        workspace / "bad",
+    )
+    assert bad.returncode == 2
+    assert "line 2, field 'command': unknown command 'up'" in bad.stderr.strip().splitlines()[-1]
+    assert not (workspace / "bad").exists()

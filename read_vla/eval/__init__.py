@@ -1,0 +1,57 @@
+"""Scoring plans: open-loop metrics, cheap baselines, and ``evaluate`` -> ``eval_results.json``."""
+
+from .baselines import BASELINES, constant_acceleration, constant_velocity
+from .evaluate import (
+    EvalScene,
+    OpenLoopScorer,
+    Scorer,
+    baseline_trajectories,
+    evaluate,
+    format_table,
+    scene_from_row,
+    scenes_from_dataset,
+    write_eval_results,
+)
+from .metrics import (
+    NAVSIM_EGO,
+    EgoShape,
+    average_displacement_error,
+    box_corners,
+    boxes_overlap,
+    collides,
+    collision_steps,
+    displacement_errors,
+    ego_boxes,
+    ego_corners,
+    final_displacement_error,
+    offroad_polygons,
+    offroad_raster,
+)
+
+__all__ = [
+    "BASELINES",
+    "NAVSIM_EGO",
+    "EgoShape",
+    "EvalScene",
+    "OpenLoopScorer",
+    "Scorer",
+    "average_displacement_error",
+    "baseline_trajectories",
+    "box_corners",
+    "boxes_overlap",
+    "collides",
+    "collision_steps",
+    "constant_acceleration",
+    "constant_velocity",
+    "displacement_errors",
+    "ego_boxes",
+    "ego_corners",
+    "evaluate",
+    "final_displacement_error",
+    "format_table",
+    "offroad_polygons",
+    "offroad_raster",
+    "scene_from_row",
+    "scenes_from_dataset",
+    "write_eval_results",
+]

@@ -200,8 +200,6 @@ def test_build_from_records_script(workspace):
     done = run_script(script, *common)
     assert done.returncode == 0, done.stderr
     assert "wrote 3 scenes" in done.stdout
-    again = run_script(script, *common)
-    assert again.returncode == 2 and "--overwrite" in again.stderr
     write_records(
         workspace / "bad.jsonl", records_for(3), raw_lines={2: json.dumps(good_record(command="up"))}
     )

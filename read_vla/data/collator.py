@@ -1,0 +1,326 @@
+"""Turn scene rows into model batches: the chat prompt, image tokens, and field/trajectory targets.
+
+``ReadVLACollator`` is the only place that tokenises (``STYLE.md``: the model never does):
+it builds the prompt of ``read_vla.data.prompt`` for each row, resizes the image with
+qwen-vl-utils' ``smart_resize`` into ``[min_pixels, max_pixels]`` (both sides multiples of
+``patch_size * merge_size``, so the processor keeps the size and every image token), runs
+the model's processor, and adds the targets of the field constraints and the planner.
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from read_vla.conventions import POSE_DT, command_index, normalize_command, risk_tokens, traj_tokens
+from read_vla.data.prompt import DEFAULT_SYSTEM_PROMPT, build_messages, render_prompt
+from read_vla.data.schema import NON_DRIVABLE_SHAPE, NUM_AGENT_SLICES
+from read_vla.data.statistics import DatasetStatistics
+from read_vla.field.grid import FieldGrid
+from read_vla.field.targets import rasterize_boxes, rasterize_polygons
+
+# Image budget per sample: 16 to 256 image tokens of 32 x 32 pixels (Qwen3-VL: 16 px patches
+# merged 2 x 2). A 512 x 256 front camera gives 128 tokens.
+DEFAULT_MIN_PIXELS = 16 * 32 * 32
+DEFAULT_MAX_PIXELS = 256 * 32 * 32
+
+
+class MissingPlaceholderTokensError(ValueError):
+    """The processor's tokenizer does not know the risk/trajectory placeholder tokens."""
+
+
+def load_image(image, where: str = "image"):
+    """An RGB PIL image from a PIL image, a datasets ``{"bytes", "path"}`` dict, a path or an array."""
+    from PIL import Image
+
+    if isinstance(image, Image.Image):
+        pass
+    elif isinstance(image, Mapping) and (image.get("bytes") or image.get("path")):
+        image = Image.open(io.BytesIO(image["bytes"])) if image.get("bytes") else Image.open(image["path"])
+    elif isinstance(image, (str, Path)):
+        if not Path(image).is_file():
+            raise ValueError(f"{where}: image file {str(image)!r} does not exist")
+        image = Image.open(image)
+    elif isinstance(image, np.ndarray) and image.ndim == 3 and image.shape[-1] in (3, 4):
+        image = Image.fromarray(image.astype(np.uint8))
+    else:
+        raise ValueError(
+            f"{where}: expected a PIL image, a datasets image dict, a file path or an (H, W, 3) uint8 array, "
+            f"got {type(image).__name__}"
+        )
+    return image if image.mode == "RGB" else image.convert("RGB")
+
+
+def _pair(row: Mapping, names: tuple[str, ...], where: str) -> np.ndarray:
+    for name in names:
+        if name in row and row[name] is not None:
+            value = np.asarray(row[name], dtype=np.float32)
+            if value.ndim == 0:
+                value = np.array([float(value), 0.0], dtype=np.float32)
+            if value.shape != (2,) or not np.isfinite(value).all():
+                raise ValueError(f"{where}: {name!r} must be two finite numbers (x, y), got {row[name]!r}")
+            return value
+    raise ValueError(f"{where}: missing {' or '.join(repr(n) for n in names)}")
+
+
+class ReadVLACollator:
+    """Collate scene rows (or plain inference dicts) into a READ VLA batch.
+
+    Args:
+        processor: the base model's ``Qwen3VLProcessor`` whose tokenizer already holds the
+            placeholder tokens (``read_vla.conventions.add_placeholder_tokens``); a tokenizer
+            without them is refused, since the model's embedding rows must match.
+        num_risk_tokens: risk latents ``Nr`` in the prompt.
+        num_queries: trajectory queries ``M`` in the prompt.
+        statistics: dataset statistics; their ``residual_scale`` is needed when ``with_targets``.
+        grid: field grid of the targets; rasters are re-made from polygons when it differs
+            from the stored 80 x 64 m grid.
+        min_pixels, max_pixels: image budget in pixels (qwen-vl-utils ``smart_resize``).
+        padding_side: ``"right"`` for training, ``"left"`` for batched inference (the last
+            trajectory query then ends every row).
+        with_targets: add trajectory, masks and residual scale (training / evaluation).
+        system_prompt: system turn text (``None`` leaves it out).
+
+    Calling it on a list of rows returns a dict of tensors: the processor's ``input_ids``,
+    ``attention_mask`` (B, L), ``mm_token_type_ids`` (B, L), ``pixel_values`` (sum of patches,
+    C * 2 * 16 * 16), ``image_grid_thw`` (B, 3); ``velocity``, ``acceleration`` (B, 2) and
+    ``command_index`` (B,) always; with targets also ``trajectory`` (B, K, 3),
+    ``non_drivable`` (B, H, W) bool, ``agent_occupancy`` (B, T, H, W) bool and
+    ``residual_scale`` (B, K).
+    """
+
+    def __init__(
+        self,
+        processor,
+        num_risk_tokens: int,
+        num_queries: int,
+        statistics: DatasetStatistics | None = None,
+        grid: FieldGrid | None = None,
+        min_pixels: int = DEFAULT_MIN_PIXELS,
+        max_pixels: int = DEFAULT_MAX_PIXELS,
+        padding_side: str = "right",
+        with_targets: bool = True,
+        system_prompt: str | None = DEFAULT_SYSTEM_PROMPT,
+    ):
+        self.processor = processor
+        self.num_risk_tokens = num_risk_tokens
+        self.num_queries = num_queries
+        self.grid = grid or FieldGrid()
+        self.padding_side = padding_side
+        self.with_targets = with_targets
+        self.system_prompt = system_prompt
+        build_messages("go straight", 0.0, 0.0, num_risk_tokens, num_queries)  # validates the counts
+        if padding_side not in ("left", "right"):
+            raise ValueError(f"padding_side must be 'left' or 'right', got {padding_side!r}")
+        image_processor = processor.image_processor
+        self.merge_size = int(image_processor.merge_size)
+        self.factor = int(image_processor.patch_size) * self.merge_size
+        if not (isinstance(min_pixels, int) and isinstance(max_pixels, int) and 0 < min_pixels <= max_pixels):
+            raise ValueError(
+                f"need integers 0 < min_pixels <= max_pixels, got {min_pixels!r} and {max_pixels!r}"
+            )
+        if max_pixels < self.factor**2:
+            raise ValueError(f"max_pixels={max_pixels} is below one image token ({self.factor}^2 pixels)")
+        self.min_pixels, self.max_pixels = min_pixels, max_pixels
+        self.risk_token_ids, self.traj_token_ids = self._placeholder_ids(processor.tokenizer)
+        self.image_token_id = processor.tokenizer.convert_tokens_to_ids(processor.image_token)
+        self._special_tokens = [t for t in processor.tokenizer.get_added_vocab() if t.startswith("<")]
+        if self.grid.num_slices > NUM_AGENT_SLICES - 1 or abs(self.grid.slice_dt - POSE_DT) > 1e-9:
+            raise ValueError(
+                f"grid has {self.grid.num_slices} slices every {self.grid.slice_dt} s, but scenes store "
+                f"{NUM_AGENT_SLICES - 1} future agent boxes every {POSE_DT} s; use num_slices <= "
+                f"{NUM_AGENT_SLICES - 1} and slice_dt={POSE_DT}"
+            )
+        default = FieldGrid()
+        self._stored_grid = all(
+            getattr(self.grid, name) == getattr(default, name)
+            for name in ("x_min", "x_max", "y_min", "y_max", "resolution")
+        )
+        self.residual_scale = None
+        if statistics is not None:
+            self.residual_scale = torch.tensor(statistics.residual_scale, dtype=torch.float32)  # (K,)
+        elif with_targets:
+            raise ValueError(
+                "with_targets=True needs the dataset statistics for the residual scale: pass "
+                "statistics=load_scenes(path)[1] (or with_targets=False for inference)"
+            )
+
+    def _placeholder_ids(self, tokenizer) -> tuple[list[int], list[int]]:
+        risk, traj = risk_tokens(self.num_risk_tokens), traj_tokens(self.num_queries)
+        vocab = tokenizer.get_vocab()
+        missing = [t for t in risk + traj if t not in vocab]
+        if missing:
+            shown = ", ".join(missing[:3]) + (f" and {len(missing) - 3} more" if len(missing) > 3 else "")
+            raise MissingPlaceholderTokensError(
+                f"the processor's tokenizer lacks the placeholder tokens {shown}. Add them with "
+                f"read_vla.conventions.add_placeholder_tokens(processor.tokenizer, {self.num_risk_tokens}, "
+                f"{self.num_queries}) and resize the model's embeddings to len(tokenizer), or use the "
+                "processor saved with the READ VLA checkpoint"
+            )
+        ids = [vocab[t] for t in risk + traj]
+        encoded = tokenizer("".join(risk + traj), add_special_tokens=False)["input_ids"]
+        if list(encoded) != ids:
+            raise MissingPlaceholderTokensError(
+                "the placeholder tokens are in the vocabulary but do not tokenise as single tokens; "
+                "add them as special tokens with read_vla.conventions.add_placeholder_tokens"
+            )
+        return ids[: self.num_risk_tokens], ids[self.num_risk_tokens :]
+
+    # ------------------------------------------------------------------ pieces
+    def resize(self, image):
+        """``image`` resized so both sides are multiples of the patch factor within the pixel budget."""
+        from PIL import Image
+        from qwen_vl_utils import smart_resize
+
+        height, width = smart_resize(
+            image.height,
+            image.width,
+            factor=self.factor,
+            min_pixels=self.min_pixels,
+            max_pixels=self.max_pixels,
+        )
+        if (height, width) == (image.height, image.width):
+            return image
+        return image.resize((width, height), Image.Resampling.BICUBIC)
+
+    def prompt_text(self, row: Mapping, where: str = "row") -> str:
+        """The rendered chat prompt of one row (image placeholder not yet expanded)."""
+        velocity = _pair(row, ("ego_velocity", "velocity"), where)
+        acceleration = _pair(row, ("ego_acceleration", "acceleration"), where)
+        return self._text(row, velocity, acceleration, where)
+
+    def _text(self, row: Mapping, velocity: np.ndarray, acceleration: np.ndarray, where: str) -> str:
+        for name in ("instruction", "prompt"):
+            text = row.get(name)
+            if text and any(token in text for token in self._special_tokens):
+                raise ValueError(f"{where}: {name!r} contains a special token of the tokenizer; remove it")
+        messages = build_messages(
+            command=row["command"],
+            velocity=velocity,
+            acceleration=acceleration,
+            num_risk_tokens=self.num_risk_tokens,
+            num_queries=self.num_queries,
+            instruction=row.get("instruction") or None,
+            prompt=row.get("prompt") or None,
+            system_prompt=self.system_prompt,
+        )
+        return render_prompt(self.processor, messages)
+
+    def _non_drivable(self, row: Mapping, where: str) -> torch.Tensor:
+        stored = row.get("non_drivable")
+        stored = None if stored is None else np.asarray(stored, dtype=bool)
+        if stored is not None and stored.shape != NON_DRIVABLE_SHAPE:
+            raise ValueError(
+                f"{where}: 'non_drivable' must have shape {NON_DRIVABLE_SHAPE}, got {stored.shape}"
+            )
+        if self._stored_grid:
+            return (
+                torch.from_numpy(stored)
+                if stored is not None
+                else torch.zeros(NON_DRIVABLE_SHAPE, dtype=torch.bool)
+            )
+        polygons = row.get("drivable_area") or []
+        if len(polygons):
+            return ~rasterize_polygons([np.asarray(p, dtype=np.float64) for p in polygons], self.grid)
+        if stored is None or not stored.any():
+            return torch.zeros(self.grid.height, self.grid.width, dtype=torch.bool)
+        raise ValueError(
+            f"{where}: the collator's grid differs from the stored 80 x 64 m raster and the row has no "
+            "'drivable_area' polygons to re-rasterise it from; use the default FieldGrid"
+        )
+
+    def _agent_occupancy(self, row: Mapping, where: str) -> torch.Tensor:
+        T = self.grid.num_slices
+        agents = row.get("agents") or {}
+        boxes = np.asarray(agents.get("boxes", []), dtype=np.float32)
+        if boxes.size == 0:
+            return torch.zeros(T, self.grid.height, self.grid.width, dtype=torch.bool)
+        if boxes.ndim != 3 or boxes.shape[1:] != (NUM_AGENT_SLICES, 5):
+            raise ValueError(
+                f"{where}: 'agents.boxes' must have shape (A, {NUM_AGENT_SLICES}, 5), got {boxes.shape}"
+            )
+        valid = np.asarray(agents.get("valid", np.ones(boxes.shape[:2])), dtype=bool)
+        if valid.shape != boxes.shape[:2]:
+            raise ValueError(f"{where}: 'agents.valid' must have shape {boxes.shape[:2]}, got {valid.shape}")
+        future = np.ascontiguousarray(boxes[:, 1 : T + 1].transpose(1, 0, 2))  # (T, A, 5): slice 0 is t = 0
+        return rasterize_boxes(torch.from_numpy(future), self.grid, valid=valid[:, 1 : T + 1].T)
+
+    # ------------------------------------------------------------------ batch
+    def __call__(self, rows: Sequence[Mapping]) -> dict[str, torch.Tensor]:
+        if isinstance(rows, Mapping) or not len(rows):
+            raise ValueError("the collator takes a non-empty list of rows")
+        texts, images, velocity, acceleration, commands = [], [], [], [], []
+        for index, row in enumerate(rows):
+            if not isinstance(row, Mapping):
+                raise ValueError(f"row {index}: expected a dict, got {type(row).__name__}")
+            where = f"row {index}" + (f" (token {row['token']!r})" if row.get("token") else "")
+            for name in ("image", "command"):
+                if row.get(name) is None:
+                    raise ValueError(f"{where}: missing {name!r}")
+            try:
+                commands.append(command_index(normalize_command(row["command"])))
+            except ValueError as error:
+                raise ValueError(f"{where}: {error}") from None
+            velocity.append(_pair(row, ("ego_velocity", "velocity"), where))
+            acceleration.append(_pair(row, ("ego_acceleration", "acceleration"), where))
+            texts.append(self._text(row, velocity[-1], acceleration[-1], where))
+            images.append(self.resize(load_image(row["image"], where)))
+        batch = dict(
+            self.processor(
+                text=texts,
+                images=images,
+                padding=True,
+                padding_side=self.padding_side,
+                do_resize=False,  # already sized to multiples of the patch factor
+                return_tensors="pt",
+            )
+        )
+        self._check_tokens(batch)
+        batch["velocity"] = torch.from_numpy(np.stack(velocity))
+        batch["acceleration"] = torch.from_numpy(np.stack(acceleration))
+        batch["command_index"] = torch.tensor(commands, dtype=torch.long)
+        if self.with_targets:
+            batch.update(self._targets(rows))
+        return batch
+
+    def _targets(self, rows: Sequence[Mapping]) -> dict[str, torch.Tensor]:
+        trajectories, non_drivable, occupancy = [], [], []
+        for index, row in enumerate(rows):
+            where = f"row {index}"
+            if row.get("trajectory") is None:
+                raise ValueError(f"{where}: missing 'trajectory' (needed with with_targets=True)")
+            trajectory = np.asarray(row["trajectory"], dtype=np.float32)
+            if trajectory.shape != (len(self.residual_scale), 3) or not np.isfinite(trajectory).all():
+                raise ValueError(
+                    f"{where}: 'trajectory' must be finite of shape ({len(self.residual_scale)}, 3), "
+                    f"got shape {trajectory.shape}"
+                )
+            trajectories.append(trajectory)
+            non_drivable.append(self._non_drivable(row, where))
+            occupancy.append(self._agent_occupancy(row, where))
+        return {
+            "trajectory": torch.from_numpy(np.stack(trajectories)),  # (B, K, 3)
+            "non_drivable": torch.stack(non_drivable),  # (B, H, W)
+            "agent_occupancy": torch.stack(occupancy),  # (B, T, H, W)
+            "residual_scale": self.residual_scale[None].expand(len(rows), -1).clone(),  # (B, K)
+        }
+
+    def _check_tokens(self, batch: Mapping[str, torch.Tensor]) -> None:
+        """Every image keeps all its tokens and every placeholder appears exactly once."""
+        ids = batch["input_ids"]
+        expected = batch["image_grid_thw"].prod(dim=-1) // self.merge_size**2  # (B,)
+        found = (ids == self.image_token_id).sum(dim=-1)
+        if not torch.equal(found, expected):
+            raise ValueError(
+                f"image tokens per row {found.tolist()} differ from image_grid_thw {expected.tolist()}; "
+                "the prompt must not be truncated"
+            )
+        placeholders = torch.tensor(self.risk_token_ids + self.traj_token_ids)
+        counts = (ids[:, None, :] == placeholders[None, :, None]).sum(dim=-1)  # (B, Nr + M)
+        if not (counts == 1).all():
+            row = int((counts != 1).any(dim=1).nonzero()[0])
+            raise ValueError(f"row {row}: every placeholder token must appear exactly once in the prompt")

@@ -79,7 +79,8 @@ class ReadVLACollator:
         statistics: dataset statistics; their ``residual_scale`` is needed when ``with_targets``.
         grid: field grid of the targets; rasters are re-made from polygons when it differs
             from the stored 80 x 64 m grid.
-        min_pixels, max_pixels: image budget in pixels (qwen-vl-utils ``smart_resize``).
+        min_pixels, max_pixels: image budget in pixels (qwen-vl-utils ``smart_resize``);
+            ``None`` takes the processor's own setting (``image_processor.size``).
         padding_side: ``"right"`` for training, ``"left"`` for batched inference (the last
             trajectory query then ends every row).
         with_targets: add trajectory, masks and residual scale (training / evaluation).
@@ -100,8 +101,8 @@ class ReadVLACollator:
         num_queries: int,
         statistics: DatasetStatistics | None = None,
         grid: FieldGrid | None = None,
-        min_pixels: int = DEFAULT_MIN_PIXELS,
-        max_pixels: int = DEFAULT_MAX_PIXELS,
+        min_pixels: int | None = DEFAULT_MIN_PIXELS,
+        max_pixels: int | None = DEFAULT_MAX_PIXELS,
         padding_side: str = "right",
         with_targets: bool = True,
         system_prompt: str | None = DEFAULT_SYSTEM_PROMPT,
@@ -119,6 +120,10 @@ class ReadVLACollator:
         image_processor = processor.image_processor
         self.merge_size = int(image_processor.merge_size)
         self.factor = int(image_processor.patch_size) * self.merge_size
+        size = image_processor.size
+        size = size if isinstance(size, Mapping) else vars(size)
+        min_pixels = size.get("shortest_edge") if min_pixels is None else min_pixels
+        max_pixels = size.get("longest_edge") if max_pixels is None else max_pixels
         if not (isinstance(min_pixels, int) and isinstance(max_pixels, int) and 0 < min_pixels <= max_pixels):
             raise ValueError(
                 f"need integers 0 < min_pixels <= max_pixels, got {min_pixels!r} and {max_pixels!r}"

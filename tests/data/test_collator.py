@@ -207,6 +207,12 @@ def test_bad_rows_and_settings_give_clear_errors(processor, statistics):
         collator(processor, statistics, min_pixels=10_000, max_pixels=5_000)
 
 
+def test_none_pixel_budget_takes_the_processors_own(processor, statistics):
+    collate = collator(processor, statistics, min_pixels=None, max_pixels=None)
+    size = processor.image_processor.size
+    assert (collate.min_pixels, collate.max_pixels) == (size["shortest_edge"], size["longest_edge"])
+
+
 def test_batch_runs_through_the_tiny_qwen3_vl(processor, statistics):
     from transformers import Qwen3VLForConditionalGeneration
 

@@ -15,7 +15,10 @@ non-negative and each source's centre is a grid cell), so the dropped mass satis
 (the first factor bounds the sum of the x-profiles beyond ``r + 1/2`` cells, the second
 bounds the sum of a unit-peak y-profile over all columns). ``truncation_radius`` returns the
 smallest ``r`` with ``E(r) <= tolerance``; the default ``tolerance = 5e-5`` gives ``r = 15``
-for ``sigma_max = 3 m`` on a 1 m grid, half the 1e-4 the tests demand.
+for ``sigma = 3 m`` on a 1 m grid, half the 1e-4 the tests demand. ``s`` is the widest sigma
+actually present (checked on construction), so a field of narrow Gaussians gets a smaller
+radius for the same guarantee. Point queries cut a square ``(2r+1)^2`` window instead; the
+dropped set is the union of the two one-axis tails, so their bound is ``2 E(r)``.
 
 Grid sampling is then one batched matrix product per source row: for source row ``i`` the
 ``(2r+1, W)`` matrix of weighted x-profiles times the ``(W, W)`` matrix of y-profiles gives
@@ -37,20 +40,24 @@ _SQRT_2PI = math.sqrt(2.0 * math.pi)
 
 
 # ---------------------------------------------------------------------------- the bound
-def truncation_bound(radius: int, sigma_max: float, resolution: float) -> float:
-    """``E(r)``: the bound on the relative error of cutting every Gaussian at ``radius`` rows."""
+def truncation_bound(radius: int, sigma_max: float, resolution: float, axes: int = 1) -> float:
+    """``axes * E(r)``: bound on the relative error of cutting every Gaussian at ``radius`` cells.
+
+    ``axes=1`` for a cut along x only (grid sampling), ``axes=2`` for a square window
+    (point queries): the dropped set is then the union of the two one-axis tails.
+    """
     s = sigma_max / resolution
     tail = sum(math.exp(-((radius + 0.5 + n) ** 2) / (2.0 * s * s)) for n in range(0, 400))
-    return 2.0 * tail * (1.0 + _SQRT_2PI * s)
+    return axes * 2.0 * tail * (1.0 + _SQRT_2PI * s)
 
 
 @lru_cache(maxsize=64)
-def truncation_radius(sigma_max: float, resolution: float, tolerance: float = 5e-5) -> int:
-    """Smallest row radius ``r`` whose truncation bound ``E(r)`` is at most ``tolerance``."""
+def truncation_radius(sigma_max: float, resolution: float, tolerance: float = 5e-5, axes: int = 1) -> int:
+    """Smallest radius ``r`` (cells) whose truncation bound is at most ``tolerance``."""
     if tolerance <= 0:
         raise ValueError(f"tolerance must be positive, got {tolerance}")
     radius = 0
-    while truncation_bound(radius, sigma_max, resolution) > tolerance:
+    while truncation_bound(radius, sigma_max, resolution, axes) > tolerance:
         radius += 1
     return radius
 
@@ -75,13 +82,15 @@ def _check_params(grid: FieldGrid, weight, sigma_x, sigma_y) -> None:
         )
 
 
-def _check_range(name: str, tensor: torch.Tensor, low: float, high: float, slack: float) -> None:
+def _check_range(name: str, tensor: torch.Tensor, low: float, high: float, slack: float) -> float:
+    """Raise unless ``tensor`` lies in ``[low, high]`` (give or take ``slack``); return its max."""
     lo, hi = torch.aminmax(tensor.detach())
     lo, hi = float(lo), float(hi)
     if not (math.isfinite(lo) and math.isfinite(hi)):
         raise ValueError(f"{name} contains NaN or Inf")
     if lo < low - slack or hi > high + slack:
         raise ValueError(f"{name} must lie in [{low}, {high}], got values in [{lo:.6g}, {hi:.6g}]")
+    return hi
 
 
 # ---------------------------------------------------------------------------- grid sampling
@@ -199,6 +208,117 @@ class _SampleGrid(torch.autograd.Function):
         return grads[0], grads[1], grads[2], None, None, None
 
 
+# ---------------------------------------------------------------------------- point queries
+# Points per chunk: one chunk's (n, D, D) window tensors stay near a few MB.
+_QUERY_ELEMENTS = 1 << 20
+
+
+def _query_window(points, slice_index, weight, sigma_x, sigma_y, grid: FieldGrid, radius: int):
+    """Gaussians of the ``(2r+1)^2`` cells around each point's nearest cell.
+
+    Args: points ``(B, n, 2)``, slice_index ``(B, n)``, parameters ``(B, T, H, W)``.
+
+    Returns:
+        ``(w, sx, sy, dx, dy, g, flat)``: window tensors ``(B, n, D, D)`` (``w`` zero outside
+        the grid), offsets point minus centre, unit-weight Gaussian values ``g`` with the
+        exponent capped, and the flat index of each window cell into ``(B, T, H, W)``.
+    """
+    B, T, H, W = weight.shape
+    res = grid.resolution
+    cell = grid.world_to_continuous(points)  # (B, n, 2): continuous (row, col)
+    nearest = torch.round(cell).long()
+    offsets = torch.arange(-radius, radius + 1, device=points.device)
+    rows = nearest[..., 0, None] + offsets  # (B, n, D)
+    cols = nearest[..., 1, None] + offsets
+    inside = ((rows >= 0) & (rows < H))[..., :, None] & ((cols >= 0) & (cols < W))[..., None, :]
+    rows_c, cols_c = rows.clamp(0, H - 1), cols.clamp(0, W - 1)
+    b_idx = torch.arange(B, device=points.device)[:, None, None, None]
+    k_idx = slice_index[..., None, None]
+    flat = ((b_idx * T + k_idx) * H + rows_c[..., :, None]) * W + cols_c[..., None, :]  # (B, n, D, D)
+    w = weight.reshape(-1)[flat]
+    sx = sigma_x.reshape(-1)[flat]
+    sy = sigma_y.reshape(-1)[flat]
+    w = w * (inside & (w > _TINY_WEIGHT))
+    x_src = grid.x_min + (rows_c.to(points.dtype) + 0.5) * res  # (B, n, D)
+    y_src = grid.y_min + (cols_c.to(points.dtype) + 0.5) * res
+    dx = (points[..., 0, None] - x_src)[..., :, None]  # (B, n, D, 1)
+    dy = (points[..., 1, None] - y_src)[..., None, :]  # (B, n, 1, D)
+    exponent = 0.5 * ((dx / sx) ** 2 + (dy / sy) ** 2)
+    capped = exponent >= _MAX_EXPONENT
+    g = torch.exp(-exponent.clamp(max=_MAX_EXPONENT)) / (2.0 * math.pi * sx * sy)
+    return w, sx, sy, dx, dy, g, capped, flat
+
+
+class _Query(torch.autograd.Function):
+    """Point queries with an analytic backward, chunked over points.
+
+    Only the inputs are kept for backward: memory stays at one chunk's windows whether a
+    loss queries a few points or refinement queries tens of thousands.
+    """
+
+    @staticmethod
+    def forward(ctx, points, slice_index, weight, sigma_x, sigma_y, grid: FieldGrid, radius: int):
+        ctx.save_for_backward(points, slice_index, weight, sigma_x, sigma_y)
+        ctx.grid, ctx.radius = grid, radius
+        B, N = slice_index.shape
+        chunk = max(1, _QUERY_ELEMENTS // (B * (2 * radius + 1) ** 2))
+        ctx.chunk = chunk
+        out = []
+        for s in range(0, N, chunk):
+            w, *_, g, _, _ = _query_window(
+                points[:, s : s + chunk],
+                slice_index[:, s : s + chunk],
+                weight,
+                sigma_x,
+                sigma_y,
+                grid,
+                radius,
+            )
+            out.append((w * g).sum(dim=(-2, -1)))
+        return torch.cat(out, dim=1)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):
+        points, slice_index, weight, sigma_x, sigma_y = ctx.saved_tensors
+        need_points, _, need_w, need_sx, need_sy = ctx.needs_input_grad[:5]
+        N = slice_index.shape[1]
+        g_points = torch.zeros_like(points) if need_points else None
+        g_w = torch.zeros_like(weight).reshape(-1) if need_w else None
+        g_sx = torch.zeros_like(sigma_x).reshape(-1) if need_sx else None
+        g_sy = torch.zeros_like(sigma_y).reshape(-1) if need_sy else None
+        for s in range(0, N, ctx.chunk):
+            part = slice(s, s + ctx.chunk)
+            w, sx, sy, dx, dy, g, capped, flat = _query_window(
+                points[:, part], slice_index[:, part], weight, sigma_x, sigma_y, ctx.grid, ctx.radius
+            )
+            upstream = grad[:, part, None, None]  # (B, n, 1, 1)
+            wg = w * g * upstream  # d value / d log-Gaussian, times the upstream gradient
+            live = ~capped  # the capped exponent is constant
+            if need_points:
+                g_points[:, part, 0] -= (wg * live * dx / sx**2).sum(dim=(-2, -1))
+                g_points[:, part, 1] -= (wg * live * dy / sy**2).sum(dim=(-2, -1))
+            inside = w > 0
+            if need_w:
+                g_w.index_add_(0, flat.reshape(-1), (g * upstream * inside).reshape(-1))
+            if need_sx:
+                d_sx = wg * (live * dx**2 / sx**3 - 1.0 / sx)
+                g_sx.index_add_(0, flat.reshape(-1), d_sx.reshape(-1))
+            if need_sy:
+                d_sy = wg * (live * dy**2 / sy**3 - 1.0 / sy)
+                g_sy.index_add_(0, flat.reshape(-1), d_sy.reshape(-1))
+        shape = weight.shape
+        return (
+            g_points,
+            None,
+            g_w.reshape(shape) if need_w else None,
+            g_sx.reshape(shape) if need_sx else None,
+            g_sy.reshape(shape) if need_sy else None,
+            None,
+            None,
+        )
+
+
 # ---------------------------------------------------------------------------- the field
 class GaussianRiskField:
     """A risk field given by per-cell Gaussian weights and scales (Eq. 1-2).
@@ -208,7 +328,8 @@ class GaussianRiskField:
         weight: ``(B, T, H, W)`` in [0, 1].
         sigma_x: ``(B, T, H, W)`` scale along x in metres, within ``[sigma_min, sigma_max]``.
         sigma_y: ``(B, T, H, W)`` scale along y in metres, within ``[sigma_min, sigma_max]``.
-        sigma_min, sigma_max: the allowed sigma range; ``sigma_max`` sets the truncation radius.
+        sigma_min, sigma_max: the allowed sigma range. The cut-off radius follows from the widest
+            sigma actually present (``sigma_max`` when ``validate=False``).
         tolerance: relative truncation bound ``E(r)`` of the fast path (see the module docstring).
         validate: check value ranges (one host sync); shapes are always checked.
 
@@ -245,13 +366,23 @@ class GaussianRiskField:
             # Low-precision rounding may step just outside the ranges; anything further is a bug.
             low_precision = weight.dtype in (torch.bfloat16, torch.float16)
             slack = 1e-2 if low_precision else 1e-6
-            _check_range("sigma_x", self.sigma_x, sigma_min, sigma_max, slack * sigma_max)
-            _check_range("sigma_y", self.sigma_y, sigma_min, sigma_max, slack * sigma_max)
+            widest_x = _check_range("sigma_x", self.sigma_x, sigma_min, sigma_max, slack * sigma_max)
+            widest_y = _check_range("sigma_y", self.sigma_y, sigma_min, sigma_max, slack * sigma_max)
             _check_range("weight", self.weight, 0.0, 1.0, slack)
+        else:
+            widest_x = widest_y = sigma_max
         self.weight = self.weight.clamp(0.0, 1.0)
         self.sigma_x = self.sigma_x.clamp(self.sigma_min, self.sigma_max)
         self.sigma_y = self.sigma_y.clamp(self.sigma_min, self.sigma_max)
-        self.radius = min(truncation_radius(self.sigma_max, grid.resolution, self.tolerance), grid.height - 1)
+
+        # The bound only depends on the widest Gaussian present (E grows with sigma), rounded up
+        # to 5 cm steps so that the radius look-up stays cached.
+        def widest(value: float) -> float:
+            return min(math.ceil(min(value, self.sigma_max) / 0.05 - 1e-9) * 0.05, self.sigma_max)
+
+        res = grid.resolution
+        self.radius = min(truncation_radius(widest(widest_x), res, self.tolerance), grid.height - 1)
+        self.query_radius = truncation_radius(widest(max(widest_x, widest_y)), res, self.tolerance, axes=2)
 
     @property
     def batch_size(self) -> int:
@@ -316,29 +447,15 @@ class GaussianRiskField:
                 f"slice_index must lie in [0, {T}), got values in "
                 f"[{int(slice_index.min())}, {int(slice_index.max())}]"
             )
-        pts = points.to(self.dtype)
-        res = self.grid.resolution
-        r = self.radius
-        # Source rows within r of the point's nearest row; rows outside the grid are masked.
-        u = (pts[..., 0] - self.grid.x_min) / res - 0.5  # continuous row coordinate
-        nearest = torch.round(u.detach()).long()  # (B, N)
-        offsets = torch.arange(-r, r + 1, device=pts.device)
-        rows = nearest[..., None] + offsets  # (B, N, D)
-        inside = (rows >= 0) & (rows < H)
-        rows_c = rows.clamp(0, H - 1)
-        b_idx = torch.arange(B, device=pts.device)[:, None, None]
-        k_idx = slice_index.to(pts.device)[..., None]
-        w = self.weight[b_idx, k_idx, rows_c]  # (B, N, D, W)
-        sx = self.sigma_x[b_idx, k_idx, rows_c]
-        sy = self.sigma_y[b_idx, k_idx, rows_c]
-        x_src = self.grid.x_min + (rows_c.to(self.dtype) + 0.5) * res  # (B, N, D)
-        y_src = self.grid.y_centers(device=pts.device, dtype=self.dtype)  # (W,)
-        dx = pts[..., 0, None, None] - x_src[..., None]  # (B, N, D, 1)
-        dy = pts[..., 1, None, None] - y_src  # (B, N, 1, W)
-        exponent = (0.5 * ((dx / sx) ** 2 + (dy / sy) ** 2)).clamp(max=_MAX_EXPONENT)
-        w = w * (w > _TINY_WEIGHT)
-        contrib = (w * torch.exp(-exponent) / (2.0 * math.pi * sx * sy)).sum(dim=-1)  # (B, N, D)
-        return (contrib * inside).sum(dim=-1)
+        return _Query.apply(
+            points.to(self.dtype),
+            slice_index.to(points.device),
+            self.weight,
+            self.sigma_x,
+            self.sigma_y,
+            self.grid,
+            self.query_radius,
+        )
 
     def query_times(self, points: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
         """The field at points and continuous times, linear between neighbouring slices.
@@ -375,33 +492,29 @@ class GaussianRiskField:
         index = torch.arange(K, device=trajectory.device).expand(B, K)
         return self.query(trajectory[..., :2], index)
 
-    def detach(self) -> GaussianRiskField:
-        """A copy whose parameters carry no autograd history."""
-        return GaussianRiskField(
+    def _like(self, weight, sigma_x, sigma_y) -> GaussianRiskField:
+        field = GaussianRiskField(
             self.grid,
-            self.weight.detach(),
-            self.sigma_x.detach(),
-            self.sigma_y.detach(),
+            weight,
+            sigma_x,
+            sigma_y,
             self.sigma_min,
             self.sigma_max,
             self.tolerance,
             validate=False,
         )
+        field.radius, field.query_radius = self.radius, self.query_radius  # a subset is no wider
+        return field
+
+    def detach(self) -> GaussianRiskField:
+        """A copy whose parameters carry no autograd history."""
+        return self._like(self.weight.detach(), self.sigma_x.detach(), self.sigma_y.detach())
 
     def __getitem__(self, index) -> GaussianRiskField:
         """The field of a subset of the batch (``index`` an int, slice or index tensor)."""
         if isinstance(index, int):
             index = slice(index, index + 1)
-        return GaussianRiskField(
-            self.grid,
-            self.weight[index],
-            self.sigma_x[index],
-            self.sigma_y[index],
-            self.sigma_min,
-            self.sigma_max,
-            self.tolerance,
-            validate=False,
-        )
+        return self._like(self.weight[index], self.sigma_x[index], self.sigma_y[index])
 
 
 # ---------------------------------------------------------------------------- exact reference
@@ -412,38 +525,42 @@ def dense_field(
     sigma_y: torch.Tensor,
     points: torch.Tensor | None = None,
     slice_index: torch.Tensor | None = None,
+    dtype: torch.dtype = torch.float64,
 ) -> torch.Tensor:
-    """Exact Eq. (2): every Gaussian summed at every point, in float64, one slice at a time.
+    """Exact Eq. (2): every Gaussian summed at every point, one slice at a time.
 
     Args:
         grid, weight, sigma_x, sigma_y: as for ``GaussianRiskField`` (no range checks).
         points: optional ``(B, N, 2)``; when omitted the field is evaluated at every cell centre.
         slice_index: ``(B, N)`` long, required with ``points``.
+        dtype: evaluation dtype; float64 (the default) is the reference, float32 serves as
+            the like-for-like baseline in ``benchmarks/bench_field.py``.
 
     Returns:
-        ``(B, T, H, W)`` without points, ``(B, N)`` with them; float64, differentiable.
+        ``(B, T, H, W)`` without points, ``(B, N)`` with them; in ``dtype``, differentiable.
     """
     _check_params(grid, weight, sigma_x, sigma_y)
     B, T, H, W = weight.shape
-    w = weight.to(torch.float64).reshape(B, T, H * W)
-    sx = sigma_x.to(torch.float64).reshape(B, T, H * W)
-    sy = sigma_y.to(torch.float64).reshape(B, T, H * W)
-    centers = grid.cell_centers(device=weight.device, dtype=torch.float64).reshape(H * W, 2)
+    w = weight.to(dtype).reshape(B, T, H * W)
+    sx = sigma_x.to(dtype).reshape(B, T, H * W)
+    sy = sigma_y.to(dtype).reshape(B, T, H * W)
+    centers = grid.cell_centers(device=weight.device, dtype=dtype).reshape(H * W, 2)
+    # The same exponent cap as the fast path keeps exp off its slow underflow path; in float64
+    # the cap of 80 (exp(-80) ~ 2e-35 of a source's peak) leaves the reference exact.
+    cap = 80.0 if dtype == torch.float64 else _MAX_EXPONENT
 
     def evaluate(query: torch.Tensor, b: int, t: int) -> torch.Tensor:  # query (P, 2) -> (P,)
         dx = query[:, None, 0] - centers[None, :, 0]
         dy = query[:, None, 1] - centers[None, :, 1]
-        g = torch.exp(-0.5 * ((dx / sx[b, t]) ** 2 + (dy / sy[b, t]) ** 2)) / (
-            2 * math.pi * sx[b, t] * sy[b, t]
-        )
-        return g @ w[b, t]
+        exponent = (0.5 * ((dx / sx[b, t]) ** 2 + (dy / sy[b, t]) ** 2)).clamp(max=cap)
+        return (torch.exp(-exponent) / (2 * math.pi * sx[b, t] * sy[b, t])) @ w[b, t]
 
     if points is None:
         out = [[evaluate(centers, b, t) for t in range(T)] for b in range(B)]
         return torch.stack([torch.stack(row) for row in out]).reshape(B, T, H, W)
     if slice_index is None:
         raise ValueError("dense_field needs slice_index (B, N) together with points")
-    pts = points.to(torch.float64)
+    pts = points.to(dtype)
     values = []
     for b in range(B):
         row = pts.new_zeros(pts.shape[1])

@@ -197,3 +197,29 @@ def test_bad_inputs_raise_clear_errors():
         field.query(torch.zeros(2, 3, 2), torch.full((2, 3), 2))
     with pytest.raises(TypeError, match="integer tensor"):
         field.query(torch.zeros(2, 3, 2), torch.zeros(2, 3))
+
+
+def test_chunked_queries_match_dense_values_and_point_gradients():
+    # More points than one chunk holds, so chunk boundaries are crossed.
+    weight, sx, sy = random_params(SMALL, batch=1, seed=8)
+    field = GaussianRiskField(SMALL, weight, sx, sy)
+    gen = torch.Generator().manual_seed(9)
+    points = torch.rand(1, 3000, 2, generator=gen) * torch.tensor([44.0, 36.0]) - torch.tensor([2.0, 18.0])
+    index = torch.randint(0, 2, (1, 3000), generator=gen)
+    fast_points = points.clone().requires_grad_()
+    fast = field.query(fast_points, index)
+    fast.sum().backward()
+    exact_points = points.double().requires_grad_()
+    exact = dense_field(SMALL, weight, sx, sy, exact_points, index)
+    exact.sum().backward()
+    peak = field.sample_grid().max()
+    assert (fast.double() - exact).abs().max() <= 1e-4 * peak
+    assert (fast_points.grad.double() - exact_points.grad).abs().max() <= 1e-3 * exact_points.grad.abs().max()
+
+
+def test_narrow_fields_get_a_smaller_radius():
+    weight, sx, sy = random_params(SMALL, sigma_min=0.25, sigma_max=0.8)
+    narrow = GaussianRiskField(SMALL, weight, sx, sy)
+    wide = GaussianRiskField(SMALL, weight, sx, sy, validate=False)
+    assert narrow.radius < wide.radius == 15
+    assert narrow[1].radius == narrow.radius

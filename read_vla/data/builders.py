@@ -27,7 +27,7 @@ import shutil
 import tempfile
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
-from contextlib import closing
+from contextlib import closing, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -99,14 +99,15 @@ class _SplitWriters:
         self._writers[split].write(encoded_row)
         self.sizes[split] += 1
 
-    def finish(self, result: Path, format: str) -> None:
+    def finish(self, result: Path, format: str, progress: bool) -> None:
         from datasets import Dataset, DatasetDict
 
         for writer in self._writers.values():
             writer.finalize()
         splits = {s: Dataset.from_file(str(self._paths[s])) for s in SPLITS if self.sizes[s]}
         if format == "arrow":
-            DatasetDict(splits).save_to_disk(str(result))
+            with _datasets_progress(progress):
+                DatasetDict(splits).save_to_disk(str(result))
             return
         result.mkdir()
         for split, dataset in splits.items():
@@ -115,6 +116,21 @@ class _SplitWriters:
             for index in range(shards):
                 name = f"{split}-{index:05d}-of-{shards:05d}.parquet"
                 dataset.shard(shards, index, contiguous=True).to_parquet(str(result / split / name))
+
+
+@contextmanager
+def _datasets_progress(enabled: bool):
+    """Show or hide ``datasets``' own progress bars for the block, restoring the setting after."""
+    import datasets
+
+    was_enabled = datasets.is_progress_bar_enabled()
+    if was_enabled and not enabled:
+        datasets.disable_progress_bars()
+    try:
+        yield
+    finally:
+        if was_enabled and not enabled:
+            datasets.enable_progress_bars()
 
 
 def _write_metadata(result: Path, statistics: DatasetStatistics, build_info: dict) -> None:
@@ -235,7 +251,7 @@ def build_synthetic(
                     accumulator.add(encoded)
                 bar.update()
         result = work / "result"
-        writers.finish(result, format)
+        writers.finish(result, format, progress)
         statistics = accumulator.compute(split_sizes=sizes)
         _write_metadata(
             result,
@@ -396,7 +412,7 @@ def build_from_records(
                 f"{records}: no valid training record "
                 f"({sum(writers.sizes.values())} kept in other splits, {len(rejects)} rejected)"
             )
-        writers.finish(result, format)
+        writers.finish(result, format, progress)
         sizes = {split: count for split, count in writers.sizes.items() if count}
         statistics = accumulator.compute(split_sizes=sizes)
         reasons = Counter(str(r["field"]) for r in rejects)

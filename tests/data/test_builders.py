@@ -186,7 +186,17 @@ def run_script(*args) -> subprocess.CompletedProcess:
     )
 
 
-def test_build_from_records_script(workspace):
+def load_script(path: Path):
+    """Import a data_prep script as a module, to call its ``main(argv)`` in this process."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_build_from_records_script(workspace, capsys):
     write_records(workspace / "r.jsonl", records_for(3))
     script = REPO / "data_prep" / "build_from_records.py"
     common = [
@@ -203,15 +213,62 @@ def test_build_from_records_script(workspace):
     write_records(
         workspace / "bad.jsonl", records_for(3), raw_lines={2: json.dumps(good_record(command="up"))}
     )
-    bad = run_script(
-        script,
-        "--records",
-        workspace / "bad.jsonl",
-        "--image-root",
-        workspace / "images",
-        "--out",
-        workspace / "bad",
-    )
-    assert bad.returncode == 2
-    assert "line 2, field 'command': unknown command 'up'" in bad.stderr.strip().splitlines()[-1]
+    code = load_script(script).main(
+        ["--records", str(workspace / "bad.jsonl"), "--image-root", str(workspace / "images"),
+         "--out", str(workspace / "bad"), "--no-progress"]
+    )  # fmt: skip
+    assert code == 2
+    error = capsys.readouterr().err.strip().splitlines()
+    assert len(error) == 1 and "line 2, field 'command': unknown command 'up'" in error[0]
     assert not (workspace / "bad").exists()
+
+
+# ---------------------------------------------------------------------------- synthetic
+def test_synthetic_build_has_disjoint_reproducible_splits(tmp_path):
+    from read_vla.data.builders import build_synthetic
+    from read_vla.data.schema import decode_row
+    from read_vla.data.statistics import compute_statistics
+
+    report = build_synthetic(tmp_path / "a", 10, seed=3, val_fraction=0.2, test_fraction=0.2, progress=False)
+    assert report.split_sizes == {"train": 6, "validation": 2, "test": 2}
+    splits, stats = load_scenes(tmp_path / "a")
+    tokens = {name: list(ds["token"]) for name, ds in splits.items()}
+    for name, names in tokens.items():
+        assert names == [f"synthetic-{scene_seed(3, name, i)}" for i in range(len(names))]
+    assert not set(tokens["train"]) & (set(tokens["validation"]) | set(tokens["test"]))
+    rows = [decode_row(row) for row in splits["train"]]
+    expected = compute_statistics(
+        np.stack([r["trajectory"] for r in rows]),
+        np.stack([r["ego_velocity"] for r in rows]),
+        np.stack([r["ego_acceleration"] for r in rows]),
+        [r["command"] for r in rows],
+        split_sizes=report.split_sizes,
+    )
+    assert stats == expected
+    build_synthetic(
+        tmp_path / "b", 10, seed=3, val_fraction=0.2, test_fraction=0.2, num_proc=2, progress=False
+    )
+    again, _ = load_scenes(tmp_path / "b")
+    assert again["test"].to_dict() == splits["test"].to_dict()  # same seed, same bytes, any num_proc
+
+
+def test_build_synthetic_script(tmp_path, capsys):
+    script = REPO / "data_prep" / "build_synthetic.py"
+    done = run_script(script, "--num-scenes", 4, "--seed", 1, "--val-fraction", 0.25, "--test-fraction", 0,
+                      "--out", tmp_path / "out", "--no-progress")  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert "wrote 4 scenes" in done.stdout and "train 3, validation 1, test 0" in done.stdout
+    code = load_script(script).main(
+        [
+            "--num-scenes",
+            "2",
+            "--val-fraction",
+            "0.5",
+            "--test-fraction",
+            "0.5",
+            "--out",
+            str(tmp_path / "bad"),
+        ]
+    )
+    assert code == 2 and "leave no training scene" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()

@@ -1,0 +1,28 @@
+"""The READ VLA planner: configuration, heads and the Qwen3-VL model (Sec. 3.3.2)."""
+
+from transformers import AutoConfig
+
+from .action_head import TrajectoryHead, match_proposals, planning_losses, wrap_angle
+from .configuration_read_vla import ConfigError, ReadVLAConfig
+from .field_decoder import RiskFieldDecoder
+from .modeling_read_vla import LOSS_PARTS, ReadVLAForPlanning, ReadVLAOutput
+from .statistics import check_statistics, default_statistics, read_statistics, write_statistics
+
+AutoConfig.register(ReadVLAConfig.model_type, ReadVLAConfig, exist_ok=True)
+
+__all__ = [
+    "LOSS_PARTS",
+    "ConfigError",
+    "ReadVLAConfig",
+    "ReadVLAForPlanning",
+    "ReadVLAOutput",
+    "RiskFieldDecoder",
+    "TrajectoryHead",
+    "check_statistics",
+    "default_statistics",
+    "match_proposals",
+    "planning_losses",
+    "read_statistics",
+    "wrap_angle",
+    "write_statistics",
+]

@@ -1,0 +1,165 @@
+"""Loading, adapting and freezing the Qwen3-VL backbone (no copy of its code: load, wrap, read).
+
+The backbone is transformers' own ``Qwen3VLForConditionalGeneration``. The planner runs its
+inner ``Qwen3VLModel`` (vision tower + language model, no LM head) once per batch and reads
+the hidden states; Qwen3-VL computes its multimodal RoPE positions itself. Training modes:
+
+- ``lora``: peft LoRA on the language model's linear layers, plus the placeholder rows of
+  the embedding matrix (peft's ``trainable_token_indices``).
+- ``frozen``: only the placeholder rows train (peft's ``TrainableTokensConfig``).
+- ``full``: every language-model weight trains (the embedding matrix included).
+
+In every mode the vision tower trains only with ``train_vision`` and the mergers (main and
+deepstack) only with ``train_merger`` or ``train_vision``.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import torch
+from torch import nn
+
+from .configuration_read_vla import ReadVLAConfig
+
+# Embedding tables are padded to a multiple of this many rows (as Qwen's own tables are).
+EMBEDDING_ROW_MULTIPLE = 64
+
+_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+
+
+def torch_dtype(name: str) -> torch.dtype:
+    return _DTYPES[name]
+
+
+def load_qwen3_vl(path, config: ReadVLAConfig, trust_remote_code: bool = False):
+    """``Qwen3VLForConditionalGeneration.from_pretrained`` with the config's dtype and attention.
+
+    Raises:
+        ValueError: when ``path`` holds a model that is not Qwen3-VL.
+    """
+    from transformers import AutoConfig, Qwen3VLForConditionalGeneration
+
+    base_config = AutoConfig.from_pretrained(path, trust_remote_code=trust_remote_code)
+    if base_config.model_type != "qwen3_vl":
+        raise ValueError(
+            f"{path}: the READ planner is built on Qwen3-VL (model_type 'qwen3_vl'), "
+            f"got model_type {base_config.model_type!r}"
+        )
+    return Qwen3VLForConditionalGeneration.from_pretrained(
+        path,
+        dtype=torch_dtype(config.backbone_dtype),
+        attn_implementation=config.backbone_attn_implementation,
+        trust_remote_code=trust_remote_code,
+    )
+
+
+def unwrap(backbone) -> nn.Module:
+    """The ``Qwen3VLForConditionalGeneration`` inside a peft wrapper (adapters stay injected)."""
+    from peft import PeftModel
+
+    return backbone.get_base_model() if isinstance(backbone, PeftModel) else backbone
+
+
+def vision_language_model(backbone) -> nn.Module:
+    """The inner ``Qwen3VLModel`` (vision tower + language model), with adapters injected."""
+    return unwrap(backbone).model
+
+
+def add_placeholder_rows(backbone, tokenizer, num_risk: int, num_queries: int, seed: int):
+    """Add the placeholder tokens, grow the embedding table if needed and initialise their rows.
+
+    Each placeholder row is drawn like an ordinary token's: the per-dimension mean of the
+    existing rows plus their per-dimension spread times standard normal noise (seeded), so
+    the placeholders start distinct and on the scale the language model expects.
+
+    Returns:
+        ``(risk_ids, traj_ids)``.
+    """
+    from read_vla.conventions import add_placeholder_tokens
+
+    known = len(tokenizer)
+    risk_ids, traj_ids = add_placeholder_tokens(tokenizer, num_risk, num_queries)
+    embeddings = backbone.get_input_embeddings()
+    if len(tokenizer) > embeddings.weight.shape[0]:
+        # Rows beyond the placeholders are padding no token id reaches; their values are moot.
+        backbone.resize_token_embeddings(
+            len(tokenizer), pad_to_multiple_of=EMBEDDING_ROW_MULTIPLE, mean_resizing=False
+        )
+        embeddings = backbone.get_input_embeddings()
+    weight = embeddings.weight
+    with torch.no_grad():
+        existing = weight[: min(known, weight.shape[0])].float()
+        mean, spread = existing.mean(dim=0), existing.std(dim=0)
+        generator = torch.Generator().manual_seed(seed)
+        ids = risk_ids + traj_ids
+        noise = torch.randn(len(ids), weight.shape[1], generator=generator)
+        weight[torch.tensor(ids)] = (mean + spread * noise).to(weight.dtype)
+    return risk_ids, traj_ids
+
+
+def lora_target_regex(config: ReadVLAConfig) -> str:
+    """A peft ``target_modules`` regex that matches only the language model's layers."""
+    names = "|".join(config.lora_target_modules)
+    return rf"(.*\.)?language_model\.layers\.\d+\.(.*\.)?({names})"
+
+
+def apply_training_mode(backbone, config: ReadVLAConfig):
+    """Wrap/freeze ``backbone`` (a ``Qwen3VLForConditionalGeneration``) for training per config.
+
+    Returns:
+        The backbone to use: a ``PeftModel`` for ``lora`` and ``frozen``, the model itself
+        for ``full``.
+    """
+    from peft import LoraConfig, TrainableTokensConfig, get_peft_model
+
+    ids = config.placeholder_ids
+    if config.llm_training == "lora":
+        peft_config = LoraConfig(
+            r=config.lora_rank,
+            lora_alpha=config.lora_alpha,
+            lora_dropout=config.lora_dropout,
+            target_modules=lora_target_regex(config),
+            trainable_token_indices={"embed_tokens": ids},
+            bias="none",
+        )
+        backbone = get_peft_model(backbone, peft_config)
+    elif config.llm_training == "frozen":
+        with warnings.catch_warnings():
+            # peft warns that the LM head tied to the embedding table gets no adapter of its
+            # own; planning never runs the LM head, and a merged export writes the one table.
+            warnings.filterwarnings("ignore", message=".*tie_word_embeddings.*", category=UserWarning)
+            backbone = get_peft_model(
+                backbone, TrainableTokensConfig(target_modules=["embed_tokens"], token_indices=ids)
+            )
+    else:
+        backbone.requires_grad_(False)
+        unwrap(backbone).model.language_model.requires_grad_(True)
+    set_vision_trainable(backbone, config)
+    if config.gradient_checkpointing:
+        unwrap(backbone).gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+    return backbone
+
+
+def vision_parameter_names(backbone, config: ReadVLAConfig) -> list[str]:
+    """Names (relative to the unwrapped backbone) of the vision weights that train per config."""
+    names = []
+    for name, _ in unwrap(backbone).model.visual.named_parameters():
+        merger = name.startswith("merger.") or name.startswith("deepstack_merger_list.")
+        if config.train_vision or (config.train_merger and merger):
+            names.append(f"model.visual.{name}")
+    return names
+
+
+def set_vision_trainable(backbone, config: ReadVLAConfig) -> None:
+    visual = unwrap(backbone).model.visual
+    visual.requires_grad_(False)
+    trained = set(vision_parameter_names(backbone, config))
+    for name, parameter in visual.named_parameters():
+        if f"model.visual.{name}" in trained:
+            parameter.requires_grad_(True)
+
+
+def freeze(backbone) -> None:
+    """Make every backbone weight non-trainable (inference)."""
+    backbone.requires_grad_(False)

@@ -1,0 +1,396 @@
+"""The READ VLA planner (Sec. 3.3.2): Qwen3-VL + risk latents + trajectory queries.
+
+The prompt's assistant turn holds ``Nr`` risk placeholders then ``M`` trajectory queries
+(added special tokens, ``read_vla.conventions``). One forward pass of the backbone (a
+prefill; nothing is generated) gives their hidden states ``H_r`` and ``H_a``; under causal
+attention the queries see the image, the text and ``H_r``, while ``H_r`` never sees the
+queries. ``H_r`` is decoded into the Gaussian risk field, ``H_a`` into ``M`` proposals and
+their scores. Training minimises
+
+    L = L_traj + lambda_score * L_score + beta * L_field
+
+with a winner-takes-all L1 trajectory loss on the proposal closest to the expert, a
+cross-entropy teaching the scores which proposal that is, and the field constraints of
+Sec. 3.2 (``read_vla.field.field_loss``), evaluated in float32.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from transformers import PreTrainedModel
+from transformers.utils import ModelOutput
+
+from read_vla.field import FieldTargets, GaussianRiskField, field_loss
+
+from . import backbone as backbone_lib
+from . import checkpoint
+from .action_head import TrajectoryHead, planning_losses
+from .configuration_read_vla import ConfigError, ReadVLAConfig
+from .field_decoder import RiskFieldDecoder
+
+LOSS_PARTS = ("trajectory", "score", "field", "ndr", "agent", "reg", "gt", "res")
+
+
+@dataclass
+class ReadVLAOutput(ModelOutput):
+    """What ``ReadVLAForPlanning.forward`` returns (``B`` scenes, ``M`` proposals, ``K`` poses).
+
+    Attributes:
+        loss: scalar total loss (only when the batch holds a ``trajectory``).
+        loss_dict: every part by name: ``trajectory``, ``score``, ``field`` (the weighted sum
+            of the five constraints, before ``beta``) and ``ndr``, ``agent``, ``reg``, ``gt``,
+            ``res``; detached.
+        proposals: ``(B, M, K, 3)`` poses ``(x, y, heading)`` in the ego frame.
+        scores: ``(B, M)`` proposal logits.
+        trajectory: ``(B, K, 3)`` the best-scored proposal.
+        best_index: ``(B,)`` its index.
+        field_weight, field_sigma_x, field_sigma_y: ``(B, T, H, W)`` float32 field parameters.
+        risk_hidden_states: ``(B, Nr, d)`` ``H_r``.
+        query_hidden_states: ``(B, M, d)`` ``H_a``.
+    """
+
+    loss: torch.Tensor | None = None
+    loss_dict: dict | None = None
+    proposals: torch.Tensor | None = None
+    scores: torch.Tensor | None = None
+    trajectory: torch.Tensor | None = None
+    best_index: torch.Tensor | None = None
+    field_weight: torch.Tensor | None = None
+    field_sigma_x: torch.Tensor | None = None
+    field_sigma_y: torch.Tensor | None = None
+    risk_hidden_states: torch.Tensor | None = None
+    query_hidden_states: torch.Tensor | None = None
+
+
+class ReadVLAForPlanning(PreTrainedModel):
+    """Qwen3-VL with a risk-field decoder and a trajectory head, trained end to end.
+
+    Build a new planner with ``from_base(base, config)``; load a trained one with
+    ``from_pretrained(directory)``. The backbone is transformers' ``Qwen3VLForConditionalGeneration``
+    (wrapped by peft in the ``lora`` and ``frozen`` modes); the heads hold float32 weights
+    whatever the backbone's dtype, and ``processor`` is the Qwen3-VL processor whose
+    tokenizer knows the placeholder tokens (saved with the checkpoint, never called here).
+    """
+
+    config_class = ReadVLAConfig
+    base_model_prefix = "read_vla"
+    main_input_name = "input_ids"
+    supports_gradient_checkpointing = True
+
+    def __init__(self, config: ReadVLAConfig, backbone) -> None:
+        super().__init__(config)
+        config.check()
+        if config.risk_token_ids is None or config.backbone_hidden_size is None:
+            raise ConfigError(
+                "ReadVLAConfig has no placeholder token ids / backbone width; build the model with "
+                "ReadVLAForPlanning.from_base(base, config) or load one with from_pretrained(directory)"
+            )
+        d = config.backbone_hidden_size
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(config.init_seed)
+            self.field_decoder = RiskFieldDecoder(
+                d,
+                config.grid,
+                config.decoder_channels,
+                tuple(config.risk_grid),
+                config.sigma_min,
+                config.sigma_max,
+                config.decoder_initial_weight,
+            )
+            self.trajectory_head = TrajectoryHead(
+                d,
+                config.num_poses,
+                config.pose_times,
+                config.head_hidden_size,
+                config.head_num_layers,
+                config.head_uses_ego_state,
+                config.predict_residual,
+            )
+        self.register_buffer("risk_token_ids", torch.tensor(config.risk_token_ids), persistent=False)
+        self.register_buffer("traj_token_ids", torch.tensor(config.traj_token_ids), persistent=False)
+        self.post_init()
+        # Attached after post_init so transformers' weight initialisation never touches loaded weights.
+        self.backbone = backbone
+        self.processor = None
+        self.statistics_extra: dict = {}
+
+    def _init_weights(self, module) -> None:
+        # The heads initialise themselves (seeded) in their constructors; nothing to redo here.
+        return
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_base(
+        cls,
+        base_model_name_or_path=None,
+        config: ReadVLAConfig | None = None,
+        *,
+        statistics: dict | None = None,
+        trust_remote_code: bool = False,
+    ) -> ReadVLAForPlanning:
+        """A new planner on a pretrained Qwen3-VL (hub id or local directory).
+
+        Loads the base model and its processor, adds the ``<|risk_i|>`` / ``<|traj_i|>``
+        special tokens (growing the embedding table when it has no spare rows), initialises
+        their rows, wraps the backbone for the configured training mode and builds the heads.
+
+        Args:
+            base_model_name_or_path: the base; defaults to ``config.base_model_name_or_path``.
+            config: planner settings; defaults to ``ReadVLAConfig()``.
+            statistics: dataset statistics (``read_vla.model.statistics``); identity if omitted.
+            trust_remote_code: passed to transformers (Qwen3-VL itself never needs it).
+
+        Returns:
+            The planner in training mode, with ``processor`` set.
+        """
+        from transformers import AutoProcessor
+
+        config = ReadVLAConfig(**config.to_diff_dict()) if config is not None else ReadVLAConfig()
+        if base_model_name_or_path is not None:
+            config.base_model_name_or_path = str(base_model_name_or_path)
+        base = config.base_model_name_or_path
+        processor = AutoProcessor.from_pretrained(base, trust_remote_code=trust_remote_code)
+        model = backbone_lib.load_qwen3_vl(base, config, trust_remote_code=trust_remote_code)
+        risk_ids, traj_ids = backbone_lib.add_placeholder_rows(
+            model, processor.tokenizer, config.num_risk_tokens, config.num_queries, config.init_seed
+        )
+        config.risk_token_ids = list(risk_ids)
+        config.traj_token_ids = list(traj_ids)
+        config.backbone_hidden_size = model.config.text_config.hidden_size
+        config.backbone_vocab_size = model.get_input_embeddings().weight.shape[0]
+        config.check()
+        backbone = backbone_lib.apply_training_mode(model, config)
+        planner = cls(config, backbone)
+        planner.processor = processor
+        if statistics is not None:
+            planner.set_statistics(statistics)
+        return planner.train()
+
+    @classmethod
+    def from_pretrained(
+        cls,
+        directory,
+        *,
+        base_model_name_or_path=None,
+        is_trainable: bool = False,
+        trust_remote_code: bool = False,
+    ) -> ReadVLAForPlanning:
+        """Load a planner saved by ``save_pretrained`` or ``save_merged``.
+
+        Args:
+            directory: the checkpoint directory.
+            base_model_name_or_path: where the base model lives, overriding the path recorded
+                in the config (adapter checkpoints only; e.g. a local copy of the hub model).
+            is_trainable: keep the training mode's trainable weights trainable (resume);
+                otherwise every weight is frozen and the model is in eval mode.
+            trust_remote_code: passed to transformers; never needed for Qwen3-VL.
+        """
+        return checkpoint.load(
+            cls,
+            directory,
+            base_model_name_or_path=base_model_name_or_path,
+            is_trainable=is_trainable,
+            trust_remote_code=trust_remote_code,
+        )
+
+    def save_pretrained(self, save_directory, *, overwrite: bool = False, **kwargs) -> None:
+        """Write config, heads, statistics, processor and the adapter (or full backbone).
+
+        Safetensors and JSON only. The directory is written to a temporary sibling and
+        renamed into place; an existing directory is an error unless ``overwrite``.
+        """
+        if kwargs.get("safe_serialization") is False:
+            raise ValueError("read_vla checkpoints are safetensors only; drop safe_serialization=False")
+        checkpoint.save(self, save_directory, overwrite=overwrite, merged=False)
+
+    def save_merged(self, save_directory, *, overwrite: bool = False) -> None:
+        """Export a standalone checkpoint: LoRA and token rows merged into a full Qwen3-VL.
+
+        The ``backbone/`` folder it writes is an ordinary Qwen3-VL checkpoint
+        (``Qwen3VLForConditionalGeneration.from_pretrained`` loads it); the planner loads
+        without the base model. Merging works on a copy, so this model keeps its adapters
+        (and needs memory for a second backbone while exporting).
+        """
+        checkpoint.save(self, save_directory, overwrite=overwrite, merged=True)
+
+    # ------------------------------------------------------------------ statistics
+    def set_statistics(self, statistics: dict, source: str = "statistics") -> None:
+        """Use dataset ``statistics`` (a dict, or an object with ``to_dict()``) to normalise targets.
+
+        See ``read_vla.model.statistics`` for the keys; other keys are kept and saved with them.
+        """
+        if not isinstance(statistics, dict) and hasattr(statistics, "to_dict"):
+            statistics = statistics.to_dict()
+        self.trajectory_head.set_statistics(statistics, source)
+        self.statistics_extra = {
+            k: v for k, v in statistics.items() if k not in self.trajectory_head.statistics()
+        }
+
+    @property
+    def statistics(self) -> dict[str, torch.Tensor]:
+        """The dataset statistics in use, as float32 tensors."""
+        return self.trajectory_head.statistics()
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def vision_language_model(self):
+        """The inner ``Qwen3VLModel`` the forward pass runs (adapters injected)."""
+        return backbone_lib.vision_language_model(self.backbone)
+
+    def risk_field(self, output: ReadVLAOutput) -> GaussianRiskField:
+        """The queryable ``GaussianRiskField`` of a forward output."""
+        return GaussianRiskField(
+            self.config.grid,
+            output.field_weight,
+            output.field_sigma_x,
+            output.field_sigma_y,
+            self.config.sigma_min,
+            self.config.sigma_max,
+            validate=False,
+        )
+
+    def trainable_parameter_counts(self) -> dict[str, int]:
+        """Trainable parameters by part: ``lora``, ``token_rows``, ``backbone`` (other weights), heads."""
+        counts = {"lora": 0, "token_rows": 0, "backbone": 0, "field_decoder": 0, "trajectory_head": 0}
+        for name, parameter in self.named_parameters():
+            if not parameter.requires_grad:
+                continue
+            if name.startswith("field_decoder."):
+                part = "field_decoder"
+            elif name.startswith("trajectory_head."):
+                part = "trajectory_head"
+            elif "lora_" in name:
+                part = "lora"
+            elif "trainable_tokens" in name:
+                part = "token_rows"
+            else:
+                part = "backbone"
+            counts[part] += parameter.numel()
+        counts["total"] = sum(counts.values())
+        return counts
+
+    def gradient_checkpointing_enable(self, gradient_checkpointing_kwargs=None) -> None:
+        kwargs = gradient_checkpointing_kwargs or {"use_reentrant": False}
+        backbone_lib.unwrap(self.backbone).gradient_checkpointing_enable(gradient_checkpointing_kwargs=kwargs)
+
+    def gradient_checkpointing_disable(self) -> None:
+        backbone_lib.unwrap(self.backbone).gradient_checkpointing_disable()
+
+    def _placeholder_states(
+        self, hidden: torch.Tensor, input_ids: torch.Tensor, ids: torch.Tensor, kind: str
+    ):
+        """Gather ``(B, n, d)`` hidden states at the placeholder tokens ``ids`` (found by token id)."""
+        B = input_ids.shape[0]
+        n = ids.numel()
+        mask = torch.isin(input_ids, ids)  # (B, L)
+        counts = mask.sum(dim=1)
+        if (counts != n).any():
+            row = int((counts != n).nonzero()[0])
+            raise ValueError(
+                f"input_ids row {row} holds {int(counts[row])} {kind} placeholder tokens, expected {n}; "
+                "build prompts with read_vla.data.prompt and the checkpoint's processor"
+            )
+        found = input_ids[mask].view(B, n)
+        if not torch.equal(found, ids.expand(B, n)):
+            raise ValueError(
+                f"the {kind} placeholder tokens of input_ids are out of order; expected ids {ids.tolist()}"
+            )
+        return hidden[mask].view(B, n, hidden.shape[-1])
+
+    # ------------------------------------------------------------------ forward
+    def forward(
+        self,
+        input_ids: torch.Tensor,
+        attention_mask: torch.Tensor | None = None,
+        mm_token_type_ids: torch.Tensor | None = None,
+        pixel_values: torch.Tensor | None = None,
+        image_grid_thw: torch.Tensor | None = None,
+        velocity: torch.Tensor | None = None,
+        acceleration: torch.Tensor | None = None,
+        command_index: torch.Tensor | None = None,
+        trajectory: torch.Tensor | None = None,
+        non_drivable: torch.Tensor | None = None,
+        agent_occupancy: torch.Tensor | None = None,
+        residual_scale: torch.Tensor | None = None,
+    ) -> ReadVLAOutput:
+        """One prefill of the backbone, then the field decoder and the action head.
+
+        Args:
+            input_ids, attention_mask, mm_token_type_ids, pixel_values, image_grid_thw: the
+                processor's tensors (``(B, L)`` and the image patches), as the collator returns them.
+            velocity: ``(B, 2)`` ego velocity, m/s.
+            acceleration: ``(B, 2)`` ego acceleration, m/s^2.
+            command_index: ``(B,)`` long, NAVSIM order (left, straight, right, unknown).
+            trajectory: ``(B, K, 3)`` expert poses; when given, the loss is computed.
+            non_drivable: ``(B, H, W)`` bool, optional target of ``L_ndr``.
+            agent_occupancy: ``(B, T, H, W)`` bool, optional target of ``L_agent``.
+            residual_scale: ``(B, K)`` or ``(K,)`` metres; defaults to the statistics' scale.
+
+        Returns:
+            ``ReadVLAOutput``.
+        """
+        outputs = self.vision_language_model(
+            input_ids=input_ids,
+            attention_mask=attention_mask,
+            mm_token_type_ids=mm_token_type_ids,
+            pixel_values=pixel_values,
+            image_grid_thw=image_grid_thw,
+            use_cache=False,
+        )
+        hidden = outputs.last_hidden_state  # (B, L, d)
+        risk_states = self._placeholder_states(hidden, input_ids, self.risk_token_ids, "risk")  # (B, Nr, d)
+        query_states = self._placeholder_states(
+            hidden, input_ids, self.traj_token_ids, "trajectory"
+        )  # (B, M, d)
+
+        field = self.field_decoder(risk_states)  # float32 parameters (B, T, H, W)
+        proposals, scores = self.trajectory_head(query_states, velocity, acceleration, command_index)
+        best = scores.argmax(dim=-1)  # (B,)
+        chosen = proposals[torch.arange(proposals.shape[0], device=proposals.device), best]  # (B, K, 3)
+
+        loss, loss_dict = None, None
+        if trajectory is not None:
+            loss, loss_dict = self._loss(
+                field, proposals, scores, trajectory, velocity, non_drivable, agent_occupancy, residual_scale
+            )
+        return ReadVLAOutput(
+            loss=loss,
+            loss_dict=loss_dict,
+            proposals=proposals,
+            scores=scores,
+            trajectory=chosen,
+            best_index=best,
+            field_weight=field.weight,
+            field_sigma_x=field.sigma_x,
+            field_sigma_y=field.sigma_y,
+            risk_hidden_states=risk_states,
+            query_hidden_states=query_states,
+        )
+
+    def _loss(
+        self, field, proposals, scores, trajectory, velocity, non_drivable, agent_occupancy, residual_scale
+    ):
+        config = self.config
+        if velocity is None:
+            raise ValueError("the loss needs velocity (B, 2) for the kinematic-residual constraint")
+        trajectory = trajectory.float()
+        trajectory_loss, score_loss, _ = planning_losses(
+            proposals, scores, trajectory, self.trajectory_head.error_scale()
+        )
+        if residual_scale is None:
+            residual_scale = self.trajectory_head.residual_scale
+        # Field math in float32 whatever autocast says (DESIGN.md dtype convention).
+        with torch.autocast(device_type=proposals.device.type, enabled=False):
+            targets = FieldTargets(
+                trajectory=trajectory,
+                velocity=velocity.float(),
+                residual_scale=residual_scale.float(),
+                non_drivable=non_drivable,
+                agent_occupancy=agent_occupancy,
+            )
+            field_total, parts = field_loss(field, targets, config.field_loss_weights)
+        loss = trajectory_loss + config.lambda_score * score_loss + config.beta_field * field_total
+        loss_dict = {"trajectory": trajectory_loss, "score": score_loss, "field": field_total, **parts}
+        return loss, {name: loss_dict[name].detach() for name in LOSS_PARTS}

@@ -1,0 +1,156 @@
+"""The field decoder and the action head on their own: shapes, ranges, layout, closed-form losses."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from read_vla.field import FieldGrid
+from read_vla.model import RiskFieldDecoder, TrajectoryHead, match_proposals, planning_losses, wrap_angle
+from read_vla.model.statistics import check_statistics, default_statistics
+
+GRID = FieldGrid(x_max=20.0, y_min=-8.0, y_max=8.0)  # 20 x 16 cells, 8 slices
+TIMES = [0.5 * (k + 1) for k in range(8)]
+
+
+def _decoder(**kwargs):
+    torch.manual_seed(0)
+    settings = dict(input_dim=12, grid=GRID, channels=[8, 8, 8], token_grid=(5, 4))
+    settings.update(kwargs)
+    return RiskFieldDecoder(**settings)
+
+
+def test_decoder_maps_risk_states_to_a_field_within_the_configured_ranges():
+    decoder = _decoder(sigma_min=0.5, sigma_max=2.0)
+    field = decoder(10.0 * torch.randn(3, 20, 12))
+    for tensor in field.parameters():
+        assert tensor.shape == (3, 8, 20, 16) and tensor.dtype == torch.float32
+    assert (field.weight > 0).all() and (field.weight < 1).all()
+    assert (field.sigma_x >= 0.5).all() and (field.sigma_x <= 2.0).all()
+    assert (field.sigma_y >= 0.5).all() and (field.sigma_y <= 2.0).all()
+    assert field.sample_grid().shape == (3, 8, 20, 16)
+
+
+def test_a_new_decoder_starts_near_the_initial_weight_everywhere():
+    with torch.no_grad():
+        field = _decoder(initial_weight=0.02)(torch.randn(2, 20, 12))
+    assert abs(float(field.weight.mean()) - 0.02) < 0.005
+
+
+def test_risk_token_n_sits_at_coarse_row_n_div_w_and_column_n_mod_w():
+    decoder = _decoder()
+    states = torch.randn(1, 20, 12)
+    base = decoder._coarse_map(states)
+    bumped = states.clone()
+    bumped[0, 13] += 5.0  # token 13 of a 5 x 4 grid: row 3, column 1
+    changed = (decoder._coarse_map(bumped) - base).abs().sum(dim=1)[0]  # (5, 4)
+    assert changed[3, 1] > 0 and changed.flatten().count_nonzero() == 1
+
+
+def test_decoder_accepts_a_bev_map_with_the_same_projection():
+    decoder = _decoder()
+    states = torch.randn(2, 20, 12)
+    as_map = states.transpose(1, 2).reshape(2, 12, 5, 4)  # the same cells laid out as (B, C, h, w)
+    torch.testing.assert_close(decoder(as_map).weight, decoder(states).weight)
+    # Any BEV size works: the upsampled map is resized onto the field grid.
+    assert decoder(torch.randn(1, 12, 7, 9)).weight.shape == (1, 8, 20, 16)
+    with pytest.raises(ValueError, match=r"must have 12 channels \(B, C, h, w\), got \(1, 5, 5, 4\)"):
+        decoder(torch.randn(1, 5, 5, 4))
+    with pytest.raises(ValueError, match=r"risk states must have shape \(B, 20, 12\) for a 5 x 4 token grid"):
+        decoder(torch.randn(1, 19, 12))
+
+
+def test_decoder_runs_in_float32_under_bfloat16_autocast():
+    decoder = _decoder()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        field = decoder(torch.randn(1, 20, 12, dtype=torch.bfloat16))
+    assert field.weight.dtype == torch.float32 and field.sigma_x.dtype == torch.float32
+
+
+def test_wrap_angle_maps_into_minus_pi_exclusive_pi_inclusive():
+    angles = torch.tensor([0.0, math.pi, -math.pi, 3 * math.pi, 1.5 * math.pi, -1.5 * math.pi, 7.0])
+    expected = torch.tensor(
+        [0.0, math.pi, math.pi, math.pi, -0.5 * math.pi, 0.5 * math.pi, 7.0 - 2 * math.pi]
+    )
+    torch.testing.assert_close(wrap_angle(angles), expected)
+
+
+def _head(**kwargs):
+    torch.manual_seed(0)
+    settings = dict(input_dim=16, num_poses=8, pose_times=TIMES, hidden_size=32, num_layers=2)
+    settings.update(kwargs)
+    return TrajectoryHead(**settings)
+
+
+def test_a_new_residual_head_starts_near_the_constant_velocity_rollout():
+    head = _head()
+    velocity = torch.tensor([[6.0, 0.5], [0.0, 0.0]])
+    proposals, scores = head(torch.randn(2, 6, 16), velocity, torch.zeros(2, 2), torch.tensor([0, 3]))
+    assert proposals.shape == (2, 6, 8, 3) and scores.shape == (2, 6)
+    rollout = velocity[:, None, :] * torch.tensor(TIMES)[None, :, None]  # (B, K, 2)
+    assert (proposals[..., :2] - rollout[:, None]).abs().max() < 0.5
+    torch.testing.assert_close(scores, torch.zeros(2, 6))  # uniform scores to start
+    assert not torch.equal(proposals[:, 0], proposals[:, 1])  # distinct candidates
+
+
+def test_statistics_denormalise_the_head_output():
+    head = _head(predict_residual=True, uses_ego_state=False)
+    stats = default_statistics(8)
+    stats["residual_mean"] = torch.full((8, 2), 0.25)
+    stats["residual_std"] = torch.full((8, 2), 2.0)
+    stats["trajectory_mean"][:, 2] = 0.1
+    stats["trajectory_std"][:, 2] = 0.5
+    head.set_statistics(stats)
+    with torch.no_grad():
+        head.pose_out.weight.zero_()
+        head.pose_out.bias.copy_(torch.tensor([1.0, -1.0, 2.0] * 8))
+    velocity = torch.tensor([[4.0, 0.0]])
+    proposals, _ = head(torch.randn(1, 2, 16), velocity)
+    t = torch.tensor(TIMES)
+    torch.testing.assert_close(proposals[0, 0, :, 0], 4.0 * t + 0.25 + 2.0)
+    torch.testing.assert_close(proposals[0, 0, :, 1], torch.full((8,), 0.25 - 2.0))
+    torch.testing.assert_close(proposals[0, 0, :, 2], torch.full((8,), 0.1 + 0.5 * 2.0))
+    torch.testing.assert_close(head.error_scale(), torch.tensor([[2.0, 2.0, 0.5]] * 8))
+
+
+def test_head_without_ego_state_or_residual_needs_only_the_query_states():
+    head = _head(predict_residual=False, uses_ego_state=False)
+    proposals, _ = head(torch.randn(1, 3, 16))
+    assert proposals.shape == (1, 3, 8, 3)
+    with pytest.raises(ValueError, match="pass velocity, acceleration and command_index"):
+        _head()(torch.randn(1, 3, 16), torch.zeros(1, 2))
+    with pytest.raises(ValueError, match=r"command_index must hold integers in \[0, 4\)"):
+        _head()(torch.randn(1, 3, 16), torch.zeros(1, 2), torch.zeros(1, 2), torch.tensor([4]))
+
+
+def test_winner_takes_all_picks_the_closest_proposal_and_scores_it():
+    expert = torch.zeros(1, 8, 3)
+    expert[..., 0] = torch.arange(1.0, 9.0)
+    far = expert.clone()
+    far[..., 1] += 3.0
+    near = expert.clone()
+    near[..., 1] += 1.0
+    near[..., 2] = 2 * math.pi - 0.1  # wraps to -0.1: a heading error of 0.1 rad, not 6.18
+    proposals = torch.stack([far, near], dim=1)  # (1, 2, 8, 3)
+    scores = torch.tensor([[0.0, 0.0]])
+    assert match_proposals(proposals, expert).tolist() == [1]
+    trajectory_loss, score_loss, winner = planning_losses(proposals, scores, expert, torch.ones(8, 3))
+    assert winner.tolist() == [1]
+    torch.testing.assert_close(trajectory_loss, torch.tensor((0.0 + 1.0 + 0.1) / 3))
+    torch.testing.assert_close(score_loss, torch.tensor(math.log(2.0)))
+    scaled, _, _ = planning_losses(proposals, scores, expert, torch.tensor([[1.0, 2.0, 0.5]] * 8))
+    torch.testing.assert_close(scaled, torch.tensor((0.0 + 0.5 + 0.2) / 3))
+
+
+def test_bad_statistics_name_the_key_and_the_fix():
+    stats = default_statistics(8)
+    with pytest.raises(ValueError, match=r"data.json: missing key 'residual_scale'"):
+        check_statistics({k: v for k, v in stats.items() if k != "residual_scale"}, 8, "data.json")
+    with pytest.raises(ValueError, match=r"'trajectory_std' must have shape \[8, 3\], got \[7, 3\]"):
+        check_statistics({**stats, "trajectory_std": torch.ones(7, 3)}, 8)
+    with pytest.raises(ValueError, match="'residual_scale' must be positive everywhere"):
+        check_statistics({**stats, "residual_scale": torch.zeros(8)}, 8)
+    with pytest.raises(ValueError, match="'velocity_mean' contains NaN or Inf"):
+        check_statistics({**stats, "velocity_mean": [float("nan"), 0.0]}, 8)

@@ -117,3 +117,16 @@ def test_folders_without_a_dataset(tmp_path):
         load_scenes(tmp_path / "nothing")
     with pytest.raises(FileNotFoundError, match="holds no scene dataset"):
         load_scenes(tmp_path)
+
+
+def test_single_dataset_folders_load_as_the_train_split(built, tmp_path):
+    import shutil
+
+    from datasets import load_from_disk
+
+    single = tmp_path / "single"
+    load_from_disk(str(built / "train")).save_to_disk(str(single))
+    shutil.copy(built / "statistics.json", single / "statistics.json")
+    splits, stats = load_scenes(single)
+    assert list(splits) == ["train"] and splits["train"]["token"] == ["s0", "s1"]
+    assert stats == load_scenes(built)[1]

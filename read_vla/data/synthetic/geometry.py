@@ -27,16 +27,18 @@ class Path:
 
     Args:
         points: ``(N, 2)`` vertices, ``N >= 2``.
-        headings: ``(N,)`` tangent headings (radians, unwrapped so that they interpolate).
+        headings: ``(N,)`` tangent headings in radians; unwrapped here so they interpolate.
+        unwrap: pass False for headings already free of 2 pi jumps (paths derived from paths).
     """
 
     __slots__ = ("points", "headings", "s")
 
-    def __init__(self, points: np.ndarray, headings: np.ndarray) -> None:
+    def __init__(self, points: np.ndarray, headings: np.ndarray, unwrap: bool = True) -> None:
         self.points = np.asarray(points, dtype=np.float64)
-        self.headings = np.unwrap(np.asarray(headings, dtype=np.float64))
-        steps = np.hypot(*np.diff(self.points, axis=0).T)
-        self.s = np.concatenate([[0.0], np.cumsum(steps)])
+        headings = np.asarray(headings, dtype=np.float64)
+        self.headings = np.unwrap(headings) if unwrap else headings
+        diff = self.points[1:] - self.points[:-1]
+        self.s = np.concatenate([[0.0], np.cumsum(np.sqrt(diff[:, 0] ** 2 + diff[:, 1] ** 2))])
 
     @property
     def length(self) -> float:
@@ -69,7 +71,7 @@ class Path:
             points.extend(zip(cx + radius * np.sin(hs), cy - radius * np.cos(hs)))
             headings.extend(hs)
             x, y, h = points[-1][0], points[-1][1], float(hs[-1])
-        return cls(np.array(points), np.array(headings))
+        return cls(np.array(points), np.array(headings), unwrap=False)
 
     def at(self, s) -> tuple[np.ndarray, np.ndarray]:
         """Positions ``(M, 2)`` and headings ``(M,)`` at arc lengths ``s`` ``(M,)``.
@@ -94,11 +96,11 @@ class Path:
     def offset(self, distance: float) -> Path:
         """The parallel path ``distance`` metres to the left (negative: to the right)."""
         normal = np.stack([-np.sin(self.headings), np.cos(self.headings)], axis=1)
-        return Path(self.points + distance * normal, self.headings)
+        return Path(self.points + distance * normal, self.headings, unwrap=False)
 
     def reversed(self) -> Path:
         """The same curve travelled the other way."""
-        return Path(self.points[::-1], self.headings[::-1] + math.pi)
+        return Path(self.points[::-1], self.headings[::-1] + math.pi, unwrap=False)
 
     def section(self, start: float, end: float) -> Path:
         """The part between arc lengths ``start < end`` (clamped to the path)."""
@@ -107,7 +109,7 @@ class Path:
         ends, end_headings = self.at(np.array([start, end]))
         points = np.concatenate([ends[:1], self.points[inner], ends[1:]])
         headings = np.concatenate([end_headings[:1], self.headings[inner], end_headings[1:]])
-        return Path(points, headings)
+        return Path(points, headings, unwrap=False)
 
     def curvature(self, s: np.ndarray) -> np.ndarray:
         """Signed curvature ``dheading / ds`` at ``s``, piecewise constant between vertices."""
@@ -137,7 +139,7 @@ def concat_paths(paths: list[Path]) -> Path:
         # Keep headings continuous across the joint for interpolation.
         shift = np.round((headings[-1][-1] - path.headings[0]) / (2 * math.pi)) * 2 * math.pi
         headings.append(path.headings[skip:] + shift)
-    return Path(np.concatenate(points), np.concatenate(headings))
+    return Path(np.concatenate(points), np.concatenate(headings), unwrap=False)
 
 
 def strip_polygon(path: Path, left: float, right: float) -> np.ndarray:

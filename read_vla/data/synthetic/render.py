@@ -96,8 +96,9 @@ class Renderer:
         t = np.clip(rows / max(horizon, 1.0), 0.0, 1.0)[:, None]
         sky = (1 - t) * np.array(view.sky_zenith) + t * np.array(view.sky_horizon)
         column = np.where((rows < horizon)[:, None], sky, np.array(view.ground, dtype=np.float64))
-        image = np.broadcast_to(column[:, None, :].astype(np.uint8), (height, width, 3))
-        return Image.fromarray(np.ascontiguousarray(image), "RGB")
+        # One pixel wide, stretched sideways: far cheaper than filling the full array.
+        strip = Image.fromarray(np.ascontiguousarray(column[:, None, :].astype(np.uint8)), "RGB")
+        return strip.resize((width, height), Image.Resampling.NEAREST)
 
     def _polygon(self, draw: ImageDraw.ImageDraw, points3: np.ndarray, colour: Colour) -> None:
         uv = self.camera.clip_project(points3)

@@ -132,11 +132,10 @@ def _road_markings(road: Road, ego_xy: np.ndarray, style: dict, rng, solids: lis
                 solids.append((strip_polygon(section, LINE_WIDTH / 2, -LINE_WIDTH / 2), colour))
 
 
-def _kerbs(world: World, ego_xy: np.ndarray) -> list[np.ndarray]:
+def _kerbs(world: World, sections: list[Path]) -> list[np.ndarray]:
     """Kerb strips just outside the drivable area (map frame)."""
     strips = []
-    for road in world.road_map.roads:
-        section = _visible_section(road.reference, ego_xy) or road.reference
+    for road, section in zip(world.road_map.roads, sections):
         strips.append(strip_polygon(section, road.right_edge, road.right_edge - KERB_WIDTH))
         strips.append(strip_polygon(section, road.left_edge + KERB_WIDTH, road.left_edge))
     junction = world.road_map.junction
@@ -305,38 +304,49 @@ def _signal_solids(world: World, pose) -> list[list[Solid]]:
 
 def _scenery(world: World, rng, pose, urban: bool, drivable_map: list[np.ndarray]) -> list[list[Solid]]:
     """Buildings beside urban roads, trees beside rural ones, never on the drivable area."""
-    objects = []
     roads = world.road_map.roads
     ego_xy = world.road_map.route.at(np.array([world.s[0]]))[0][0]
-    for _ in range(int(rng.integers(4, 12))):
-        road = roads[int(rng.integers(len(roads)))]
-        s_ego = road.reference.project(ego_xy)
-        s = float(np.clip(s_ego + rng.uniform(-10.0, 100.0), 0.0, road.reference.length))
-        side = 1.0 if rng.random() < 0.5 else -1.0
-        if urban:
-            depth, length, height = rng.uniform(6, 14), rng.uniform(8, 20), rng.uniform(5, 18)
-            gap = rng.uniform(4.0, 8.0)
-        else:
-            depth = length = rng.uniform(2.0, 4.0)
-            height, gap = rng.uniform(4.0, 8.0), rng.uniform(3.0, 12.0)
-        edge = road.left_edge if side > 0 else road.right_edge
-        xy, heading = road.reference.at(np.array([s]))
-        normal = np.array([-math.sin(heading[0]), math.cos(heading[0])])
-        center = xy[0] + (edge + side * (gap + depth / 2)) * normal
-        box = np.array([center[0], center[1], heading[0], length, depth])
-        corners = box_corners(box)
-        if points_in_any(np.concatenate([corners, center[None]]), drivable_map).any():
+    count = int(rng.integers(4, 12))
+    which = rng.integers(len(roads), size=count)
+    ahead = rng.uniform(-10.0, 100.0, count)
+    side = np.where(rng.random(count) < 0.5, 1.0, -1.0)
+    if urban:
+        depth, length = rng.uniform(6.0, 14.0, count), rng.uniform(8.0, 20.0, count)
+        height, gap = rng.uniform(5.0, 18.0, count), rng.uniform(4.0, 8.0, count)
+        tone = rng.uniform(120.0, 200.0, count)[:, None] * np.stack(
+            [np.ones(count), rng.uniform(0.8, 1.0, count), rng.uniform(0.7, 0.95, count)], axis=1
+        )
+    else:
+        depth = length = rng.uniform(2.0, 4.0, count)
+        height, gap = rng.uniform(4.0, 8.0, count), rng.uniform(3.0, 12.0, count)
+        tone = np.tile([50.0, 95.0, 45.0], (count, 1))
+    colours = np.clip(tone + rng.normal(0.0, 6.0 if urban else 12.0, (count, 3)), 0, 255).astype(int)
+    boxes = np.zeros((count, 5))
+    for index, road in enumerate(roads):
+        mine = which == index
+        if not mine.any():
             continue
-        local = to_frame(center, pose)
-        lbox = (local[0], local[1], float(heading[0] - pose[2]), float(length), float(depth))
+        s = np.clip(road.reference.project(ego_xy) + ahead[mine], 0.0, road.reference.length)
+        xy, heading = road.reference.at(s)
+        edge = np.where(side[mine] > 0, road.left_edge, road.right_edge)
+        lateral = edge + side[mine] * (gap[mine] + depth[mine] / 2)
+        boxes[mine, :2] = xy + lateral[:, None] * np.stack([-np.sin(heading), np.cos(heading)], axis=1)
+        boxes[mine, 2] = heading
+    boxes[:, 3], boxes[:, 4] = length, depth
+    points = np.concatenate([box_corners(boxes), boxes[:, None, :2]], axis=1)  # (count, 5, 2)
+    clear = ~points_in_any(points.reshape(-1, 2), drivable_map).reshape(count, 5).any(axis=1)
+    local = to_frame(boxes[:, :2], pose)
+    objects = []
+    for index in np.nonzero(clear)[0]:
+        lbox = (float(local[index, 0]), float(local[index, 1]), float(boxes[index, 2] - pose[2]))
+        lbox += (float(length[index]), float(depth[index]))
+        colour = tuple(int(c) for c in colours[index])
+        top = float(height[index])
         if urban:
-            tone = rng.uniform(120, 200)
-            colour = _jitter(rng, (tone, tone * rng.uniform(0.8, 1.0), tone * rng.uniform(0.7, 0.95)), 6)
-            objects.append([Solid(lbox, 0.0, float(height), colour)])
+            objects.append([Solid(lbox, 0.0, top, colour)])
         else:
-            trunk = Solid((lbox[0], lbox[1], lbox[2], 0.35, 0.35), 0.0, 0.4 * float(height), (90, 65, 40))
-            crown = Solid(lbox, 0.35 * float(height), float(height), _jitter(rng, (50, 95, 45), 12))
-            objects.append([trunk, crown])
+            trunk = Solid(lbox[:3] + (0.35, 0.35), 0.0, 0.4 * top, (90, 65, 40))
+            objects.append([trunk, Solid(lbox, 0.35 * top, top, colour)])
     return objects
 
 
@@ -352,11 +362,11 @@ def build_view(world: World, rng: np.random.Generator) -> View:
     def local(points):
         return to_frame(points, pose)
 
-    polygons = [(local(p), style["kerb"]) for p in _kerbs(world, ego_xy)]
+    sections = [_visible_section(road.reference, ego_xy) or road.reference for road in road_map.roads]
+    polygons = [(local(p), style["kerb"]) for p in _kerbs(world, sections)]
     drivable = road_map.drivable_polygons()
     asphalt = style["asphalt"]
-    for road in road_map.roads:
-        section = _visible_section(road.reference, ego_xy) or road.reference
+    for road, section in zip(road_map.roads, sections):
         polygons.append((local(strip_polygon(section, road.left_edge, road.right_edge)), asphalt))
     if road_map.junction is not None:
         polygons.append((local(road_map.junction.outline), asphalt))

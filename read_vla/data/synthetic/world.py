@@ -24,6 +24,7 @@ from .expert import (
     EGO_WIDTH,
     Driver,
     Obstacle,
+    curve_speed_cap,
     drive,
     idm_accel,
     sim_times,
@@ -121,8 +122,8 @@ def sample_world(rng: np.random.Generator, config: SyntheticConfig) -> World:
         if rng.random() < config.stopped_ego_prob
         else driver.desired_speed * float(rng.uniform(0.45, 1.0))
     )
-    kappa = abs(float(route.curvature(np.array([ego_s]))[0]))
-    v0 = min(v0, math.sqrt(driver.lateral_accel / max(kappa, 1e-6)))
+    # A driver near a curve or a turn is already at a speed from which it can take it.
+    v0 = min(v0, float(curve_speed_cap(route, ego_s, driver)[1][0]))
 
     agents: list[Agent] = []
     obstacles: list[Obstacle] = []

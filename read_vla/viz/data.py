@@ -1,0 +1,214 @@
+"""Contact sheets of scene rows: the front image beside a BEV plot of the same scene.
+
+The BEV panel (x forward up the page, y left to the left) shows the drivable area, the
+non-drivable raster, lanes (on-route lanes highlighted), intersections and red-light stop
+zones, the agents' boxes at t = 0 with their future centres, the route, the expert's
+trajectory and the ego's box, so a person can check that picture and geometry agree.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.patches import Polygon
+
+from read_vla.data.schema import decode_row
+from read_vla.field.grid import FieldGrid
+from read_vla.viz.field import save_figure
+
+# NAVSIM's ego box (Chrysler Pacifica), pose at the rear axle.
+EGO_LENGTH, EGO_WIDTH, EGO_REAR_TO_CENTER = 5.176, 2.297, 1.461
+TYPE_COLOURS = {
+    "vehicle": "#1e88e5",
+    "pedestrian": "#e53935",
+    "bicycle": "#8e24aa",
+}
+STATIC_COLOUR = "#fb8c00"
+X_RANGE = (-20.0, 85.0)  # metres shown along x (forward)
+Y_RANGE = (-40.0, 40.0)  # and along y (left)
+
+
+def _corners(box: np.ndarray) -> np.ndarray:
+    """``(4, 2)`` corners of one ``(x, y, heading, length, width)`` box."""
+    x, y, heading, length, width = box
+    c, s = np.cos(heading), np.sin(heading)
+    along = np.array([0.5, -0.5, -0.5, 0.5]) * length
+    across = np.array([0.5, 0.5, -0.5, -0.5]) * width
+    return np.stack([x + along * c - across * s, y + along * s + across * c], axis=1)
+
+
+def _bev(points: np.ndarray) -> np.ndarray:
+    """Ego-frame ``(N, 2)`` points as page coordinates: (-y, x), so left is left and forward is up."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    return np.stack([-points[:, 1], points[:, 0]], axis=1)
+
+
+def _direction_marks(centerline: np.ndarray, spacing: float = 25.0, size: float = 3.0) -> np.ndarray:
+    """``(M, 4)`` arrows ``(x, y, dx, dy)`` every ``spacing`` metres along a lane, inside the view."""
+    if len(centerline) < 2:
+        return np.zeros((0, 4))
+    steps = np.linalg.norm(np.diff(centerline, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(steps)])
+    at = np.arange(spacing / 2, s[-1], spacing)
+    x, y = np.interp(at, s, centerline[:, 0]), np.interp(at, s, centerline[:, 1])
+    ahead = np.minimum(at + 1.0, s[-1])
+    dx, dy = np.interp(ahead, s, centerline[:, 0]) - x, np.interp(ahead, s, centerline[:, 1]) - y
+    norm = np.maximum(np.hypot(dx, dy), 1e-9)
+    inside = (x > X_RANGE[0]) & (x < X_RANGE[1]) & (y > Y_RANGE[0]) & (y < Y_RANGE[1])
+    return np.stack([x, y, size * dx / norm, size * dy / norm], axis=1)[inside]
+
+
+def _draw_bev(ax, row: Mapping, grid: FieldGrid) -> None:
+    ax.set_facecolor("#d7ccc8")
+    for polygon in row["drivable_area"]:
+        ax.add_patch(Polygon(_bev(polygon), closed=True, facecolor="#eeeeee", edgecolor="#9e9e9e", lw=0.6))
+    for polygon in row["intersections"]:
+        ax.add_patch(
+            Polygon(_bev(polygon), closed=True, facecolor="none", edgecolor="#616161", lw=0.8, ls="--")
+        )
+    # The raster, drawn over the polygons: hatched cells are the non-drivable targets.
+    non_drivable = np.asarray(row["non_drivable"], dtype=bool)
+    overlay = np.zeros(non_drivable.shape + (4,))
+    overlay[non_drivable] = (0.35, 0.2, 0.1, 0.28)
+    extent = (-grid.y_max, -grid.y_min, grid.x_min, grid.x_max)
+    # Rows run along +x (up the page), columns along +y (to the left): flip both for imshow.
+    ax.imshow(overlay[::-1, ::-1], extent=extent, origin="upper", interpolation="nearest", zorder=1)
+    ax.add_patch(
+        Polygon(
+            _bev(
+                _corners(
+                    np.array(
+                        [
+                            (grid.x_min + grid.x_max) / 2,
+                            (grid.y_min + grid.y_max) / 2,
+                            0.0,
+                            grid.x_max - grid.x_min,
+                            grid.y_max - grid.y_min,
+                        ]
+                    )
+                )
+            ),
+            closed=True,
+            facecolor="none",
+            edgecolor="#795548",
+            lw=0.6,
+            ls=":",
+            zorder=1,
+        )
+    )
+    arrows = []
+    for lane in row["lanes"]:
+        centerline = np.asarray(lane["centerline"], dtype=np.float64)
+        line = _bev(centerline)
+        if lane["on_route"]:
+            ax.plot(line[:, 0], line[:, 1], color="#43a047", lw=0.9, alpha=0.8, zorder=2)
+        else:
+            ax.plot(line[:, 0], line[:, 1], color="#9e9e9e", lw=0.5, ls="--", zorder=2)
+        arrows.append(_direction_marks(centerline))
+    if arrows:
+        # Small arrows along every lane show its direction of travel.
+        marks = np.concatenate(arrows)
+        if len(marks):
+            start, step = _bev(marks[:, :2]), _bev(marks[:, 2:])
+            ax.quiver(
+                start[:, 0],
+                start[:, 1],
+                step[:, 0],
+                step[:, 1],
+                color="#616161",
+                angles="xy",
+                scale_units="xy",
+                scale=1.0,
+                width=0.004,
+                headwidth=4,
+                zorder=2,
+            )
+    for polygon in row["red_lights"]:
+        ax.add_patch(Polygon(_bev(polygon), closed=True, facecolor="#e53935", alpha=0.6, zorder=3))
+    route = _bev(row["route"])
+    if len(route):
+        ax.plot(route[:, 0], route[:, 1], color="#1565c0", lw=1.2, alpha=0.6, zorder=3, label="route")
+    agents = row["agents"]
+    for boxes, valid, kind in zip(agents["boxes"], agents["valid"], agents["type"]):
+        colour = TYPE_COLOURS.get(kind, STATIC_COLOUR)
+        if valid[0]:
+            ax.add_patch(
+                Polygon(_bev(_corners(boxes[0])), closed=True, facecolor=colour, alpha=0.85, zorder=4)
+            )
+        future = _bev(boxes[1:, :2][valid[1:]])
+        if len(future) and np.ptp(future, axis=0).max() > 0.3:
+            ax.plot(future[:, 0], future[:, 1], color=colour, lw=0.8, marker=".", ms=2.5, zorder=4)
+            ax.add_patch(
+                Polygon(
+                    _bev(_corners(boxes[-1])),
+                    closed=True,
+                    facecolor="none",
+                    edgecolor=colour,
+                    lw=0.6,
+                    ls="--",
+                    zorder=4,
+                )
+            )
+    ego = np.array([EGO_REAR_TO_CENTER, 0.0, 0.0, EGO_LENGTH, EGO_WIDTH])
+    ax.add_patch(Polygon(_bev(_corners(ego)), closed=True, facecolor="#212121", zorder=5))
+    trajectory = np.asarray(row["trajectory"])
+    path = _bev(np.concatenate([np.zeros((1, 2)), trajectory[:, :2]]))
+    ax.plot(path[:, 0], path[:, 1], color="#d81b60", lw=1.4, marker="o", ms=2.8, zorder=6, label="expert")
+    if row.get("has_history"):
+        history = _bev(np.asarray(row["ego_history"])[:, :2])
+        ax.plot(history[:, 0], history[:, 1], color="#d81b60", lw=0.8, marker="x", ms=3, alpha=0.6, zorder=6)
+    ax.set_xlim(-Y_RANGE[1], -Y_RANGE[0])
+    ax.set_ylim(*X_RANGE)
+    ax.set_aspect("equal")
+    ax.set_xticks(np.arange(-40, 41, 20), [f"{-t:g}" for t in np.arange(-40, 41, 20)])
+    ax.tick_params(labelsize=6)
+    ax.set_xlabel("y left (m)", fontsize=6)
+    ax.set_ylabel("x forward (m)", fontsize=6)
+
+
+def contact_sheet(rows: Sequence[Mapping], out_path, overwrite: bool = False, grid: FieldGrid | None = None):
+    """Draw each row as its front image beside its BEV geometry, one scene per line, into a PNG.
+
+    Args:
+        rows: schema rows (as ``make_scene`` returns them or as read back from a dataset).
+        out_path: the image file to write (written atomically).
+        overwrite: replace ``out_path`` if it exists.
+        grid: the grid of the ``non_drivable`` raster; the default ``FieldGrid()``.
+
+    Returns:
+        The path written.
+
+    Raises:
+        ValueError: when ``rows`` is empty.
+        FileExistsError: when ``out_path`` exists and ``overwrite`` is False.
+    """
+    rows = [decode_row(row) for row in rows]
+    if not rows:
+        raise ValueError("contact_sheet needs at least one scene row")
+    grid = grid or FieldGrid()
+    fig = Figure(figsize=(9.0, 3.0 * len(rows)), dpi=110)
+    FigureCanvasAgg(fig)
+    widths = [2.0, 1.0]
+    axes = fig.subplots(len(rows), 2, squeeze=False, gridspec_kw={"width_ratios": widths})
+    for (image_ax, bev_ax), row in zip(axes, rows):
+        image = row["image"]
+        image = image if hasattr(image, "size") and not isinstance(image, np.ndarray) else np.asarray(image)
+        image_ax.imshow(image, interpolation="bilinear")
+        image_ax.set_axis_off()
+        speed = float(np.hypot(*row["ego_velocity"]))
+        accel = float(row["ego_acceleration"][0])
+        image_ax.set_title(
+            f"{row['command']}  |  {speed:.1f} m/s, {accel:+.1f} m/s²  |  {row['token']}",
+            fontsize=8,
+            loc="left",
+        )
+        _draw_bev(bev_ax, row, grid)
+        kinds = ", ".join(
+            f"{k}: {row['agents']['type'].count(k)}" for k in sorted(set(row["agents"]["type"]))
+        )
+        bev_ax.set_title(kinds or "no agents", fontsize=6)
+    fig.tight_layout()
+    return save_figure(fig, out_path, overwrite=overwrite)

@@ -1,0 +1,76 @@
+"""Contact sheets of scenes and the ``read-vla visualize-data`` command."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from read_vla.cli import main
+from read_vla.data.synthetic import make_scene
+from read_vla.viz.data import _bev, _direction_marks, contact_sheet
+
+
+@pytest.fixture(scope="module")
+def rows():
+    return [make_scene(seed) for seed in (1, 2)]
+
+
+def test_contact_sheet_draws_one_line_per_scene(rows, tmp_path):
+    one = contact_sheet(rows[:1], tmp_path / "one.png")
+    two = contact_sheet(rows, tmp_path / "two.png")
+    small, large = Image.open(one), Image.open(two)
+    assert large.size[0] == pytest.approx(small.size[0], rel=0.1)
+    assert large.size[1] > 1.7 * small.size[1]
+    pixels = np.asarray(large.convert("RGB"))
+    assert pixels.std() > 20.0  # images and plots, not a blank page
+    assert not list(tmp_path.glob(".*.tmp"))  # written through a temporary file
+
+
+def test_contact_sheet_refuses_to_overwrite(rows, tmp_path):
+    out = tmp_path / "sheet.png"
+    out.write_bytes(b"keep")
+    with pytest.raises(FileExistsError, match="pass overwrite=True"):
+        contact_sheet(rows[:1], out)
+    assert out.read_bytes() == b"keep"
+    contact_sheet(rows[:1], out, overwrite=True)
+    assert Image.open(out).format == "PNG"
+    with pytest.raises(ValueError, match="at least one scene row"):
+        contact_sheet([], tmp_path / "empty.png")
+
+
+def test_bev_puts_left_on_the_left_and_forward_up():
+    page = _bev(np.array([[10.0, 2.0]]))
+    np.testing.assert_allclose(page, [[-2.0, 10.0]])
+    marks = _direction_marks(np.array([[0.0, 0.0], [100.0, 0.0]]))
+    # Every 25 m from 12.5 m, pointing along +x; the one at 87.5 m is beyond the view.
+    np.testing.assert_allclose(marks, [[12.5, 0.0, 3.0, 0.0], [37.5, 0.0, 3.0, 0.0], [62.5, 0.0, 3.0, 0.0]])
+
+
+def test_cli_draws_synthetic_scenes(tmp_path, capsys):
+    out = tmp_path / "sheet.png"
+    assert main(["visualize-data", "--out", str(out), "--num", "2", "--seed", "5"]) == 0
+    assert out.is_file() and "2 scenes" in capsys.readouterr().out
+    assert main(["visualize-data", "--out", str(out), "--num", "1"]) == 2
+    assert "exists; pass --overwrite" in capsys.readouterr().err
+    assert main(["visualize-data", "--out", str(tmp_path / "x.png"), "--num", "0"]) == 2
+    assert "--num must lie in [1, 50], got 0" in capsys.readouterr().err
+
+
+def test_cli_draws_rows_of_a_built_dataset(tmp_path, capsys):
+    from read_vla.data.builders import build_synthetic
+
+    folder = tmp_path / "data"
+    build_synthetic(folder, num_scenes=10, seed=3, progress=False)
+    out = tmp_path / "sheet.png"
+    assert main(["visualize-data", "--out", str(out), "--data", str(folder), "--num", "3"]) == 0
+    assert "3 scenes" in capsys.readouterr().out
+    args = ["visualize-data", "--out", str(out), "--data", str(folder), "--split", "test", "--overwrite"]
+    assert main(args) == 0
+    assert "1 scenes" in capsys.readouterr().out
+    assert main(args[:-3] + ["--split", "nope", "--overwrite"]) == 2
+    assert "has no split 'nope'; it has train, validation, test" in capsys.readouterr().err
+    assert (
+        main(["visualize-data", "--out", str(out), "--data", str(tmp_path / "missing"), "--overwrite"]) == 2
+    )
+    assert "does not exist" in capsys.readouterr().err

@@ -90,9 +90,174 @@ def _run_visualize_data(args) -> None:
     print(f"wrote {out} ({len(rows)} scenes)")
 
 
+# ---------------------------------------------------------------------------- infer
+MAX_SPEED = 70.0  # m/s (252 km/h): beyond this a speed is a unit mistake, not a scene
+MAX_ACCELERATION = 15.0  # m/s^2 (about 1.5 g)
+PLOT_SUFFIXES = (".png", ".pdf", ".svg")
+
+
+def _add_infer(sub) -> None:
+    p = sub.add_parser(
+        "infer",
+        help="plan a trajectory (and its risk field) from a camera image and a navigation command",
+    )
+    p.add_argument("--model", required=True, help="planner checkpoint directory (save_pretrained or merged)")
+    p.add_argument("--image", required=True, help="front camera image (PNG, JPEG, ...)")
+    # dest differs from "command", which holds the subcommand's name.
+    p.add_argument(
+        "--command",
+        dest="navigation_command",
+        required=True,
+        help="turn left, go straight, turn right or unknown",
+    )
+    p.add_argument("--speed", required=True, help="ego forward speed in m/s")
+    p.add_argument("--accel", default="0", help="ego forward acceleration in m/s^2 (default 0)")
+    p.add_argument("--instruction", default=None, help="extra free-text instruction for the prompt")
+    p.add_argument("--refine", action="store_true", help="refine the plan on the learned field if risky")
+    p.add_argument("--plot", default=None, help="also draw field slices with the proposals (PNG/PDF/SVG)")
+    p.add_argument("--overwrite", action="store_true", help="replace --plot if it exists")
+    p.add_argument("--json", action="store_true", help="print the plan as JSON instead of a table")
+    p.add_argument("--device", default="cpu", help="torch device to run on (default cpu)")
+    p.add_argument("--base", default=None, help="where the base model of an adapter checkpoint lives")
+
+
+def _number(text: str, name: str, low: float, high: float, unit: str) -> float:
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise CLIError(f"{name} must be a number in {unit}, got {text!r}") from None
+    if not math.isfinite(value):
+        raise CLIError(f"{name} must be a finite number in {unit}, got {text!r}")
+    if not low <= value <= high:
+        raise CLIError(f"{name} must lie in [{low:g}, {high:g}] {unit}, got {value:g}")
+    return value
+
+
+def _check_infer_args(args):
+    from pathlib import Path
+
+    from read_vla.conventions import normalize_command
+
+    model = Path(args.model)
+    if not (model / "config.json").is_file():
+        raise CLIError(f"--model {model}: not a planner checkpoint (no config.json)")
+    image = Path(args.image)
+    if not image.is_file():
+        raise CLIError(f"--image {image}: file not found")
+    try:
+        from PIL import Image
+
+        with Image.open(image) as handle:
+            handle.verify()
+    except Exception as error:  # PIL raises many types for unreadable files
+        raise CLIError(f"--image {image}: not a readable image ({type(error).__name__})") from None
+    try:
+        command = normalize_command(args.navigation_command)
+    except ValueError as error:
+        raise CLIError(f"--command: {error}") from None
+    speed = _number(args.speed, "--speed", 0.0, MAX_SPEED, "m/s")
+    accel = _number(args.accel, "--accel", -MAX_ACCELERATION, MAX_ACCELERATION, "m/s^2")
+    plot = None
+    if args.plot is not None:
+        plot = Path(args.plot)
+        if plot.suffix.lower() not in PLOT_SUFFIXES:
+            raise CLIError(f"--plot {plot}: use a {', '.join(PLOT_SUFFIXES)} file name")
+        if plot.exists() and not args.overwrite:
+            raise CLIError(f"--plot {plot} exists; pass --overwrite to replace it")
+    return model, image, command, speed, accel, plot
+
+
+def _plan_table(plan) -> str:
+    best = plan.best_index
+    lines = [
+        f"{plan.command} at {plan.velocity[0]:.1f} m/s (accel {plan.acceleration[0]:.1f} m/s^2): "
+        f"proposal {best} of {len(plan.scores)} (p = {float(plan.scores[best]):.2f}), "
+        f"mean risk {plan.mean_risk:.4f}" + (", refined" if plan.refined else ""),
+        f"{'k':>2} {'t (s)':>6} {'x (m)':>8} {'y (m)':>8} {'heading (rad)':>14} {'risk':>8}",
+    ]
+    rows = zip(plan.times.tolist(), plan.trajectory.tolist(), plan.risk.tolist())
+    for k, (t, pose, risk) in enumerate(rows):
+        lines.append(f"{k:>2} {t:>6.1f} {pose[0]:>8.2f} {pose[1]:>8.2f} {pose[2]:>14.4f} {risk:>8.4f}")
+    return "\n".join(lines)
+
+
+def _run_infer(args) -> None:
+    import json
+
+    model, image, command, speed, accel, plot = _check_infer_args(args)
+    from read_vla.planner import Planner
+
+    try:
+        planner = Planner.from_pretrained(model, device=args.device, base_model_name_or_path=args.base)
+        plan = planner.plan(image, command, speed, accel, instruction=args.instruction, refine=args.refine)
+    except (FileNotFoundError, ValueError) as error:
+        raise CLIError(str(error).splitlines()[0]) from None
+    print(json.dumps(plan.to_dict()) if args.json else _plan_table(plan))
+    if plot is not None:
+        from read_vla.viz.plan import plot_plan
+
+        plot_plan(plan, plot, overwrite=args.overwrite)
+        print(f"wrote {plot}", file=sys.stderr if args.json else sys.stdout)
+
+
+# ---------------------------------------------------------------------------- data
+def _add_visualize_data(sub) -> None:
+    p = sub.add_parser(
+        "visualize-data",
+        help="draw scenes as front image beside BEV geometry (a contact sheet), from a dataset or synthetic",
+    )
+    p.add_argument("--out", required=True, help="PNG file to write")
+    p.add_argument("--data", help="dataset folder a builder wrote (default: fresh synthetic scenes)")
+    p.add_argument("--split", help="split of --data to draw (default: train, else validation, else test)")
+    p.add_argument("--num", type=int, default=6, help="number of scenes to draw (default 6)")
+    p.add_argument("--seed", type=int, default=0, help="first synthetic seed or seed picking --data rows")
+    p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+
+
+def _run_visualize_data(args) -> None:
+    from pathlib import Path
+
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:
+        raise CLIError(f"{out} exists; pass --overwrite to replace it")
+    if not 1 <= args.num <= 50:
+        raise CLIError(f"--num must lie in [1, 50], got {args.num}")
+    if args.seed < 0:
+        raise CLIError(f"--seed must be non-negative, got {args.seed}")
+    if args.data is None:
+        from read_vla.data.synthetic import iter_scenes
+
+        rows = list(iter_scenes(range(args.seed, args.seed + args.num)))
+    else:
+        import numpy as np
+
+        from read_vla.data.io import load_scenes
+
+        try:
+            splits, _ = load_scenes(args.data)
+        except (FileNotFoundError, NotADirectoryError, ValueError) as error:
+            raise CLIError(str(error)) from None
+        split = args.split or next((name for name in ("train", "validation", "test") if name in splits), None)
+        if split not in splits:
+            raise CLIError(f"{args.data} has no split {split!r}; it has {', '.join(splits)}")
+        dataset = splits[split]
+        if len(dataset) == 0:
+            raise CLIError(f"split {split!r} of {args.data} is empty")
+        count = min(args.num, len(dataset))
+        picked = np.random.default_rng(args.seed).choice(len(dataset), size=count, replace=False)
+        rows = [dataset[int(i)] for i in sorted(picked)]
+    from read_vla.viz.data import contact_sheet
+
+    contact_sheet(rows, out, overwrite=args.overwrite)
+    print(f"wrote {out} ({len(rows)} scenes)")
+
+
 # ---------------------------------------------------------------------------- main
 COMMANDS = {
     "field-demo": (_add_field_demo, _run_field_demo),
+    "infer": (_add_infer, _run_infer),
     "visualize-data": (_add_visualize_data, _run_visualize_data),
 }
 

@@ -1,0 +1,134 @@
+"""Planner: image + command in, Plan out; batching, refinement, plotting, input errors."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from read_vla.field import GaussianRiskField
+from read_vla.model import ReadVLAForPlanning
+from read_vla.planner import Plan, Planner
+from read_vla.refine import RefineConfig
+from read_vla.testing import make_tiny_base
+from read_vla.viz.plan import plot_plan
+from tests.model.conftest import one_thread, random_image, small_config  # noqa: F401  (autouse fixture)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    root = tmp_path_factory.mktemp("planner")
+    base = make_tiny_base(root / "base")
+    model = ReadVLAForPlanning.from_base(base, small_config())
+    model.save_pretrained(root / "planner")
+    return root / "planner"
+
+
+@pytest.fixture(scope="module")
+def planner(checkpoint):
+    return Planner.from_pretrained(checkpoint)
+
+
+def test_plan_returns_the_best_scored_proposal_and_its_risk(planner):
+    plan = planner.plan(
+        random_image(0), "left", velocity=5.2, acceleration=0.3, instruction="Mind the cyclist."
+    )
+    M, K = planner.model.config.num_queries, planner.model.config.num_poses
+    assert isinstance(plan, Plan) and plan.command == "turn left"
+    assert plan.velocity == (5.2, 0.0) and plan.acceleration == (0.3, 0.0)
+    assert plan.trajectory.shape == (K, 3) and plan.proposals.shape == (M, K, 3)
+    torch.testing.assert_close(plan.scores.sum(), torch.tensor(1.0))
+    assert plan.best_index == int(plan.scores.argmax())
+    assert torch.equal(plan.trajectory, plan.proposals[plan.best_index])
+    assert not plan.refined and torch.equal(plan.trajectory, plan.initial_trajectory)
+    expected_risk = plan.field.query_trajectory(plan.trajectory[None])[0]
+    torch.testing.assert_close(plan.risk, expected_risk)
+    assert plan.times.tolist() == [0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0]
+    json.dumps(plan.to_dict())  # JSON-ready
+
+
+def test_plan_batch_is_one_forward_and_matches_single_plans(planner):
+    calls = []
+    hook = planner.model.register_forward_hook(lambda *args: calls.append(1))
+    images = [random_image(1), random_image(2), random_image(3)]
+    plans = planner.plan_batch(
+        images,
+        ["turn right", "go straight", "unknown"],
+        [3.0, (8.0, 0.2), 12.0],
+        [0.0, -1.0, 0.5],
+        [None, "Stop at the light.", None],
+    )
+    hook.remove()
+    assert len(calls) == 1 and len(plans) == 3
+    single = planner.plan(images[1], "go straight", (8.0, 0.2), -1.0, instruction="Stop at the light.")
+    torch.testing.assert_close(plans[1].proposals, single.proposals, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(plans[1].field.weight, single.field.weight, atol=1e-4, rtol=1e-4)
+    assert plans[1].velocity == (8.0, 0.2)
+
+
+def _blob_field(grid):
+    """A decoder stand-in: one risky blob 8-11 m ahead on the ego lane, nothing elsewhere."""
+
+    def decode(states):
+        B = states.shape[0]
+        weight = torch.zeros(B, *grid.shape)
+        weight[:, :, 8:11, 7:9] = 1.0
+        sigma = torch.full((B, *grid.shape), 2.0)
+        return GaussianRiskField(grid, weight, sigma, sigma.clone(), 0.25, 3.0)
+
+    return decode
+
+
+def test_refinement_moves_a_risky_plan_off_the_blob(checkpoint, monkeypatch):
+    eager = Planner.from_pretrained(checkpoint, refine_config=RefineConfig(rho=0.01))
+    monkeypatch.setattr(eager.model.field_decoder, "forward", _blob_field(eager.model.config.grid))
+    plan = eager.plan(random_image(4), "go straight", 4.0, refine=True)
+    assert plan.refined
+    initial_risk = plan.field.query_trajectory(plan.initial_trajectory[None])[0]
+    assert plan.mean_risk < float(initial_risk.mean())
+    # Without refine=True the same scene keeps the predicted trajectory.
+    kept = eager.plan(random_image(4), "go straight", 4.0)
+    assert not kept.refined and torch.equal(kept.trajectory, plan.initial_trajectory)
+    # A threshold above the plan's risk leaves it as predicted.
+    lazy = Planner(eager.model, refine_config=RefineConfig(rho=1.0))
+    untouched = lazy.plan(random_image(4), "go straight", 4.0, refine=True)
+    assert not untouched.refined and torch.equal(untouched.trajectory, untouched.initial_trajectory)
+
+
+def test_the_plans_field_supports_gradients(planner):
+    plan = planner.plan(random_image(5), "turn left", 4.0)
+    points = plan.trajectory[None, :, :2].clone().requires_grad_(True)
+    risk = plan.field.query(points, torch.arange(8)[None])
+    risk.sum().backward()
+    assert points.grad is not None and torch.isfinite(points.grad).all()
+
+
+def test_bad_inputs_name_the_scene_and_the_problem(planner, tmp_path):
+    with pytest.raises(ValueError, match="scene 0: unknown command 'sideways'"):
+        planner.plan(random_image(0), "sideways", 3.0)
+    with pytest.raises(
+        ValueError, match=r"scene 0: velocity must be a finite number or a finite \(x, y\) pair"
+    ):
+        planner.plan(random_image(0), "left", float("nan"))
+    with pytest.raises(ValueError, match="does not exist"):
+        planner.plan(tmp_path / "missing.png", "left", 3.0)
+    with pytest.raises(ValueError, match="commands has 1 entries for 2 images"):
+        planner.plan_batch([random_image(0), random_image(1)], ["left"], [1.0, 2.0])
+
+
+def test_plot_plan_draws_the_field_slices_with_every_trajectory(planner, tmp_path):
+    plan = planner.plan(random_image(6), "turn right", 7.0)
+    fig = plot_plan(plan)
+    panels = [ax for ax in fig.axes if ax.get_title().startswith("t = ")]
+    assert [ax.get_title() for ax in panels] == [
+        f"t = {t:.1f} s (slice {k})" for k, t in ((1, 1), (3, 2), (5, 3), (7, 4))
+    ]
+    # Every panel: M proposals, the chosen path and its starred pose.
+    assert all(len(ax.lines) >= plan.proposals.shape[0] + 2 for ax in panels)
+    x_left, x_right = panels[0].get_xlim()
+    assert x_left > x_right  # +y (left) is drawn on the left of the page
+    out = plot_plan(plan, tmp_path / "plan.png")
+    assert out.stat().st_size > 0
+    with pytest.raises(FileExistsError, match="pass overwrite=True"):
+        plot_plan(plan, tmp_path / "plan.png")

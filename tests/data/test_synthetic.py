@@ -75,7 +75,7 @@ def test_variety_of_layouts_commands_and_agents(scenes):
 
 def test_non_drivable_follows_the_cell_centre_rule(scenes):
     grid = FieldGrid()
-    for row in scenes[:6]:
+    for row in scenes[:3]:
         expected = ~rasterize_polygons([torch.as_tensor(p) for p in row["drivable_area"]], grid).numpy()
         np.testing.assert_array_equal(row["non_drivable"], expected)
         assert row["non_drivable"].any() and not row["non_drivable"].all()

@@ -184,14 +184,26 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray, margin: float = 0.0) -> np.ndarr
 
     ``margin`` inflates every box by that many metres on each side before testing.
     """
-    a = a.copy()
-    b = b.copy()
-    a[..., 3:5] += 2 * margin
-    b[..., 3:5] += 2 * margin
-    ca, cb = box_corners(a), box_corners(b)  # (..., 4, 2)
-    separated = np.zeros(np.broadcast_shapes(a.shape[:-1], b.shape[:-1]), dtype=bool)
-    for heading in (a[..., 2], a[..., 2] + math.pi / 2, b[..., 2], b[..., 2] + math.pi / 2):
-        axis = np.stack([np.cos(heading), np.sin(heading)], axis=-1)[..., None, :]  # (..., 1, 2)
+    a, b = np.broadcast_arrays(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64))
+    shape = a.shape[:-1]
+    a, b = a.reshape(-1, 5), b.reshape(-1, 5)
+    # Boxes whose circumscribed circles are apart cannot overlap: test only the rest.
+    reach = 0.5 * np.hypot(a[:, 3], a[:, 4]) + 0.5 * np.hypot(b[:, 3], b[:, 4]) + 2 * margin
+    near = np.hypot(a[:, 0] - b[:, 0], a[:, 1] - b[:, 1]) <= reach
+    out = np.zeros(len(a), dtype=bool)
+    if near.any():
+        out[near] = _separating_axes_overlap(a[near], b[near], margin)
+    return out.reshape(shape)
+
+
+def _separating_axes_overlap(a: np.ndarray, b: np.ndarray, margin: float) -> np.ndarray:
+    a, b = a.copy(), b.copy()
+    a[:, 3:5] += 2 * margin
+    b[:, 3:5] += 2 * margin
+    ca, cb = box_corners(a), box_corners(b)  # (M, 4, 2)
+    separated = np.zeros(len(a), dtype=bool)
+    for heading in (a[:, 2], a[:, 2] + math.pi / 2, b[:, 2], b[:, 2] + math.pi / 2):
+        axis = np.stack([np.cos(heading), np.sin(heading)], axis=-1)[:, None, :]  # (M, 1, 2)
         pa = np.sum(ca * axis, axis=-1)
         pb = np.sum(cb * axis, axis=-1)
         separated |= (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))

@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .expert import EGO_FRONT
-from .geometry import ARC_STEP, Path, concat_paths, strip_polygon
+from .expert import EGO_FRONT, EGO_LENGTH, EGO_REAR_TO_CENTER, EGO_WIDTH
+from .geometry import ARC_STEP, Path, concat_paths, points_in_any, strip_polygon
 
 LAYOUTS = ("straight", "curve", "t_junction", "four_way")
 MANEUVERS = ("left", "straight", "right")
@@ -130,13 +130,40 @@ def _road(rng, config, reference: Path, forward: int, backward: int, speed_limit
     )
 
 
+MAX_LAYOUT_TRIES = 20
+
+
 def sample_road_map(rng: np.random.Generator, config) -> RoadMap:
-    """Sample a layout by ``config.layout_weights`` and the route the ego follows through it."""
+    """Sample a layout by ``config.layout_weights`` and the route the ego follows through it.
+
+    A layout whose route the ego's body cannot follow without a corner leaving the road (a
+    tight turn into a narrow lane with no shoulder) is drawn again: such roads exist, but a
+    car takes them by leaving its lane centre, which this expert does not do.
+    """
     weights = np.asarray(config.layout_weights, dtype=np.float64)
-    layout = LAYOUTS[int(rng.choice(len(LAYOUTS), p=weights / weights.sum()))]
-    if layout in ("straight", "curve"):
-        return _open_road(rng, config, layout)
-    return _intersection(rng, config, layout)
+    for _ in range(MAX_LAYOUT_TRIES):
+        layout = LAYOUTS[int(rng.choice(len(LAYOUTS), p=weights / weights.sum()))]
+        if layout in ("straight", "curve"):
+            road_map = _open_road(rng, config, layout)
+        else:
+            road_map = _intersection(rng, config, layout)
+        if layout == "straight" or _body_fits(road_map):
+            return road_map
+    raise RuntimeError(
+        f"no layout out of {MAX_LAYOUT_TRIES} tries lets the ego follow its route on the road; "
+        "widen SyntheticConfig.lane_width or shoulder_width, or raise curve_radius"
+    )
+
+
+def _body_fits(road_map: RoadMap, ahead: float = 75.0) -> bool:
+    """Whether the ego's box, following the route centreline for ``ahead`` metres, stays on the road."""
+    s = road_map.ego_s + np.arange(-2.0, ahead, 1.0)
+    xy, heading = road_map.route.at(s)
+    c, n = np.cos(heading)[:, None], np.sin(heading)[:, None]
+    along = EGO_REAR_TO_CENTER + EGO_LENGTH * np.array([0.5, -0.5, -0.5, 0.5])
+    across = EGO_WIDTH * np.array([0.5, 0.5, -0.5, -0.5])
+    corners = np.stack([xy[:, :1] + along * c - across * n, xy[:, 1:] + along * n + across * c], axis=-1)
+    return bool(points_in_any(corners.reshape(-1, 2), road_map.drivable_polygons()).all())
 
 
 # ---------------------------------------------------------------------------- open roads

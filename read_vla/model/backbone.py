@@ -123,7 +123,10 @@ def apply_training_mode(backbone, config: ReadVLAConfig):
             trainable_token_indices={"embed_tokens": ids},
             bias="none",
         )
-        backbone = get_peft_model(backbone, peft_config)
+        # Seeded: LoRA's A matrices are random, and from_base should be reproducible.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(config.init_seed)
+            backbone = get_peft_model(backbone, peft_config)
     elif config.llm_training == "frozen":
         with warnings.catch_warnings():
             # peft warns that the LM head tied to the embedding table gets no adapter of its
@@ -137,7 +140,9 @@ def apply_training_mode(backbone, config: ReadVLAConfig):
         unwrap(backbone).model.language_model.requires_grad_(True)
     set_vision_trainable(backbone, config)
     if config.gradient_checkpointing:
-        unwrap(backbone).gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+        unwrap(backbone).activation_checkpointing_enable(
+            activation_checkpointing_kwargs={"use_reentrant": False}
+        )
     return backbone
 
 

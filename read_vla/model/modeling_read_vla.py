@@ -151,18 +151,32 @@ class ReadVLAForPlanning(PreTrainedModel):
         if base_model_name_or_path is not None:
             config.base_model_name_or_path = str(base_model_name_or_path)
         base = config.base_model_name_or_path
-        processor = AutoProcessor.from_pretrained(base, trust_remote_code=trust_remote_code)
         model = backbone_lib.load_qwen3_vl(base, config, trust_remote_code=trust_remote_code)
+        processor = AutoProcessor.from_pretrained(base, trust_remote_code=trust_remote_code)
+        return cls.from_backbone(model, processor, config, statistics=statistics)
+
+    @classmethod
+    def from_backbone(
+        cls, backbone, processor, config: ReadVLAConfig, *, statistics: dict | None = None
+    ) -> ReadVLAForPlanning:
+        """A new planner on an already loaded ``Qwen3VLForConditionalGeneration``.
+
+        ``from_base`` without the loading: adds the placeholder tokens to ``processor``'s
+        tokenizer and rows to ``backbone`` (in place), then wraps it for the training mode.
+        ``config.base_model_name_or_path`` should say where the backbone's weights live, so
+        adapter checkpoints can find them again.
+        """
+        config = ReadVLAConfig(**config.to_diff_dict())
         risk_ids, traj_ids = backbone_lib.add_placeholder_rows(
-            model, processor.tokenizer, config.num_risk_tokens, config.num_queries, config.init_seed
+            backbone, processor.tokenizer, config.num_risk_tokens, config.num_queries, config.init_seed
         )
         config.risk_token_ids = list(risk_ids)
         config.traj_token_ids = list(traj_ids)
-        config.backbone_hidden_size = model.config.text_config.hidden_size
-        config.backbone_vocab_size = model.get_input_embeddings().weight.shape[0]
+        config.backbone_hidden_size = backbone.config.text_config.hidden_size
+        config.backbone_vocab_size = backbone.get_input_embeddings().weight.shape[0]
         config.check()
-        backbone = backbone_lib.apply_training_mode(model, config)
-        planner = cls(config, backbone)
+        wrapped = backbone_lib.apply_training_mode(backbone, config)
+        planner = cls(config, wrapped)
         planner.processor = processor
         if statistics is not None:
             planner.set_statistics(statistics)
@@ -271,9 +285,20 @@ class ReadVLAForPlanning(PreTrainedModel):
         counts["total"] = sum(counts.values())
         return counts
 
-    def gradient_checkpointing_enable(self, gradient_checkpointing_kwargs=None) -> None:
-        kwargs = gradient_checkpointing_kwargs or {"use_reentrant": False}
-        backbone_lib.unwrap(self.backbone).gradient_checkpointing_enable(gradient_checkpointing_kwargs=kwargs)
+    def _backward_compatibility_gradient_checkpointing(self) -> None:
+        # transformers would read config.gradient_checkpointing at construction and then delete
+        # it from the config; here the field is applied to the backbone (and kept) instead.
+        return
+
+    def activation_checkpointing_enable(self, activation_checkpointing_kwargs=None, **kwargs) -> None:
+        """Recompute the backbone's activations in backward (the heads are small)."""
+        kwargs.setdefault(
+            "activation_checkpointing_kwargs", activation_checkpointing_kwargs or {"use_reentrant": False}
+        )
+        backbone_lib.unwrap(self.backbone).activation_checkpointing_enable(**kwargs)
+
+    def gradient_checkpointing_enable(self, gradient_checkpointing_kwargs=None, **kwargs) -> None:
+        self.activation_checkpointing_enable(gradient_checkpointing_kwargs, **kwargs)
 
     def gradient_checkpointing_disable(self) -> None:
         backbone_lib.unwrap(self.backbone).gradient_checkpointing_disable()

@@ -223,3 +223,29 @@ def test_missing_or_reordered_placeholders_fail_with_a_clear_message(tiny_base):
     swapped[0, a], swapped[0, b] = ids[0, b], ids[0, a]
     with pytest.raises(ValueError, match="risk placeholder tokens of input_ids are out of order"):
         model(**dict(batch, input_ids=swapped))
+
+
+def test_gradient_checkpointing_changes_memory_not_results(tiny_base):
+    plain = ReadVLAForPlanning.from_base(tiny_base, small_config())
+    checkpointed = ReadVLAForPlanning.from_base(tiny_base, small_config(gradient_checkpointing=True))
+    assert checkpointed.vision_language_model.language_model.gradient_checkpointing
+    batch = make_batch(plain.processor, plain.config, batch_size=2)
+    losses, grads = [], []
+    for model in (plain, checkpointed):
+        out = _backward(model, batch)
+        losses.append(out.loss.detach())
+        grads.append({n: p.grad.clone() for n, p in model.named_parameters() if p.requires_grad})
+    torch.testing.assert_close(losses[0], losses[1])
+    assert grads[0].keys() == grads[1].keys()
+    for name in grads[0]:
+        torch.testing.assert_close(grads[0][name], grads[1][name], atol=1e-6, rtol=1e-5, msg=name)
+
+
+def test_from_base_is_reproducible_from_the_init_seed(tiny_base):
+    first, second = (ReadVLAForPlanning.from_base(tiny_base, small_config()) for _ in range(2))
+    other = ReadVLAForPlanning.from_base(tiny_base, small_config(init_seed=1))
+    a, b, c = (dict(m.named_parameters()) for m in (first, second, other))
+    assert all(torch.equal(a[name], b[name]) for name in a)
+    changed = [name for name in a if not torch.equal(a[name], c[name])]
+    assert any("lora_A" in n for n in changed) and any("trainable_tokens" in n for n in changed)
+    assert any(n.startswith("field_decoder.") for n in changed)

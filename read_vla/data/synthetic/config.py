@@ -36,6 +36,7 @@ class SyntheticConfig:
 
     # ------------------------------------------------------------------ traffic
     red_light_prob: float = 0.3  # the ego's signal is red at an intersection
+    # A scene has at most one situation the expert reacts to: a lead, a blocker or a crossing.
     lead_prob: float = 0.45  # a vehicle ahead in the ego's lane
     lead_braking_prob: float = 0.3  # that vehicle brakes (1 to 3.5 m/s^2)
     blocker_prob: float = 0.1  # a stopped vehicle or barrier blocks the ego's lane (open roads)
@@ -98,6 +99,12 @@ class SyntheticConfig:
             )
         if self.fillet_radius[0] < 2.0:
             raise ValueError(f"SyntheticConfig.fillet_radius must start at >= 2 m, got {self.fillet_radius}")
+        situations = self.lead_prob + self.blocker_prob + self.crossing_pedestrian_prob
+        if situations > 1.0 + 1e-9:
+            raise ValueError(
+                "SyntheticConfig.lead_prob + blocker_prob + crossing_pedestrian_prob must be <= 1 (a scene has "
+                f"at most one of these situations), got {situations:g}"
+            )
         if self.command_distance <= 0 or self.command_lateral_threshold <= 0:
             raise ValueError(
                 "SyntheticConfig.command_distance and command_lateral_threshold must be positive"

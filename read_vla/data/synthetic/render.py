@@ -1,9 +1,10 @@
 """Drawing a :class:`View` through the pinhole camera: painter's algorithm with PIL.
 
 Ground shapes (roads, kerbs, markings) lie in the plane ``z = 0`` and are drawn in the
-order given, later over earlier. Solids (vehicles, pedestrians, poles) are boxes drawn far
-to near after the ground; each box draws only its faces turned towards the camera, shaded
-by a directional sun plus ambient light. Rendering at ``supersample`` times the resolution
+order given, later over earlier. Objects (vehicles, pedestrians, poles) are drawn far to near
+after the ground; an object is a few boxes (a car's body, then its cabin on top, then its
+lamps) drawn layer by layer, and each box draws only its faces turned towards the camera,
+shaded by a directional sun plus ambient light. Rendering at ``supersample`` times the resolution
 and averaging blocks of pixels anti-aliases thin lane markings.
 """
 
@@ -30,6 +31,9 @@ class Solid:
     z1: float
     colour: Colour
     emissive: bool = False  # lamps: drawn at full colour, unshaded
+    layer: int = 0  # within an object, lower layers first; one layer's solids far to near
+    mount: float | None = None  # direction (from the heading) of the face it sits on: hidden when
+    # that face turns away from the camera (a car's headlights seen from behind)
 
 
 @dataclass
@@ -128,6 +132,20 @@ class Renderer:
         for q in np.nonzero(~front & (depth >= near).any(axis=1))[0]:
             self._polygon(draw, points3[q], colour)
 
+    def _arrange(self, obj: list[Solid]) -> list[Solid]:
+        """An object's solids in drawing order: by layer, far to near within a layer, without
+        those fixed on a face turned away from the camera."""
+        eye = self.camera.position
+        keep = []
+        for index, solid in enumerate(obj):
+            x, y, heading = solid.box[:3]
+            if solid.mount is not None:
+                angle = heading + solid.mount
+                if (eye[0] - x) * math.cos(angle) + (eye[1] - y) * math.sin(angle) <= 0.0:
+                    continue
+            keep.append((solid.layer, -((x - eye[0]) ** 2 + (y - eye[1]) ** 2), index, solid))
+        return [item[-1] for item in sorted(keep)]
+
     def _solids(self, draw: ImageDraw.ImageDraw, solids: list[Solid], view: View) -> None:
         """Draw boxes in order, each face turned towards the camera shaded by the sun."""
         faces, normals = solid_faces(solids)  # (S, 5, 4, 3), (S, 5, 3)
@@ -168,12 +186,10 @@ class Renderer:
             key=lambda obj: -((obj[0].box[0] - eye[0]) ** 2 + (obj[0].box[1] - eye[1]) ** 2),
         )
         # Objects well behind the camera cannot show; the rest go in one batch, far to near.
-        solids = [
-            solid
-            for obj in order
-            if obj[0].box[0] - eye[0] > -2.0 * max(obj[0].box[3], 1.0) - 2.0
-            for solid in obj
-        ]
+        solids = []
+        for obj in order:
+            if obj[0].box[0] - eye[0] > -2.0 * max(obj[0].box[3], 1.0) - 2.0:
+                solids += self._arrange(obj)
         if solids:
             self._solids(draw, solids, view)
         if self.supersample > 1:

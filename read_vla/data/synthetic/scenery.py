@@ -195,51 +195,47 @@ def _offset_box(box, forward: float, left: float, length: float, width: float):
 
 
 def _vehicle_solids(agent: Agent, box, lights: str) -> list[Solid]:
+    """Underbody, body, cabin or cargo box, windows and lamps of a vehicle (layers bottom up)."""
     L, W, H = agent.length, agent.width, agent.height
     colour = agent.colour
     out = [Solid(_offset_box(box, 0.0, 0.0, 0.92 * L, 0.94 * W), 0.0, 0.32, UNDERBODY)]
     if agent.shape in ("car", "suv"):
         body_top = 0.3 + 0.5 * (H - 0.3)
         cabin = 0.55 if agent.shape == "car" else 0.72
-        out.append(Solid(box, 0.3, body_top, colour))
+        out.append(Solid(box, 0.3, body_top, colour, layer=1))
         glass = _mix(colour, WINDOW, 0.7)
-        out.append(Solid(_offset_box(box, -0.06 * L, 0.0, cabin * L, 0.88 * W), body_top, H, glass))
+        out.append(Solid(_offset_box(box, -0.06 * L, 0.0, cabin * L, 0.88 * W), body_top, H, glass, layer=2))
         light_z = (0.55, min(0.8, body_top))
     elif agent.shape == "van":
-        out.append(Solid(box, 0.3, 0.6 * H, colour))
-        out.append(
-            Solid(_offset_box(box, -0.04 * L, 0.0, 0.9 * L, 0.95 * W), 0.6 * H, H, _mix(colour, WINDOW, 0.4))
-        )
+        out.append(Solid(box, 0.3, 0.6 * H, colour, layer=1))
+        upper = _offset_box(box, -0.04 * L, 0.0, 0.9 * L, 0.95 * W)
+        out.append(Solid(upper, 0.6 * H, H, _mix(colour, WINDOW, 0.4), layer=2))
         light_z = (0.6, 0.85)
     elif agent.shape == "truck":
         cab = 2.3
-        out.append(Solid(_offset_box(box, L / 2 - cab / 2, 0.0, cab, W), 0.32, 0.8 * H, colour))
-        out.append(
-            Solid(
-                _offset_box(box, L / 2 - cab / 2 + 0.05, 0.0, cab - 0.3, W + 0.02), 0.55 * H, 0.75 * H, WINDOW
-            )
-        )
-        cargo = _mix(colour, (230, 230, 225), 0.75)
-        out.append(Solid(_offset_box(box, -cab / 2 - 0.1, 0.0, L - cab - 0.2, W), 0.6, H, cargo))
+        # Cab and cargo box stand side by side: one layer, drawn far to near.
+        out.append(Solid(_offset_box(box, L / 2 - cab / 2, 0.0, cab, W), 0.32, 0.8 * H, colour, layer=1))
+        cargo = _offset_box(box, -cab / 2 - 0.1, 0.0, L - cab - 0.2, W)
+        out.append(Solid(cargo, 0.6, H, _mix(colour, (230, 230, 225), 0.75), layer=1))
+        windscreen = _offset_box(box, L / 2 + 0.01, 0.0, 0.04, W - 0.3)
+        out.append(Solid(windscreen, 0.55 * H, 0.75 * H, tuple(int(c) for c in WINDOW), layer=2, mount=0.0))
         light_z = (0.7, 1.0)
     else:  # bus
-        out.append(Solid(box, 0.32, H, colour))
-        out.append(Solid(_offset_box(box, 0.0, 0.0, L - 0.6, W + 0.03), 0.5 * H, 0.82 * H, WINDOW))
+        out.append(Solid(box, 0.32, H, colour, layer=1))
+        band = _offset_box(box, 0.0, 0.0, L - 0.6, W + 0.03)
+        out.append(Solid(band, 0.5 * H, 0.82 * H, tuple(int(c) for c in WINDOW), layer=2))
         light_z = (0.7, 1.0)
     lit = {"brake": (255, 35, 30), "hazard": (255, 160, 20)}.get(lights)
     tail = lit or (110, 25, 25)
+    front = lit if lights == "hazard" else (235, 235, 215)
     for side in (-1.0, 1.0):
         lamp = _offset_box(box, -L / 2 - 0.02, side * (W / 2 - 0.22), 0.06, 0.32)
-        out.append(Solid(lamp, light_z[0], light_z[1], tail, emissive=lit is not None))
+        out.append(
+            Solid(lamp, light_z[0], light_z[1], tail, emissive=lit is not None, layer=3, mount=math.pi)
+        )
         head = _offset_box(box, L / 2 + 0.02, side * (W / 2 - 0.25), 0.06, 0.32)
         out.append(
-            Solid(
-                head,
-                light_z[0],
-                light_z[1],
-                (235, 235, 215) if lights != "hazard" else lit,
-                emissive=lights == "hazard",
-            )
+            Solid(head, light_z[0], light_z[1], front, emissive=lights == "hazard", layer=3, mount=0.0)
         )
     return out
 
@@ -249,8 +245,8 @@ def _person_solids(agent: Agent, box, rng) -> list[Solid]:
     skin = SKIN[int(rng.integers(len(SKIN)))]
     if agent.kind == "bicycle":
         frame = Solid(_offset_box(box, 0.0, 0.0, agent.length, 0.12), 0.05, 0.95, (35, 35, 40))
-        torso = Solid(_offset_box(box, -0.1, 0.0, 0.42, 0.45), 0.95, H - 0.25, agent.colour)
-        head = Solid(_offset_box(box, 0.0, 0.0, 0.22, 0.2), H - 0.25, H, skin)
+        torso = Solid(_offset_box(box, -0.1, 0.0, 0.42, 0.45), 0.95, H - 0.25, agent.colour, layer=1)
+        head = Solid(_offset_box(box, 0.0, 0.0, 0.22, 0.2), H - 0.25, H, skin, layer=2)
         return [frame, torso, head]
     legs = Solid(
         _offset_box(box, 0.0, 0.0, 0.8 * agent.length, 0.7 * agent.width), 0.0, 0.47 * H, (40, 45, 60)
@@ -265,8 +261,8 @@ def _person_solids(agent: Agent, box, rng) -> list[Solid]:
 def _static_solids(agent: Agent, box) -> list[Solid]:
     if agent.shape == "cone":
         base = Solid(box, 0.0, 0.05, (200, 90, 20))
-        body = Solid(_offset_box(box, 0.0, 0.0, 0.26, 0.26), 0.05, agent.height, (240, 110, 25))
-        band = Solid(_offset_box(box, 0.0, 0.0, 0.28, 0.28), 0.35, 0.48, (240, 240, 240))
+        body = Solid(_offset_box(box, 0.0, 0.0, 0.26, 0.26), 0.05, agent.height, (240, 110, 25), layer=1)
+        band = Solid(_offset_box(box, 0.0, 0.0, 0.28, 0.28), 0.35, 0.48, (240, 240, 240), layer=2)
         return [base, body, band]
     body = Solid(box, 0.0, agent.height, (215, 70, 30))
     band = Solid(
@@ -274,6 +270,7 @@ def _static_solids(agent: Agent, box) -> list[Solid]:
         0.55 * agent.height,
         0.8 * agent.height,
         (240, 240, 240),
+        layer=1,
     )
     return [body, band]
 
@@ -289,7 +286,7 @@ def _signal_solids(world: World, pose) -> list[list[Solid]]:
     if span > 0.5:
         mid = 0.5 * (light + pole)
         angle = math.atan2(light[1] - pole[1], light[0] - pole[0])
-        objects[0].append(Solid((mid[0], mid[1], angle, span, 0.12), 5.5, 5.62, dark))
+        objects[0].append(Solid((mid[0], mid[1], angle, span, 0.12), 5.5, 5.62, dark, layer=1))
     red = world.red_light
     head = [Solid((light[0], light[1], heading, 0.45, 0.55), 4.3, 5.6, (25, 25, 25))]
     for lit, z, on, off in (
@@ -297,7 +294,8 @@ def _signal_solids(world: World, pose) -> list[list[Solid]]:
         (not red, 4.45, (60, 255, 120), (20, 60, 30)),
     ):
         lamp = (light[0] - 0.25 * math.cos(heading), light[1] - 0.25 * math.sin(heading), heading, 0.05, 0.42)
-        head.append(Solid(lamp, z, z + 0.42, on if lit else off, emissive=lit))
+        # The lamps face the approach (the head's rear face, seen from the ego's side).
+        head.append(Solid(lamp, z, z + 0.42, on if lit else off, emissive=lit, layer=1, mount=math.pi))
     objects.append(head)
     return objects
 
@@ -346,7 +344,7 @@ def _scenery(world: World, rng, pose, urban: bool, drivable_map: list[np.ndarray
             objects.append([Solid(lbox, 0.0, top, colour)])
         else:
             trunk = Solid(lbox[:3] + (0.35, 0.35), 0.0, 0.4 * top, (90, 65, 40))
-            objects.append([trunk, Solid(lbox, 0.35 * top, top, colour)])
+            objects.append([trunk, Solid(lbox, 0.35 * top, top, colour, layer=1)])
     return objects
 
 

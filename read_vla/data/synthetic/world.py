@@ -205,12 +205,14 @@ def sample_world(rng: np.random.Generator, config: SyntheticConfig) -> World:
     nearest = min([s - ego_front for s in stops] + [math.inf])
     if v0 > stop_speed(nearest - 0.5, COMFORT_STOP):
         v0 = stop_speed(nearest - 0.5, COMFORT_STOP)
-    for _ in range(12):  # start no harder than 3.5 m/s^2 of braking behind what it follows
-        target = v0
-        a0 = idm_accel(v0, max(target, driver.desired_speed), math.inf, 0.0, driver)
-        for obstacle in obstacles:
-            gap = obstacle.rear[0] - ego_front
-            a0 = min(a0, idm_accel(v0, driver.desired_speed, gap, obstacle.speed[0], driver))
+    for _ in range(12):  # start braking no harder than 3.5 m/s^2 behind what it follows
+        a0 = min(
+            [
+                idm_accel(v0, driver.desired_speed, o.rear[0] - ego_front, o.speed[0], driver)
+                for o in obstacles
+            ]
+            + [math.inf]
+        )
         if a0 >= -3.5 or v0 == 0.0:
             break
         v0 = 0.0 if v0 < 0.5 else 0.8 * v0
@@ -248,24 +250,20 @@ def _lead(rng, road_map: RoadMap, driver: Driver, red_light, times) -> Agent:
             lead.speed, lead.accel = min(lead.speed, 6.0), min(lead.accel, 0.0)
         to_line = road_map.stop_s - 0.5 - front
         if red_light and to_line > 0.0 and lead.speed > 0.0:
-            if lead.speed <= stop_speed(to_line, 4.0):
-                lead.stop_distance = to_line
-            else:
-                lead.speed = 0.0 if to_line < 3.0 else stop_speed(to_line, 3.0)
-                lead.stop_distance = to_line if lead.speed > 0 else None
+            # It stops at the line; one sampled too fast for that was braking already.
+            lead.speed = min(lead.speed, stop_speed(to_line, 4.0))
+            lead.stop_distance = to_line
     return lead
 
 
 def _crossing_pedestrian(rng, road_map: RoadMap, ego_front: float):
     """A pedestrian crossing the route ahead: ``(agent, route arc length, zebra or None)``."""
     route, junction = road_map.route, road_map.junction
-    if junction is not None:
+    if junction is not None:  # on the crosswalk of the approach or of the exit
         s_in, s_out = road_map.junction_span
         s_cross = s_in - 2.0 if rng.random() < 0.5 else s_out + 2.0
-        zebra = None
     else:
         s_cross = ego_front + float(rng.uniform(10.0, 45.0))
-        zebra = True
     s0, s1, road, direction, offset = route_segment(road_map, s_cross)
     if road is None:
         return None
@@ -281,15 +279,11 @@ def _crossing_pedestrian(rng, road_map: RoadMap, ego_front: float):
     # Start anywhere from the kerb's far side up to a metre past the ego's lane centre.
     pedestrian.s0 = float(rng.uniform(2.5, near + 4.0 + 1.0))
     pedestrian.speed = float(rng.uniform(0.8, 1.8))
-    if zebra:
-        zebra = (
-            Crosswalk(xy[0], float(heading[0]) + math.pi / 2, d_left + d_right)
-            if rng.random() < 0.7
-            else None
-        )
-        if zebra is not None:
-            # A painted crossing is centred on the road, not on the ego's lane.
-            zebra.center = xy[0] + 0.5 * (d_left - d_right) * normal
+    zebra = None
+    if junction is None and rng.random() < 0.7:
+        # A painted mid-block crossing, centred on the road rather than on the ego's lane.
+        center = xy[0] + 0.5 * (d_left - d_right) * normal
+        zebra = Crosswalk(center, float(heading[0]) + math.pi / 2, d_left + d_right)
     return pedestrian, s_cross, zebra
 
 

@@ -317,20 +317,22 @@ def representation_sigma(
     return min(max(config.cell_sigma * grid.resolution, sigma_min), sigma_max)
 
 
-def _lattice_kernel(sigma: float, resolution: float) -> torch.Tensor:
-    """``(2r+1,)`` 1-D normalised Gaussian sampled at cell offsets, cut where below 1e-12 of its peak."""
-    radius = max(1, int(math.ceil(7.5 * sigma / resolution)))
-    offsets = torch.arange(-radius, radius + 1, dtype=torch.float64) * resolution
-    return torch.exp(-0.5 * (offsets / sigma) ** 2) / (math.sqrt(2.0 * math.pi) * sigma)
+def _lattice_matrix(count: int, sigma: float, resolution: float, device) -> torch.Tensor:
+    """``(count, count)``: the 1-D normalised Gaussian between every pair of cell centres on one axis."""
+    offsets = torch.arange(count, device=device, dtype=torch.float64) * resolution
+    distance = offsets[:, None] - offsets[None, :]
+    matrix = torch.exp(-0.5 * (distance / sigma) ** 2) / (math.sqrt(2.0 * math.pi) * sigma)
+    return matrix.to(torch.float32)
 
 
 def fit_weights(values: torch.Tensor, grid: FieldGrid, sigma: float, steps: int = 20) -> torch.Tensor:
     """Weights in ``[0, 1]`` whose Gaussian sum (uniform scale ``sigma``) reproduces ``values``.
 
     Starts from ``values * resolution^2`` and runs ``steps`` projected Van Cittert iterations
-    ``w <- clip(w + resolution^2 (values - K * w), 0, 1)`` with ``K * w`` the exact Gaussian
-    sum at the cell centres (a separable convolution; cells outside the grid do not exist,
-    hence zero padding). See the module docstring for the accuracy this reaches.
+    ``w <- clip(w + resolution^2 (values - K * w), 0, 1)``, with ``K * w = Gx w Gy`` the exact
+    Gaussian sum at the cell centres (``Gx``, ``Gy`` the 1-D Gaussians between all rows and
+    all columns; the axis-aligned Gaussian factorises). See the module docstring for the
+    accuracy this reaches.
 
     Args:
         values: ``(B, T, H, W)`` target field values at the cell centres.
@@ -341,18 +343,16 @@ def fit_weights(values: torch.Tensor, grid: FieldGrid, sigma: float, steps: int 
     Returns:
         ``(B, T, H, W)`` float32 weights.
     """
-    B, T, H, W = values.shape
+    _, _, H, W = values.shape
     area = grid.resolution**2
-    kernel = _lattice_kernel(sigma, grid.resolution).to(device=values.device, dtype=torch.float32)
-    r = (kernel.numel() - 1) // 2
-    kx = kernel.reshape(1, 1, -1, 1)
-    ky = kernel.reshape(1, 1, 1, -1)
-    target = values.reshape(B * T, 1, H, W).to(torch.float32)
+    rows = _lattice_matrix(H, sigma, grid.resolution, values.device)  # (H, H)
+    cols = _lattice_matrix(W, sigma, grid.resolution, values.device)  # (W, W)
+    target = values.to(torch.float32)
     weight = (target * area).clamp(0.0, 1.0)
     for _ in range(steps):
-        lattice = F.conv2d(F.conv2d(weight, kx, padding=(r, 0)), ky, padding=(0, r))
+        lattice = rows @ weight @ cols  # (B, T, H, W): the field of `weight` at every cell centre
         weight = (weight + area * (target - lattice)).clamp(0.0, 1.0)
-    return weight.reshape(B, T, H, W)
+    return weight
 
 
 def rule_based_parameters(

@@ -34,7 +34,7 @@ def _run_field_demo(args) -> None:
         raise CLIError(f"{out} exists; pass --overwrite to replace it")
     from read_vla.viz.field import field_demo
 
-    field_demo(out)
+    field_demo(out, overwrite=args.overwrite)
     print(f"wrote {out}")
 
 

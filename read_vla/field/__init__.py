@@ -17,6 +17,7 @@ from .losses import (
     sparsity_loss,
     turn_weights,
 )
+from .rule_based import RuleBasedFieldConfig, rule_based_field, rule_based_parameters, rule_based_values
 from .targets import (
     constant_velocity_rollout,
     kinematic_residuals,
@@ -45,6 +46,10 @@ __all__ = [
     "rasterize_boxes",
     "rasterize_polygons",
     "residual_scales",
+    "RuleBasedFieldConfig",
+    "rule_based_field",
+    "rule_based_parameters",
+    "rule_based_values",
     "sparsity_loss",
     "truncation_radius",
     "turn_weights",

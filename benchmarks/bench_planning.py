@@ -24,8 +24,9 @@ Usage::
     .venv/bin/python benchmarks/bench_planning.py --shape tiny --repeats 5
     .venv/bin/python benchmarks/bench_planning.py --shape 2b --shape-file ../shared/qwen3_vl_2b_shape.json
 
-Timings are medians of ``--repeats`` runs after one warm-up, on however many threads torch
-uses (``--threads``); on a machine shared with other jobs they vary from run to run.
+The three measures run round-robin ``--repeats`` times after one warm-up each; times are
+medians and ratios are medians of the per-round ratios, so each ratio compares runs made
+under the same machine load. Absolute times still vary on a machine shared with other jobs.
 """
 
 from __future__ import annotations
@@ -58,15 +59,21 @@ def peak_rss_gib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
-def timed(fn, repeats: int) -> float:
-    """Median wall time of ``fn()`` over ``repeats`` runs, after one warm-up run."""
-    fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
+def interleaved(measures: dict, repeats: int) -> dict[str, list[float]]:
+    """Wall times of each measure, run round-robin ``repeats`` times after one warm-up each.
+
+    Interleaving makes every round see the same machine load, so per-round ratios stay
+    meaningful on a machine shared with other jobs.
+    """
+    for fn in measures.values():
         fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    times = {name: [] for name in measures}
+    for _ in range(repeats):
+        for name, fn in measures.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - start)
+    return times
 
 
 # ---------------------------------------------------------------------------- backbones
@@ -167,23 +174,22 @@ def run_shape(name: str, planner, batch: dict, text: dict, repeats: int, train_s
     backbone = unwrap(planner.backbone)  # LoRA layers stay injected: the same weights everywhere
     planner.eval()
     tokens = batch["input_ids"].shape[1]
+    plan_inputs = ("input_ids", "attention_mask", "mm_token_type_ids", "pixel_values", "image_grid_thw")
+    prefill_batch = {k: batch[k] for k in plan_inputs}
     with torch.no_grad():
-        plan = timed(lambda: planner(**batch), repeats)
-        plan_batch = {
-            k: batch[k]
-            for k in ("input_ids", "attention_mask", "mm_token_type_ids", "pixel_values", "image_grid_thw")
-        }
-        prefill = timed(lambda: backbone(**plan_batch, logits_to_keep=1, use_cache=False), repeats)
-        decode = timed(
-            lambda: backbone.generate(
+        times = interleaved(
+            {
+                "plan": lambda: planner(**batch),
+                "prefill": lambda: backbone(**prefill_batch, logits_to_keep=1, use_cache=False),
                 # min_new_tokens: exactly NEW_TOKENS tokens, whatever the random weights emit.
-                **text,
-                max_new_tokens=NEW_TOKENS,
-                min_new_tokens=NEW_TOKENS,
-                do_sample=False,
-            ),
-            max(1, repeats // 2),
+                "decode": lambda: backbone.generate(
+                    **text, max_new_tokens=NEW_TOKENS, min_new_tokens=NEW_TOKENS, do_sample=False
+                ),
+            },
+            repeats,
         )
+    plan, prefill, decode = (statistics.median(times[k]) for k in ("plan", "prefill", "decode"))
+    rounds = list(zip(times["plan"], times["prefill"], times["decode"]))
     memory_plan = peak_rss_gib()
     result = {
         "shape": name,
@@ -193,8 +199,9 @@ def run_shape(name: str, planner, batch: dict, text: dict, repeats: int, train_s
         "plan_s": plan,
         "prefill_s": prefill,
         "decode_s": decode,
-        "plan_over_prefill": plan / prefill,
-        "decode_over_plan": decode / plan,
+        # Medians of the per-round ratios (each round ran all three back to back).
+        "plan_over_prefill": statistics.median(p / q for p, q, _ in rounds),
+        "decode_over_plan": statistics.median(d / p for p, _, d in rounds),
         "trainable": planner.trainable_parameter_counts(),
         "total_parameters": sum(p.numel() for p in planner.parameters()),
         "peak_rss_after_planning_gib": memory_plan,

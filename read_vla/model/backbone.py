@@ -93,8 +93,8 @@ def add_placeholder_rows(backbone, tokenizer, num_risk: int, num_queries: int, s
         mean, spread = existing.mean(dim=0), existing.std(dim=0)
         generator = torch.Generator().manual_seed(seed)
         ids = risk_ids + traj_ids
-        noise = torch.randn(len(ids), weight.shape[1], generator=generator)
-        weight[torch.tensor(ids)] = (mean + spread * noise).to(weight.dtype)
+        noise = torch.randn(len(ids), weight.shape[1], generator=generator).to(weight.device)
+        weight[torch.tensor(ids, device=weight.device)] = (mean + spread * noise).to(weight.dtype)
     return risk_ids, traj_ids
 
 

@@ -198,7 +198,8 @@ class ReadVLAForPlanning(PreTrainedModel):
             base_model_name_or_path: where the base model lives, overriding the path recorded
                 in the config (adapter checkpoints only; e.g. a local copy of the hub model).
             is_trainable: keep the training mode's trainable weights trainable (resume);
-                otherwise every weight is frozen and the model is in eval mode.
+                otherwise every weight is frozen and the model is in eval mode. A merged
+                export loaded this way in ``lora`` mode gets fresh adapters on the merged weights.
             trust_remote_code: passed to transformers; never needed for Qwen3-VL.
         """
         return checkpoint.load(

@@ -3,22 +3,33 @@
 ``R(x, y, t_k) = sum_ij w_ijk G_ijk(x, y)`` with ``G_ijk`` the normalised axis-aligned 2-D
 Gaussian centred on cell ``(i, j)`` with scales ``(sigma_x, sigma_y)``.
 
-Fast path and its truncation bound
-----------------------------------
-Every Gaussian is evaluated **exactly along y** (all ``W`` columns) and cut off along x at
-``r`` rows from its centre. Write ``s = sigma_max / resolution``. At any point the field is
-at least the peak ``w / (2 pi sigma_x sigma_y)`` of every single source (all terms are
-non-negative and each source's centre is a grid cell), so the dropped mass satisfies
+Fast path and its truncation bounds
+-----------------------------------
+Grid sampling evaluates every Gaussian **exactly along y** (all ``W`` columns) and cuts it
+off along x at ``r`` rows from its centre. Write ``s = sigma_x,max / resolution`` for the
+widest x-scale present. Every source of row ``i`` contributes to target ``(p, q)`` at most
+``exp(-(p - i)^2 / (2 s^2))`` times what it contributes to ``(i, q)``, and the sources of row
+``i`` together contribute at most ``C(i, q) <= max C`` there (all terms are non-negative).
+Summing over the dropped rows ``|p - i| > r``:
 
-    |R_fast - R| / max R  <=  E(r) = 2 * sum_{n>=0} exp(-(r + 1/2 + n)^2 / (2 s^2)) * (1 + sqrt(2 pi) s)
+    |C_fast - C| / max C  <=  E_grid(r) = 2 * sum_{n > r} exp(-n^2 / (2 s^2)).
 
-(the first factor bounds the sum of the x-profiles beyond ``r + 1/2`` cells, the second
-bounds the sum of a unit-peak y-profile over all columns). ``truncation_radius`` returns the
-smallest ``r`` with ``E(r) <= tolerance``; the default ``tolerance = 5e-5`` gives ``r = 15``
-for ``sigma = 3 m`` on a 1 m grid, half the 1e-4 the tests demand. ``s`` is the widest sigma
-actually present (checked on construction), so a field of narrow Gaussians gets a smaller
-radius for the same guarantee. Point queries cut a square ``(2r+1)^2`` window instead; the
-dropped set is the union of the two one-axis tails, so their bound is ``2 E(r)``.
+Point queries sum a square ``(2r+1)^2`` window of cells around the point's nearest cell.
+With ``s`` the widest sigma on either axis, the dropped cells lie at least ``r + 1/2`` cells
+away along x or along y; each source is at most its own peak ``w / (2 pi sigma_x sigma_y)``,
+which is at most ``max C`` (attained at its own centre, a grid cell), times its decay, so
+
+    |R_fast - R| / max C  <=  E_query(r) = 2 * [2 sum_{n >= 0} exp(-(r + 1/2 + n)^2 / (2 s^2))]
+                                           * (1 + sqrt(2 pi) s)
+
+(the bracket bounds the decay summed over the dropped rows, the last factor the unit-peak
+profile summed over all columns; the leading 2 takes the union of the two axes).
+``truncation_radius`` returns the smallest ``r`` whose bound is at most ``tolerance``; the
+default ``tolerance = 5e-5`` (half the 1e-4 the tests demand) gives ``r = 13`` for grid
+sampling and ``r = 16`` for queries at ``sigma = 3 m`` on a 1 m grid. Exponents are capped at
+30 (see ``_MAX_EXPONENT``), which adds at most ``H W exp(-30) < 1e-9`` to either bound. Since
+``s`` is the widest sigma actually present (checked on construction), a field of narrow
+Gaussians gets a smaller radius for the same guarantee.
 
 Grid sampling is then one batched matrix product per source row: for source row ``i`` the
 ``(2r+1, W)`` matrix of weighted x-profiles times the ``(W, W)`` matrix of y-profiles gives
@@ -40,24 +51,30 @@ _SQRT_2PI = math.sqrt(2.0 * math.pi)
 
 
 # ---------------------------------------------------------------------------- the bound
-def truncation_bound(radius: int, sigma_max: float, resolution: float, axes: int = 1) -> float:
-    """``axes * E(r)``: bound on the relative error of cutting every Gaussian at ``radius`` cells.
+def truncation_bound(radius: int, sigma: float, resolution: float, window: bool = False) -> float:
+    """Bound on the error of the cut-off relative to the field's maximum (module docstring).
 
-    ``axes=1`` for a cut along x only (grid sampling), ``axes=2`` for a square window
-    (point queries): the dropped set is then the union of the two one-axis tails.
+    Args:
+        radius: cut-off radius ``r`` in cells.
+        sigma: the widest Gaussian scale in metres (along x for grid sampling, on either
+            axis for a query window).
+        resolution: cell size in metres.
+        window: ``False`` for grid sampling (``E_grid``), ``True`` for point queries (``E_query``).
     """
-    s = sigma_max / resolution
+    s = sigma / resolution
+    if not window:
+        return 2.0 * sum(math.exp(-((radius + n) ** 2) / (2.0 * s * s)) for n in range(1, 400))
     tail = sum(math.exp(-((radius + 0.5 + n) ** 2) / (2.0 * s * s)) for n in range(0, 400))
-    return axes * 2.0 * tail * (1.0 + _SQRT_2PI * s)
+    return 2.0 * (2.0 * tail) * (1.0 + _SQRT_2PI * s)
 
 
-@lru_cache(maxsize=64)
-def truncation_radius(sigma_max: float, resolution: float, tolerance: float = 5e-5, axes: int = 1) -> int:
-    """Smallest radius ``r`` (cells) whose truncation bound is at most ``tolerance``."""
+@lru_cache(maxsize=256)
+def truncation_radius(sigma: float, resolution: float, tolerance: float = 5e-5, window: bool = False) -> int:
+    """Smallest radius ``r`` (cells) whose ``truncation_bound`` is at most ``tolerance``."""
     if tolerance <= 0:
         raise ValueError(f"tolerance must be positive, got {tolerance}")
     radius = 0
-    while truncation_bound(radius, sigma_max, resolution, axes) > tolerance:
+    while truncation_bound(radius, sigma, resolution, window) > tolerance:
         radius += 1
     return radius
 
@@ -91,6 +108,12 @@ def _check_range(name: str, tensor: torch.Tensor, low: float, high: float, slack
     if lo < low - slack or hi > high + slack:
         raise ValueError(f"{name} must lie in [{low}, {high}], got values in [{lo:.6g}, {hi:.6g}]")
     return hi
+
+
+def _clamp_straight_through(tensor: torch.Tensor, low: float, high: float) -> torch.Tensor:
+    if not tensor.requires_grad:
+        return tensor.clamp(low, high)
+    return tensor + (tensor.clamp(low, high) - tensor).detach()
 
 
 # ---------------------------------------------------------------------------- grid sampling
@@ -162,7 +185,7 @@ def _chunk_backward(weight, sigma_x, sigma_y, grad, radius: int, resolution: flo
     g_scale = (g_a * px.transpose(2, 3)).sum(dim=2)  # (n, H, W)
     dpx = px * row_offsets * (arg_x < _MAX_EXPONENT)  # (n, H, W, D)
     g_inv_x = -(g_a.transpose(2, 3) * dpx).sum(dim=-1) * scale  # (n, H, W)
-    g_weight = g_scale * norm * keep
+    g_weight = g_scale * norm  # Eq. (2) is linear in w: d/dw = G, also where w is 0
     g_sigma_x = -g_scale * scale / sigma_x - g_inv_x / sigma_x**3
     g_sigma_y = -g_scale * scale / sigma_y - g_inv_y / sigma_y**3
     return g_weight, g_sigma_x, g_sigma_y
@@ -219,9 +242,10 @@ def _query_window(points, slice_index, weight, sigma_x, sigma_y, grid: FieldGrid
     Args: points ``(B, n, 2)``, slice_index ``(B, n)``, parameters ``(B, T, H, W)``.
 
     Returns:
-        ``(w, sx, sy, dx, dy, g, flat)``: window tensors ``(B, n, D, D)`` (``w`` zero outside
-        the grid), offsets point minus centre, unit-weight Gaussian values ``g`` with the
-        exponent capped, and the flat index of each window cell into ``(B, T, H, W)``.
+        ``(w, sx, sy, dx, dy, g, capped, flat, inside)``: window tensors ``(B, n, D, D)``
+        (``w`` zero outside the grid), offsets point minus centre, unit-weight Gaussian
+        values ``g`` with the exponent capped, where it was capped, the flat index of each
+        window cell into ``(B, T, H, W)`` and whether the cell lies on the grid.
     """
     B, T, H, W = weight.shape
     res = grid.resolution
@@ -246,7 +270,7 @@ def _query_window(points, slice_index, weight, sigma_x, sigma_y, grid: FieldGrid
     exponent = 0.5 * ((dx / sx) ** 2 + (dy / sy) ** 2)
     capped = exponent >= _MAX_EXPONENT
     g = torch.exp(-exponent.clamp(max=_MAX_EXPONENT)) / (2.0 * math.pi * sx * sy)
-    return w, sx, sy, dx, dy, g, capped, flat
+    return w, sx, sy, dx, dy, g, capped, flat, inside
 
 
 class _Query(torch.autograd.Function):
@@ -265,7 +289,7 @@ class _Query(torch.autograd.Function):
         ctx.chunk = chunk
         out = []
         for s in range(0, N, chunk):
-            w, *_, g, _, _ = _query_window(
+            w, *_, g, _, _, _ = _query_window(
                 points[:, s : s + chunk],
                 slice_index[:, s : s + chunk],
                 weight,
@@ -289,7 +313,7 @@ class _Query(torch.autograd.Function):
         g_sy = torch.zeros_like(sigma_y).reshape(-1) if need_sy else None
         for s in range(0, N, ctx.chunk):
             part = slice(s, s + ctx.chunk)
-            w, sx, sy, dx, dy, g, capped, flat = _query_window(
+            w, sx, sy, dx, dy, g, capped, flat, inside = _query_window(
                 points[:, part], slice_index[:, part], weight, sigma_x, sigma_y, ctx.grid, ctx.radius
             )
             upstream = grad[:, part, None, None]  # (B, n, 1, 1)
@@ -298,8 +322,7 @@ class _Query(torch.autograd.Function):
             if need_points:
                 g_points[:, part, 0] -= (wg * live * dx / sx**2).sum(dim=(-2, -1))
                 g_points[:, part, 1] -= (wg * live * dy / sy**2).sum(dim=(-2, -1))
-            inside = w > 0
-            if need_w:
+            if need_w:  # Eq. (2) is linear in w: d/dw = G on every grid cell, also where w is 0
                 g_w.index_add_(0, flat.reshape(-1), (g * upstream * inside).reshape(-1))
             if need_sx:
                 d_sx = wg * (live * dx**2 / sx**3 - 1.0 / sx)
@@ -330,7 +353,8 @@ class GaussianRiskField:
         sigma_y: ``(B, T, H, W)`` scale along y in metres, within ``[sigma_min, sigma_max]``.
         sigma_min, sigma_max: the allowed sigma range. The cut-off radius follows from the widest
             sigma actually present (``sigma_max`` when ``validate=False``).
-        tolerance: relative truncation bound ``E(r)`` of the fast path (see the module docstring).
+        tolerance: bound on the fast path's error relative to the field's maximum, for grid
+            samples and for queries (``truncation_bound``; module docstring).
         validate: check value ranges (one host sync); shapes are always checked.
 
     All evaluation runs in float32 whatever the parameters' dtype (bf16 inputs are upcast).
@@ -371,9 +395,11 @@ class GaussianRiskField:
             _check_range("weight", self.weight, 0.0, 1.0, slack)
         else:
             widest_x = widest_y = sigma_max
-        self.weight = self.weight.clamp(0.0, 1.0)
-        self.sigma_x = self.sigma_x.clamp(self.sigma_min, self.sigma_max)
-        self.sigma_y = self.sigma_y.clamp(self.sigma_min, self.sigma_max)
+        # Values are clamped into range (rounding slack), gradients pass unchanged: a plain
+        # clamp would zero them exactly at the bounds, e.g. for a weight of 0.
+        self.weight = _clamp_straight_through(self.weight, 0.0, 1.0)
+        self.sigma_x = _clamp_straight_through(self.sigma_x, self.sigma_min, self.sigma_max)
+        self.sigma_y = _clamp_straight_through(self.sigma_y, self.sigma_min, self.sigma_max)
 
         # The bound only depends on the widest Gaussian present (E grows with sigma), rounded up
         # to 5 cm steps so that the radius look-up stays cached.
@@ -382,7 +408,9 @@ class GaussianRiskField:
 
         res = grid.resolution
         self.radius = min(truncation_radius(widest(widest_x), res, self.tolerance), grid.height - 1)
-        self.query_radius = truncation_radius(widest(max(widest_x, widest_y)), res, self.tolerance, axes=2)
+        self.query_radius = truncation_radius(
+            widest(max(widest_x, widest_y)), res, self.tolerance, window=True
+        )
 
     @property
     def batch_size(self) -> int:
@@ -418,6 +446,8 @@ class GaussianRiskField:
         sy = self.sigma_y.reshape(B * T, H, W)
         if chunk_slices is None:
             chunk_slices = max(1, int(_CHUNK_BYTES // (H * W * W * w.element_size())))
+        if not isinstance(chunk_slices, int) or chunk_slices < 1:
+            raise ValueError(f"chunk_slices must be a positive integer, got {chunk_slices!r}")
         out = _SampleGrid.apply(w, sx, sy, self.radius, self.grid.resolution, chunk_slices)
         return out.reshape(B, T, H, W)
 
@@ -442,6 +472,8 @@ class GaussianRiskField:
             raise TypeError("slice_index must be an integer tensor; use query_times for continuous time")
         if N == 0:
             return points.new_zeros(B, 0, dtype=self.dtype)
+        if not torch.isfinite(points).all():
+            raise ValueError("points contain NaN or Inf")
         if int(slice_index.min()) < 0 or int(slice_index.max()) >= T:
             raise ValueError(
                 f"slice_index must lie in [0, {T}), got values in "

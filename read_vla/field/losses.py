@@ -20,10 +20,10 @@ def _zero_like(values: torch.Tensor) -> torch.Tensor:
     return values.sum() * 0.0
 
 
-def _check_mask(name: str, mask: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
+def _check_mask(name: str, mask: torch.Tensor, values: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
     if tuple(mask.shape) != shape:
         raise ValueError(f"{name} must have shape {shape}, got {tuple(mask.shape)}")
-    return mask.to(device=mask.device, dtype=torch.bool)
+    return mask.to(device=values.device, dtype=torch.bool)
 
 
 def non_drivable_loss(
@@ -42,7 +42,7 @@ def non_drivable_loss(
     if non_drivable is None:
         return _zero_like(values)
     B, T, H, W = values.shape
-    mask = _check_mask("non_drivable", non_drivable, (B, H, W))
+    mask = _check_mask("non_drivable", non_drivable, values, (B, H, W))
     count = mask.sum()
     if int(count) == 0:
         return _zero_like(values)
@@ -63,7 +63,7 @@ def agent_loss(values: torch.Tensor, agent_occupancy: torch.Tensor | None, r0: f
     """
     if agent_occupancy is None:
         return _zero_like(values)
-    mask = _check_mask("agent_occupancy", agent_occupancy, tuple(values.shape))
+    mask = _check_mask("agent_occupancy", agent_occupancy, values, tuple(values.shape))
     count = mask.sum()
     if int(count) == 0:
         return _zero_like(values)
@@ -124,7 +124,8 @@ def kinematic_residual_loss(
 
     Args:
         field: the predicted field.
-        trajectory: ``(B, K, 3)`` expert poses, ``K == T``.
+        trajectory: ``(B, K, 3)`` expert poses, ``K == T``; pose ``k`` must be at slice ``k``'s
+            time ``grid.slice_times()[k]`` (0.5 (k + 1) s by the project's convention).
         velocity: ``(B, 2)`` ego velocity in m/s.
         residual_scale: ``(K,)`` or ``(B, K)`` training-set scales ``s_k`` in metres (> 0).
         turn_scale: see ``turn_weights``.

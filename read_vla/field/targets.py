@@ -1,8 +1,11 @@
 """Targets for the field constraints: rasterised masks, the kinematic rollout, residual scales.
 
-Rasterisation rule (both boxes and polygons): a cell counts when its **centre** lies inside
-the shape, boundary included. A 1 m raster is meant for the field losses; exact geometry
-(scoring, drivable-area checks) uses the polygons themselves.
+Rasterisation rule: a cell counts when its **centre** lies inside the shape, boundary
+included. For agent boxes the cell holding the box's own centre counts too (when it lies on
+the grid): on a 1 m grid about half of all 0.7 x 0.7 m pedestrians cover no cell centre, and
+the most vulnerable road users would otherwise get no agent constraint. A 1 m raster is
+meant for the field losses; exact geometry (scoring, drivable-area checks) uses the polygons
+themselves.
 """
 
 from __future__ import annotations
@@ -45,19 +48,24 @@ def points_in_boxes(points: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
     return (along.abs() <= boxes[:, None, 3] * 0.5 + eps) & (across.abs() <= boxes[:, None, 4] * 0.5 + eps)
 
 
-def rasterize_boxes(boxes, grid: FieldGrid, valid=None) -> torch.Tensor:
+def rasterize_boxes(boxes, grid: FieldGrid, valid=None, include_center_cell: bool = True) -> torch.Tensor:
     """Occupancy masks of rotated boxes, one mask per slice.
 
     Args:
         boxes: ``(T, N, 5)`` boxes ``(x, y, heading, length, width)`` per slice (a ``(N, 5)``
-            input is treated as a single slice). ``N`` may be 0.
+            input is treated as a single slice). ``N`` may be 0. Invalid boxes may hold NaN.
         grid: the field grid.
         valid: optional ``(T, N)`` bool; invalid boxes are ignored.
+        include_center_cell: also mark the cell containing each valid box's centre, so no
+            small agent vanishes from the raster (module docstring).
 
     Returns:
         ``(T, H, W)`` bool, True where a cell centre lies inside any valid box of that slice.
     """
-    boxes = _as_tensor(boxes, "boxes")
+    if isinstance(boxes, torch.Tensor):
+        boxes = boxes.to(torch.float32)
+    else:
+        boxes = torch.as_tensor(np.asarray(boxes, dtype=np.float64), dtype=torch.float32)
     if boxes.dim() == 2:
         boxes = boxes[None]
     if boxes.dim() != 3 or boxes.shape[-1] != 5:
@@ -68,12 +76,14 @@ def rasterize_boxes(boxes, grid: FieldGrid, valid=None) -> torch.Tensor:
     if valid is None:
         valid_t = torch.ones(T, N, dtype=torch.bool)
     else:
-        valid_t = (
-            torch.as_tensor(np.asarray(valid), dtype=torch.bool).reshape(T, N)
-            if N
-            else torch.zeros(T, 0, dtype=torch.bool)
-        )
-    if (boxes[..., 3:] < 0).any():
+        valid_t = torch.as_tensor(np.asarray(valid), dtype=torch.bool)
+        if valid_t.numel() != T * N:
+            raise ValueError(f"valid must have shape ({T}, {N}) like boxes, got {tuple(valid_t.shape)}")
+        valid_t = valid_t.reshape(T, N)
+    used = boxes[valid_t]
+    if not torch.isfinite(used).all():
+        raise ValueError("boxes contain NaN or Inf in valid entries")
+    if (used[:, 3:] < 0).any():
         raise ValueError("boxes have a negative length or width (columns 3 and 4)")
     H, W = grid.height, grid.width
     out = torch.zeros(T, H * W, dtype=torch.bool)
@@ -85,8 +95,11 @@ def rasterize_boxes(boxes, grid: FieldGrid, valid=None) -> torch.Tensor:
         if not keep.any():
             continue
         b = boxes[t][keep]
-        inside = points_in_boxes(centers, b)  # (n, HW)
-        out[t] = inside.any(dim=0)
+        out[t] = points_in_boxes(centers, b).any(dim=0)  # (n, HW) -> (HW,)
+        if include_center_cell:
+            on_grid = grid.contains(b[:, :2])
+            cells = grid.world_to_cell(b[on_grid, :2])
+            out[t, cells[:, 0] * W + cells[:, 1]] = True
     return out.reshape(T, H, W)
 
 

@@ -20,8 +20,11 @@ def random_params(grid, batch=2, sigma_min=0.25, sigma_max=3.0, seed=0, dtype=to
 
 def test_truncation_radius_is_smallest_meeting_the_bound():
     r = truncation_radius(3.0, 1.0, 5e-5)
-    assert r == 15
+    assert r == 13
     assert truncation_bound(r, 3.0, 1.0) <= 5e-5 < truncation_bound(r - 1, 3.0, 1.0)
+    q = truncation_radius(3.0, 1.0, 5e-5, window=True)
+    assert q == 16
+    assert truncation_bound(q, 3.0, 1.0, window=True) <= 5e-5 < truncation_bound(q - 1, 3.0, 1.0, window=True)
     assert truncation_radius(1.0, 1.0, 5e-5) < r
 
 
@@ -64,14 +67,23 @@ def test_grid_sampling_on_default_grid_matches_dense():
     assert (fast - exact).abs().max() <= 1e-4 * exact.max()
 
 
-def test_worst_case_truncation_stays_within_stated_bound():
-    # Every source at full weight and the widest sigma maximises the dropped tails.
+def test_truncation_error_is_within_tolerance_and_the_radius_is_needed():
+    # One row of the widest Gaussians nearly attains the bound: the field far from the row
+    # is all tail. A radius two rows smaller must break the tolerance.
     grid = FieldGrid(num_slices=1)
-    weight = torch.ones(1, 1, 80, 64)
+    weight = torch.zeros(1, 1, 80, 64)
+    weight[0, 0, 40] = 1.0
     sigma = torch.full_like(weight, 3.0)
+    exact = dense_field(grid, weight, sigma, sigma)
     field = GaussianRiskField(grid, weight, sigma, sigma)
-    error = (field.sample_grid().double() - dense_field(grid, weight, sigma, sigma)).abs().max()
-    assert error <= truncation_bound(field.radius, 3.0, 1.0) * field.sample_grid().max()
+    assert field.radius == 13
+
+    def relative_error(radius):
+        field.radius = radius
+        return float((field.sample_grid().double() - exact).abs().max() / exact.max())
+
+    assert relative_error(13) <= field.tolerance
+    assert relative_error(11) > field.tolerance
 
 
 def test_query_matches_dense_inside_border_and_outside():
@@ -152,6 +164,41 @@ def test_gradients_match_finite_differences():
 
     assert torch.autograd.gradcheck(queried, (points, weight, sx, sy))
 
+    # A window smaller than the grid, so the cut-off path of the query backward is checked.
+    wide = FieldGrid(x_max=9.0, y_min=-4.0, y_max=4.0, num_slices=1)
+    w2, sx2, sy2 = random_params(wide, batch=1, sigma_min=0.4, sigma_max=1.0, seed=10, dtype=torch.float64)
+    inputs = [t.requires_grad_() for t in (w2, sx2, sy2)]
+    pts = torch.tensor([[[2.2, 1.3], [7.9, -3.6], [4.6, 0.2]]], dtype=torch.float64, requires_grad=True)
+
+    def windowed(p, w, a, b):
+        field = GaussianRiskField(wide, w, a, b, sigma_max=1.0, tolerance=1.0)
+        assert 2 * field.query_radius + 1 < wide.width
+        return field.query(p, torch.zeros(1, 3, dtype=torch.long))
+
+    assert torch.autograd.gradcheck(windowed, (pts, *inputs))
+
+
+def test_weight_gradient_at_zero_weight_is_the_gaussian():
+    # Eq. (2) is linear in w, so d R / d w = G even where w = 0.
+    grid = FieldGrid(x_max=10.0, y_min=-4.0, y_max=4.0, num_slices=1)
+    shape = (1, 1, grid.height, grid.width)
+    sigma = torch.full(shape, 1.2)
+    probe = torch.rand(shape, generator=torch.Generator().manual_seed(11))
+    weight = torch.zeros(shape, requires_grad=True)
+    (GaussianRiskField(grid, weight, sigma, sigma).sample_grid() * probe).sum().backward()
+    exact = torch.zeros(shape, dtype=torch.float64, requires_grad=True)
+    (dense_field(grid, exact, sigma, sigma) * probe).sum().backward()
+    assert exact.grad.abs().min() > 0
+    assert torch.allclose(weight.grad.double(), exact.grad, rtol=1e-4)
+    point = torch.tensor([[[4.3, 0.7]]])
+    weight_q = torch.zeros(shape, requires_grad=True)
+    GaussianRiskField(grid, weight_q, sigma, sigma).query(
+        point, torch.zeros(1, 1, dtype=torch.long)
+    ).sum().backward()
+    exact_q = torch.zeros(shape, dtype=torch.float64, requires_grad=True)
+    dense_field(grid, exact_q, sigma, sigma, point, torch.zeros(1, 1, dtype=torch.long)).sum().backward()
+    assert torch.allclose(weight_q.grad.double(), exact_q.grad, atol=1e-7)
+
 
 def test_float32_grid_gradients_agree_with_float64_autograd_on_dense():
     weight, sx, sy = random_params(SMALL, batch=1, seed=7, dtype=torch.float64)
@@ -197,6 +244,10 @@ def test_bad_inputs_raise_clear_errors():
         field.query(torch.zeros(2, 3, 2), torch.full((2, 3), 2))
     with pytest.raises(TypeError, match="integer tensor"):
         field.query(torch.zeros(2, 3, 2), torch.zeros(2, 3))
+    with pytest.raises(ValueError, match="points contain NaN or Inf"):
+        field.query(torch.full((2, 3, 2), float("inf")), torch.zeros(2, 3, dtype=torch.long))
+    with pytest.raises(ValueError, match="chunk_slices must be a positive integer"):
+        field.sample_grid(chunk_slices=0)
 
 
 def test_chunked_queries_match_dense_values_and_point_gradients():
@@ -221,5 +272,5 @@ def test_narrow_fields_get_a_smaller_radius():
     weight, sx, sy = random_params(SMALL, sigma_min=0.25, sigma_max=0.8)
     narrow = GaussianRiskField(SMALL, weight, sx, sy)
     wide = GaussianRiskField(SMALL, weight, sx, sy, validate=False)
-    assert narrow.radius < wide.radius == 15
+    assert narrow.radius < wide.radius == 13
     assert narrow[1].radius == narrow.radius

@@ -42,6 +42,18 @@ def test_non_drivable_loss_uses_time_average():
     assert torch.isclose(non_drivable_loss(values, mask, r0=0.5), torch.tensor((0.1**2 + 0.5**2) / 2))
 
 
+def test_masked_losses_pool_cells_over_the_batch():
+    # Sample 0 has one masked cell, sample 1 three: a pooled mean weighs cells, not samples.
+    values = torch.zeros(2, 1, 2, 2)
+    values[1] = 0.5
+    mask = torch.zeros(2, 2, 2, dtype=torch.bool)
+    mask[0, 0, 0] = True
+    mask[1, 0, 0] = mask[1, 0, 1] = mask[1, 1, 0] = True
+    pooled = (1.0 + 3 * 0.25) / 4
+    assert torch.isclose(non_drivable_loss(values, mask), torch.tensor(pooled))
+    assert torch.isclose(agent_loss(values, mask[:, None]), torch.tensor(pooled))
+
+
 def test_agent_loss_is_mean_over_masked_cells_and_slices():
     values = torch.tensor([[[[0.5, 0.0]], [[0.0, 0.9]]]])  # (1, 2, 1, 2)
     mask = torch.tensor([[[[True, False]], [[False, True]]]])
@@ -155,7 +167,7 @@ def test_field_loss_is_weighted_sum_of_named_parts():
 
 @pytest.mark.parametrize("name", ["ndr", "agent", "reg", "gt", "res"])
 def test_zeroing_a_weight_removes_its_term(name):
-    field, _ = _field()
+    field, _ = _field(requires_grad=True)
     targets = _targets()
     full_total, full_parts = field_loss(field, targets, FieldLossWeights())
     weights = FieldLossWeights(**{name: 0.0})

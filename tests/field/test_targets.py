@@ -55,11 +55,30 @@ def test_invalid_boxes_are_ignored_and_slices_independent():
     assert rasterize_boxes(torch.zeros(3, 0, 5), grid).shape == (3, 80, 64)
 
 
+def test_small_agents_keep_the_cell_of_their_centre():
+    grid = FieldGrid()
+    # A 0.6 m pedestrian between cell centres covers none of them.
+    pedestrian = torch.tensor([[[10.0, 2.0, 0.3, 0.6, 0.6]]])
+    assert not rasterize_boxes(pedestrian, grid, include_center_cell=False).any()
+    mask = rasterize_boxes(pedestrian, grid)
+    assert mask[0].nonzero().tolist() == [[10, 34]]
+    # Off the grid, nothing is marked.
+    assert not rasterize_boxes(torch.tensor([[[-3.0, 0.0, 0.0, 0.6, 0.6]]]), grid).any()
+
+
+def test_invalid_boxes_may_hold_nan():
+    boxes = torch.tensor([[[10.0, 0.0, 0.0, 2.0, 2.0], [float("nan")] * 5]])
+    mask = rasterize_boxes(boxes, FieldGrid(), valid=torch.tensor([[True, False]]))
+    assert mask[0, 9:11, 31:33].all() and mask.sum() == 4
+
+
 def test_bad_boxes_raise():
     with pytest.raises(ValueError, match=r"boxes must have shape \(T, N, 5\)"):
         rasterize_boxes(torch.zeros(2, 3, 4), FieldGrid())
-    with pytest.raises(ValueError, match="NaN"):
+    with pytest.raises(ValueError, match="NaN or Inf in valid entries"):
         rasterize_boxes([[[float("nan"), 0, 0, 1, 1]]], FieldGrid())
+    with pytest.raises(ValueError, match=r"valid must have shape \(1, 1\)"):
+        rasterize_boxes([[[1.0, 0, 0, 1, 1]]], FieldGrid(), valid=[[True, False]])
 
 
 def test_polygon_rasterisation():

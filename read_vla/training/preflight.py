@@ -1,0 +1,161 @@
+"""Checks a training run makes before it loads anything heavy, and the inputs it builds if asked.
+
+``preflight(config)`` turns every configuration problem that can be found without a model
+into a ``ConfigError`` naming the key or path: unknown ``model.config`` fields, an
+uninstalled tracker, a dataset folder that is missing (and not to be built) or lacks its
+``statistics.json`` or a split. ``ensure_inputs`` then writes the tiny backbone and the
+synthetic dataset when the configuration asks for them and they are not there yet.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+from .config import ConfigError, TrainingConfig
+
+STATISTICS_FILE = "statistics.json"
+
+
+def read_vla_config(config: TrainingConfig):
+    """The ``ReadVLAConfig`` of ``model.config`` (validated), with the backbone path filled in.
+
+    Raises:
+        ConfigError: for a key ``ReadVLAConfig`` does not have, or a value it rejects.
+    """
+    from read_vla.model import ReadVLAConfig
+
+    known = set(ReadVLAConfig().to_dict())
+    # Filled by from_base from the backbone; a user value would be silently replaced.
+    derived = {"risk_token_ids", "traj_token_ids", "backbone_hidden_size", "backbone_vocab_size"}
+    for key in config.model.config:
+        if key not in known or key in derived or key == "base_model_name_or_path":
+            import difflib
+
+            close = difflib.get_close_matches(key, sorted(known - derived), n=1)
+            hint = f"; did you mean 'model.config.{close[0]}'?" if close else ""
+            why = (
+                "is set from the backbone, not by hand"
+                if key in derived
+                else "is set by model.base"
+                if key == "base_model_name_or_path"
+                else "is not a ReadVLAConfig field"
+            )
+            raise ConfigError(f"config key 'model.config.{key}' {why}{hint}")
+    try:
+        return ReadVLAConfig(base_model_name_or_path=resolve_base(config), **config.model.config)
+    except (TypeError, ValueError) as error:
+        raise ConfigError(f"config section 'model.config' is invalid: {error}") from None
+
+
+def resolve_base(config: TrainingConfig) -> str:
+    """``model.base`` as an absolute path when it is (or will be) a local folder, else the hub id."""
+    base = Path(config.model.base).expanduser()
+    if base.exists() or config.model.build_tiny_base:
+        return str(base.resolve())
+    return config.model.base
+
+
+def _looks_like_path(text: str) -> bool:
+    # Hub ids are "organisation/name"; anything else that is not on disk is a mistyped path.
+    return Path(text).expanduser().is_absolute() or text.startswith((".", "~")) or text.count("/") != 1
+
+
+def _check_dataset(path: Path, splits: list[str]) -> None:
+    if not path.is_dir():
+        raise ConfigError(f"config key 'data.path': {path} is not a folder")
+    if not (path / STATISTICS_FILE).is_file():
+        raise ConfigError(
+            f"config key 'data.path': {path} has no {STATISTICS_FILE} beside the data; the data_prep builders "
+            "write it, and for data built another way create it with "
+            f"python -c \"from read_vla.data.io import write_statistics; write_statistics('{path}')\""
+        )
+    if (path / "dataset_dict.json").is_file():
+        import json
+
+        present = json.loads((path / "dataset_dict.json").read_text()).get("splits", [])
+        missing = [s for s in splits if s not in present]
+        if missing:
+            raise ConfigError(
+                f"config key 'data.{_split_key(missing[0])}': {path} has no split {missing[0]!r} "
+                f"(it has {', '.join(present)})"
+            )
+
+
+def _split_key(split_name: str) -> str:
+    return {"train": "train_split", "validation": "eval_split", "test": "test_split"}.get(
+        split_name, "train_split"
+    )
+
+
+def required_splits(config: TrainingConfig) -> list[str]:
+    """The splits this run reads: train, plus validation/test when it evaluates on them."""
+    splits = [config.data.train_split]
+    if config.eval.every_steps > 0:
+        splits.append(config.data.eval_split)
+    if config.eval.final:
+        splits.append(config.data.test_split)
+    return list(dict.fromkeys(splits))
+
+
+def preflight(config: TrainingConfig, resume: str | None = None) -> None:
+    """Fail fast, before any model is loaded, on whatever can be checked from the configuration.
+
+    Raises:
+        ConfigError: naming the key or path and what to do.
+    """
+    read_vla_config(config)
+    if "wandb" in config.logging.trackers and importlib.util.find_spec("wandb") is None:
+        raise ConfigError(
+            "config key 'logging.trackers' asks for wandb, which is not installed; pip install wandb "
+            "or remove it from the list"
+        )
+    if "tensorboard" in config.logging.trackers and importlib.util.find_spec("tensorboard") is None:
+        raise ConfigError(
+            "config key 'logging.trackers' asks for tensorboard, which is not installed; pip install tensorboard"
+        )
+    data = Path(config.data.path)
+    if data.exists():
+        _check_dataset(data, required_splits(config))
+    elif not config.data.build_synthetic:
+        raise ConfigError(
+            f"config key 'data.path': dataset {data} does not exist; build it with data_prep/ "
+            "(e.g. data_prep/build_synthetic.py --out ...) or set data.build_synthetic=true"
+        )
+    base = Path(config.model.base).expanduser()
+    if not base.exists() and not config.model.build_tiny_base and _looks_like_path(config.model.base):
+        raise ConfigError(
+            f"config key 'model.base': {base} does not exist (give a local Qwen3-VL folder or a hub id "
+            "such as Qwen/Qwen3-VL-2B-Instruct)"
+        )
+    if resume not in (None, "auto") and not Path(resume).is_dir():
+        raise ConfigError(f"--resume {resume}: no such checkpoint folder (use --resume auto for the newest)")
+
+
+def ensure_inputs(config: TrainingConfig, log=print) -> None:
+    """Write the tiny random backbone and the synthetic dataset when asked for and missing.
+
+    Call on one process (the recipe uses ``accelerator.main_process_first``).
+    """
+    base = Path(config.model.base).expanduser()
+    if config.model.build_tiny_base and not base.exists():
+        from read_vla.testing import make_tiny_base
+
+        log(f"writing a tiny random Qwen3-VL backbone to {base}")
+        make_tiny_base(base)
+    data = Path(config.data.path)
+    if config.data.build_synthetic and not data.exists():
+        from read_vla.data.builders import build_synthetic
+
+        log(f"building {config.data.num_scenes} synthetic scenes in {data}")
+        report = build_synthetic(
+            data,
+            config.data.num_scenes,
+            seed=config.data.synthetic_seed,
+            val_fraction=config.data.val_fraction,
+            test_fraction=config.data.test_fraction,
+            num_proc=config.data.build_num_proc,
+            progress=True,
+        )
+        log(report.summary())
+    _check_dataset(data, required_splits(config))

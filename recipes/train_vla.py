@@ -1,0 +1,503 @@
+"""Train a READ VLA planner with Accelerate, from a laptop demo to many GPUs.
+
+    accelerate launch recipes/train_vla.py                      # the tiny CPU demo (preset tiny)
+    accelerate launch recipes/train_vla.py --config recipes/configs/debug.yaml --set train.max_steps=4
+    accelerate launch --config_file recipes/accelerate/multi_gpu.yaml recipes/train_vla.py \\
+        --config recipes/configs/qwen3vl_2b_navsim.yaml --set data.path=/data/navsim_scenes
+    accelerate launch recipes/train_vla.py --config ... --resume auto   # continue the newest checkpoint
+
+Without arguments it builds (or reuses) a small synthetic dataset and a tiny random
+Qwen3-VL, trains, evaluates on held-out scenes against the constant-velocity baseline and
+writes, under ``outputs/<preset>/``:
+
+    config.yaml            the resolved configuration
+    checkpoints/step-*/    resumable checkpoints (see read_vla.training.checkpoint)
+    model/                 the final planner (ReadVLAForPlanning.save_pretrained; read-vla infer --model)
+    eval_results.json      one entry per planner: ADE, FDE, collision and off-road rates
+    logs/                  TensorBoard (and W&B when asked for) scalars
+
+SIGTERM or Ctrl-C finishes the current step, saves a checkpoint and exits with status 0;
+``--resume auto`` then continues exactly where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from read_vla.training.config import ConfigError, TrainingConfig, flatten, load_config
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "tiny.yaml"
+
+
+# ---------------------------------------------------------------------------- command line
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        description=__doc__.splitlines()[0], formatter_class=argparse.RawTextHelpFormatter
+    )
+    parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="training preset (YAML); default: tiny")
+    parser.add_argument("--output-dir", help="where everything is written (default: outputs/<preset>)")
+    parser.add_argument(
+        "--resume", help="'auto' (newest complete checkpoint of --output-dir) or a checkpoint folder"
+    )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config value (dotted key; repeat)",
+    )
+    return parser.parse_args(argv)
+
+
+def resolve_config(args: argparse.Namespace) -> TrainingConfig:
+    overrides = list(args.set)
+    if args.output_dir:
+        overrides.append(f"output_dir={args.output_dir}")
+    return load_config(args.config, overrides)
+
+
+# ---------------------------------------------------------------------------- setup
+def make_accelerator(config: TrainingConfig):
+    from accelerate import Accelerator
+    from accelerate.utils import GradientAccumulationPlugin, ProjectConfiguration
+
+    output_dir = config.resolved_output_dir
+    return Accelerator(
+        mixed_precision=config.train.mixed_precision,
+        gradient_accumulation_plugin=GradientAccumulationPlugin(
+            num_steps=config.train.gradient_accumulation_steps, sync_with_dataloader=False
+        ),
+        log_with=config.logging.trackers or None,
+        project_config=ProjectConfiguration(
+            project_dir=str(output_dir), logging_dir=str(output_dir / "logs")
+        ),
+    )
+
+
+def load_data(config: TrainingConfig):
+    """``(train, validation, test, statistics)``; validation/test are ``None`` when unused."""
+    from read_vla.data.io import load_scenes
+
+    splits, statistics = load_scenes(config.data.path)
+
+    def split(name: str, needed: bool):
+        return splits[name] if needed else None
+
+    train = splits[config.data.train_split]
+    validation = split(config.data.eval_split, config.eval.every_steps > 0)
+    test = split(config.data.test_split, config.eval.final)
+    return train, validation, test, statistics
+
+
+def build_model(config: TrainingConfig, statistics):
+    from read_vla.model import ReadVLAForPlanning
+    from read_vla.training.preflight import read_vla_config
+
+    model_config = read_vla_config(config)
+    stats = {**statistics.to_dict(), **statistics.tensors()}
+    return ReadVLAForPlanning.from_base(model_config.base_model_name_or_path, model_config, statistics=stats)
+
+
+def make_collator(config: TrainingConfig, model, statistics, with_targets: bool, padding_side: str):
+    from read_vla.data.collator import ReadVLACollator
+
+    return ReadVLACollator(
+        model.processor,
+        model.config.num_risk_tokens,
+        model.config.num_queries,
+        statistics=statistics,
+        grid=model.config.grid,
+        min_pixels=config.data.min_pixels,  # None: the processor's own budget
+        max_pixels=config.data.max_pixels,
+        padding_side=padding_side,
+        with_targets=with_targets,
+    )
+
+
+def make_train_loader(config: TrainingConfig, dataset, collator, accelerator, start_sample: int):
+    from torch.utils.data import DataLoader
+
+    from read_vla.training.sampling import StreamBatchSampler
+
+    sampler = StreamBatchSampler(
+        len(dataset),
+        config.train.per_device_batch_size,
+        accelerator.num_processes,
+        accelerator.process_index,
+        seed=config.seed,
+        start_sample=start_sample,
+    )
+    return DataLoader(
+        dataset,
+        batch_sampler=sampler,
+        collate_fn=collator,
+        num_workers=config.data.num_workers,
+        persistent_workers=config.data.num_workers > 0,
+        # A private generator: creating the iterator must not draw from the global RNG that
+        # dropout uses, or a resumed run would see different dropout masks.
+        generator=torch.Generator().manual_seed(config.seed),
+    )
+
+
+def total_steps(config: TrainingConfig, num_train: int, global_batch: int) -> int:
+    if config.train.max_steps is not None:
+        return config.train.max_steps
+    return max(1, math.ceil(config.train.epochs * num_train / global_batch))
+
+
+# ---------------------------------------------------------------------------- one optimizer step
+def train_step(
+    model, micro_batches, optimizer, accelerator, max_grad_norm: float
+) -> tuple[dict, float | None]:
+    """Forward and backward over the micro-batches of one optimizer step, then update.
+
+    Args:
+        micro_batches: ``gradient_accumulation_steps`` batches already on the device.
+
+    Returns:
+        ``(losses, grad_norm)``: every loss part averaged over the micro-batches of this
+        process, and the gradient norm before clipping (``None`` without clipping).
+    """
+    losses: dict[str, float] = {}
+    grad_norm = None
+    for batch in micro_batches:
+        with accelerator.accumulate(model):
+            output = model(**batch)
+            accelerator.backward(output.loss)  # scaled by 1 / accumulation steps inside
+            if accelerator.sync_gradients and max_grad_norm > 0:
+                # Returns None under DeepSpeed, which clips by its own gradient_clipping setting.
+                norm = accelerator.clip_grad_norm_(model.parameters(), max_norm=max_grad_norm)
+                grad_norm = None if norm is None else float(norm)
+            optimizer.step()  # skipped by Accelerate until the last micro-batch
+            optimizer.zero_grad(set_to_none=True)
+        for name, value in {"loss": output.loss.detach(), **output.loss_dict}.items():
+            losses[name] = losses.get(name, 0.0) + float(value) / len(micro_batches)
+    return losses, grad_norm
+
+
+# ---------------------------------------------------------------------------- evaluation
+@torch.no_grad()
+def predict(model, dataset, indices: list[int], collator, accelerator, batch_size: int) -> np.ndarray:
+    """``(len(indices), K, 3)`` planned trajectories of the given rows of ``dataset``."""
+    from read_vla.training.runtime import to_device
+
+    keep = set(inspect.signature(accelerator.unwrap_model(model).forward).parameters)
+    plans = []
+    was_training = model.training
+    model.eval()
+    for begin in range(0, len(indices), batch_size):
+        rows = [dataset[i] for i in indices[begin : begin + batch_size]]
+        batch = to_device({k: v for k, v in collator(rows).items() if k in keep}, accelerator.device)
+        plans.append(model(**batch).trajectory.float().cpu().numpy())
+    model.train(was_training)
+    K = accelerator.unwrap_model(model).config.num_poses
+    return np.concatenate(plans) if plans else np.zeros((0, K, 3))
+
+
+def run_evaluation(model, dataset, limit, collator, accelerator, config: TrainingConfig) -> dict:
+    """Score the model and the baselines on the first ``limit`` scenes of ``dataset``."""
+    from read_vla.eval import evaluate, scenes_from_dataset
+    from read_vla.training.runtime import gather_rows, shard_rows
+
+    total = len(dataset) if limit is None else min(limit, len(dataset))
+    mine = shard_rows(total, accelerator.num_processes, accelerator.process_index)
+    # DDP's wrapper would sync buffers on every call; the plain module computes the same plans.
+    planner = model if is_sharded(accelerator) else accelerator.unwrap_model(model)
+    plans = gather_rows(
+        accelerator, predict(planner, dataset, mine, collator, accelerator, config.eval.batch_size), total
+    )
+    scenes = scenes_from_dataset(dataset, total)
+    return evaluate({"model": plans}, scenes, baselines=config.eval.baselines)
+
+
+# ---------------------------------------------------------------------------- checkpoints
+def checkpoint_payload(
+    config, model, optimizer, scheduler, accelerator, step: int, samples: int, steps_total: int
+):
+    from read_vla.training.checkpoint import CheckpointPayload, trainable_state_dict
+    from read_vla.training.serialization import rng_state
+
+    sharded = is_sharded(accelerator)
+    trainer_state = {
+        "step": step,
+        "samples_seen": samples,
+        "total_steps": steps_total,
+        "world_size": accelerator.num_processes,
+        "per_device_batch_size": config.train.per_device_batch_size,
+        "gradient_accumulation_steps": config.train.gradient_accumulation_steps,
+        "global_batch_size": global_batch_size(config, accelerator),
+    }
+    return CheckpointPayload(
+        model_state=None if sharded else trainable_state_dict(accelerator.unwrap_model(model)),
+        optimizer_state=None if sharded else optimizer.state_dict(),
+        scheduler_state=scheduler.state_dict(),
+        trainer_state=trainer_state,
+        config_yaml=config.to_yaml(),
+        rng_state=rng_state(),
+    )
+
+
+def save(config, model, optimizer, scheduler, accelerator, step, samples, steps_total) -> Path:
+    from read_vla.training.checkpoint import save_checkpoint
+
+    payload = checkpoint_payload(config, model, optimizer, scheduler, accelerator, step, samples, steps_total)
+    writer = (lambda folder: accelerator.save_state(str(folder))) if is_sharded(accelerator) else None
+    folder = save_checkpoint(
+        config.resolved_output_dir / "checkpoints",
+        step,
+        payload,
+        accelerator,
+        config.checkpoint.keep_last,
+        writer,
+    )
+    accelerator.print(f"saved checkpoint {folder}")
+    return folder
+
+
+def resume_from(path, config, model, optimizer, scheduler, accelerator) -> tuple[int, int]:
+    """Restore everything from a checkpoint; returns ``(step, samples_seen)``."""
+    import yaml
+
+    from read_vla.training.checkpoint import load_checkpoint, load_trainable_state
+    from read_vla.training.serialization import set_rng_state
+
+    loaded = load_checkpoint(path, accelerator.process_index)
+    saved = flatten(yaml.safe_load(loaded.config_yaml))
+    changed = [
+        k
+        for k, v in flatten(config.to_dict()).items()
+        if saved.get(k, v) != v and not k.startswith("train.exit")
+    ]
+    if changed:
+        accelerator.print(f"warning: resuming with changed settings: {', '.join(changed)}")
+    if loaded.engine_dir is not None:
+        accelerator.load_state(str(loaded.engine_dir))
+    else:
+        load_trainable_state(accelerator.unwrap_model(model), loaded.model_state, str(path))
+        optimizer.load_state_dict(loaded.optimizer_state)
+    scheduler.load_state_dict(loaded.scheduler_state)
+    if loaded.rng_state is not None:
+        set_rng_state(loaded.rng_state)
+    else:
+        accelerator.print(
+            f"warning: {path} has no RNG state for process {accelerator.process_index} (world size changed)"
+        )
+    accelerator.print(f"resumed from {path} at step {loaded.step}")
+    return loaded.step, int(loaded.trainer_state["samples_seen"])
+
+
+def is_sharded(accelerator) -> bool:
+    from accelerate.utils import DistributedType
+
+    return accelerator.distributed_type in (DistributedType.FSDP, DistributedType.DEEPSPEED)
+
+
+def global_batch_size(config: TrainingConfig, accelerator) -> int:
+    return (
+        config.train.per_device_batch_size
+        * accelerator.num_processes
+        * config.train.gradient_accumulation_steps
+    )
+
+
+def export_model(model, accelerator, folder: Path) -> None:
+    """``save_pretrained`` of the trained planner (gathered first under FSDP/DeepSpeed)."""
+    state = accelerator.get_state_dict(model) if is_sharded(accelerator) else None
+    if accelerator.is_main_process:
+        unwrapped = accelerator.unwrap_model(model)
+        if state is not None:
+            unwrapped.load_state_dict(state, strict=False)
+        unwrapped.save_pretrained(folder, overwrite=True)
+        print(f"exported the planner to {folder} (read-vla infer --model {folder})")
+    accelerator.wait_for_everyone()
+
+
+# ---------------------------------------------------------------------------- main
+def main(argv: list[str] | None = None) -> int:
+    from read_vla.training.preflight import ensure_inputs, preflight
+
+    args = parse_args(argv)
+    try:
+        config = resolve_config(args)
+        preflight(config, args.resume)
+        output_dir = config.resolved_output_dir
+        checkpoints = output_dir / "checkpoints"
+        from read_vla.training.checkpoint import find_resume_checkpoint, list_checkpoints
+
+        if args.resume is None and list_checkpoints(checkpoints):
+            raise ConfigError(
+                f"{output_dir} already holds checkpoints of a run; pass --resume auto to continue it "
+                "or --output-dir to start a new one"
+            )
+    except ConfigError as error:
+        print(f"train_vla: error: {error}", file=sys.stderr)
+        return 2
+
+    from accelerate.utils import set_seed
+    from tqdm.auto import tqdm
+
+    from read_vla.eval import format_table, write_eval_results
+    from read_vla.training.optim import make_optimizer, make_scheduler
+    from read_vla.training.runtime import MeanMeter, Stopwatch, to_device
+    from read_vla.training.signals import StopRequest
+
+    accelerator = make_accelerator(config)
+    log = accelerator.print
+    if (
+        accelerator.num_processes == 1
+        and os.environ.get("MASTER_ADDR")
+        and os.environ.get("ACCELERATE_USE_CPU") == "True"
+    ):
+        # `accelerate launch --cpu --num_processes N` starts N processes only through MPI.
+        log(
+            "warning: only one process started; without MPI (--mpirun_hostfile) `accelerate launch --cpu "
+            "--num_processes N` runs one process. For N gloo processes on this machine run: "
+            "ACCELERATE_USE_CPU=1 accelerate launch --multi_gpu --num_processes N recipes/train_vla.py ..."
+        )
+    if accelerator.is_main_process:
+        output_dir.mkdir(parents=True, exist_ok=True)
+        (output_dir / "config.yaml").write_text(config.to_yaml())
+    log(f"# resolved configuration ({args.config})\n{config.to_yaml()}")
+    with accelerator.main_process_first():
+        if accelerator.is_main_process:
+            ensure_inputs(config, log)
+    train_set, validation_set, test_set, statistics = load_data(config)
+
+    # ---- model, optimizer, schedule
+    set_seed(config.seed)  # the model is rebuilt identically on resume, before its state is loaded
+    model = build_model(config, statistics)
+    collator = make_collator(config, model, statistics, with_targets=True, padding_side="right")
+    eval_collator = make_collator(config, model, statistics, with_targets=False, padding_side="left")
+    optimizer, groups = make_optimizer(model, config.optim)
+    steps_total = total_steps(config, len(train_set), global_batch_size(config, accelerator))
+    scheduler = make_scheduler(optimizer, config.schedule, steps_total)
+    model, optimizer = accelerator.prepare(model, optimizer)
+
+    counts = accelerator.unwrap_model(model).trainable_parameter_counts()
+    log("trainable parameters: " + ", ".join(f"{k} {v:,}" for k, v in counts.items()))
+    for group in groups:
+        log(
+            f"  group {group.name:<22} {group.num_parameters:>12,} params  lr {group.lr:.2e}  wd {group.weight_decay}"
+        )
+    log(
+        f"effective global batch {global_batch_size(config, accelerator)} = {config.train.per_device_batch_size} "
+        f"per device x {accelerator.num_processes} processes x {config.train.gradient_accumulation_steps} "
+        f"accumulation; {steps_total} optimizer steps over {len(train_set)} training scenes"
+    )
+
+    step, samples = 0, 0
+    if args.resume is not None:
+        path = find_resume_checkpoint(checkpoints, log) if args.resume == "auto" else Path(args.resume)
+        if path is None:
+            log(f"--resume auto: no complete checkpoint in {checkpoints}; starting from scratch")
+        else:
+            step, samples = resume_from(path, config, model, optimizer, scheduler, accelerator)
+
+    if config.logging.trackers:
+        run_name = config.logging.run_name or config.preset
+        accelerator.init_trackers(
+            config.logging.project,
+            config=flatten(config.to_dict()),
+            init_kwargs={"wandb": {"name": run_name}},
+        )
+
+    # ---- training loop
+    loader = iter(make_train_loader(config, train_set, collator, accelerator, samples))
+    meter, watch = MeanMeter(), Stopwatch()
+    accumulation = config.train.gradient_accumulation_steps
+    run_steps, stopped = 0, False
+    progress = tqdm(
+        total=steps_total, initial=step, disable=not accelerator.is_local_main_process, desc="train"
+    )
+    model.train()
+    with StopRequest(log) as stop:
+        while step < steps_total:
+            started = time.perf_counter()
+            with watch("data_wait"):
+                micro_batches = [to_device(next(loader), accelerator.device) for _ in range(accumulation)]
+            losses, grad_norm = train_step(
+                model, micro_batches, optimizer, accelerator, config.optim.max_grad_norm
+            )
+            scheduler.step()
+            step, run_steps = step + 1, run_steps + 1
+            samples += global_batch_size(config, accelerator)
+            meter.add({f"loss/{k}": v for k, v in losses.items()})
+            if grad_norm is not None:
+                meter.add({"train/grad_norm": grad_norm})
+            meter.add(
+                {
+                    "time/step_s": time.perf_counter() - started,
+                    **{f"time/{k}_s": v for k, v in watch.pop().items()},
+                }
+            )
+            progress.update(1)
+            progress.set_postfix(loss=f"{losses['loss']:.4f}")
+
+            if step % config.train.log_every_steps == 0 or step == steps_total:
+                values = meter.means(accelerator)
+                values.update({f"lr/{g['name']}": g["lr"] for g in optimizer.param_groups})
+                values["train/epoch"] = samples / len(train_set)
+                values["train/samples_per_s"] = global_batch_size(config, accelerator) / values["time/step_s"]
+                accelerator.log(values, step=step)
+                parts = " ".join(
+                    f"{k.split('/')[-1]}={v:.4f}" for k, v in values.items() if k.startswith("loss/")
+                )
+                log(
+                    f"step {step}/{steps_total} {parts} step={values['time/step_s']:.2f}s data_wait={values['time/data_wait_s']:.2f}s"
+                )
+            if validation_set is not None and step % config.eval.every_steps == 0 and step < steps_total:
+                results = run_evaluation(
+                    model, validation_set, config.eval.num_scenes, eval_collator, accelerator, config
+                )
+                accelerator.log(
+                    {f"eval/{p}/{m}": v for p, e in results["planners"].items() for m, v in e.items()},
+                    step=step,
+                )
+                log(f"validation at step {step}:\n{format_table(results)}")
+
+            stop_now = stop.requested or run_steps == config.train.exit_after_steps
+            if accelerator.num_processes > 1:  # every process must agree, or the barriers below hang
+                flag = torch.tensor(float(stop_now), device=accelerator.device)
+                stop_now = bool(accelerator.reduce(flag, reduction="sum").item() > 0)
+            every = config.checkpoint.every_steps
+            if stop_now or step == steps_total or (every and step % every == 0):
+                save(config, model, optimizer, scheduler, accelerator, step, samples, steps_total)
+            if stop_now and step < steps_total:
+                stopped = True
+                break
+    progress.close()
+
+    if stopped:
+        log(f"stopped at step {step}/{steps_total}; continue with --resume auto --output-dir {output_dir}")
+    else:
+        if config.checkpoint.export_final:
+            export_model(model, accelerator, output_dir / "model")
+        if test_set is not None:
+            results = run_evaluation(
+                model, test_set, config.eval.test_scenes, eval_collator, accelerator, config
+            )
+            if accelerator.is_main_process:
+                path = write_eval_results(
+                    results, output_dir / "eval_results.json", split=config.data.test_split, step=step
+                )
+                log(
+                    f"test split ({results['num_scenes']} scenes), written to {path}:\n{format_table(results)}"
+                )
+            accelerator.log(
+                {f"test/{p}/{m}": v for p, e in results["planners"].items() for m, v in e.items()}, step=step
+            )
+    accelerator.end_training()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -15,16 +15,6 @@ from read_vla.testing import make_tiny_base
 SMALL_GRID = {"x_min": 0.0, "x_max": 20.0, "y_min": -8.0, "y_max": 8.0}
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Run on one intra-op thread: these ops are tiny, and two threads on a shared 2-core
-    machine spin against other processes (measured here: 7x slower under load)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture(scope="session")
 def tiny_base(tmp_path_factory):
     """Directory of a tiny random Qwen3-VL checkpoint (shared by every model test)."""

@@ -9,7 +9,7 @@ import pytest
 from read_vla.cli import main
 from read_vla.model import ReadVLAForPlanning
 from read_vla.testing import make_tiny_base
-from tests.model.conftest import one_thread, random_image, tiny_config  # noqa: F401  (autouse fixture)
+from tests.model.conftest import random_image, tiny_config
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ from read_vla.planner import Plan, Planner
 from read_vla.refine import RefineConfig
 from read_vla.testing import make_tiny_base
 from read_vla.viz.plan import plot_plan
-from tests.model.conftest import one_thread, random_image, small_config  # noqa: F401  (autouse fixture)
+from tests.model.conftest import random_image, small_config
 
 
 @pytest.fixture(scope="module")

@@ -108,7 +108,7 @@ def boxes_overlap(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         b: ``(..., 5)`` boxes, broadcastable against ``a``.
 
     Returns:
-        ``(...)`` bool.
+        ``(...)`` bool; a box with a NaN coordinate (padding) overlaps nothing.
     """
     a, b = torch.broadcast_tensors(a.double(), b.double())
     corners_a, corners_b = box_corners(a), box_corners(b)  # (..., 4, 2)
@@ -128,7 +128,8 @@ def boxes_overlap(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     separated = (proj_a.max(-1).values < proj_b.min(-1).values - eps) | (
         proj_b.max(-1).values < proj_a.min(-1).values - eps
     )
-    return ~separated.any(dim=-1)
+    finite = torch.isfinite(a).all(dim=-1) & torch.isfinite(b).all(dim=-1)
+    return ~separated.any(dim=-1) & finite
 
 
 # ---------------------------------------------------------------------------- collisions

@@ -115,6 +115,12 @@ def test_collision_is_checked_per_time_slice():
     assert collision_steps(plan, boxes)[0].tolist() == [True] + [False] * 7
 
 
+def test_nan_padded_boxes_never_collide():
+    plan = straight(10.0)
+    boxes = torch.full((1, 1, K, 5), float("nan"), dtype=torch.float64)
+    assert not collides(plan, boxes).item()
+
+
 def test_no_agents_means_no_collision():
     plan = straight(3.0)
     assert not collides(plan, torch.zeros(1, 0, K, 5)).item()

@@ -1,0 +1,296 @@
+"""Training speed, and what READ's risk field costs per training step.
+
+    python benchmarks/bench_train.py                 # tiny preset + the real 2B shape
+    python benchmarks/bench_train.py --skip-2b       # tiny only (seconds)
+
+1. Tiny preset: samples per second of a full optimizer step (forward, backward, AdamW) at
+   the preset's batch, beside how fast one process collates batches for it.
+2. Field on vs off, forward + backward of one small batch, on the tiny model and on the
+   real Qwen3-VL-2B architecture (``--shape``, random weights, LoRA as the 2B preset):
+   - ``field on``: the planner's loss with beta = 1 (field decoder + the five constraints);
+   - ``beta = 0``: the same forward with the field weighted 0 (the matched control as it runs);
+   - ``no field``: backbone + trajectory head + planning losses only, no field decoder
+     and no field losses: the floor that the field's cost is measured against;
+   - ``field part``: the field decoder and the five constraints alone, forward + backward
+     from the risk hidden states. Its ratio to ``no field`` is the field's added cost,
+     measured without the run-to-run noise of two whole backbone passes.
+   Target: at the 2B shape the field adds at most 5% to a training step.
+
+Times are medians over ``--repeats`` rounds after one warm-up round; each round runs every
+variant once, so all of them see the same machine load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics as stats
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_SHAPE = ROOT.parent / "shared" / "qwen3_vl_2b_shape.json"
+
+
+def median_time(function, repeats: int) -> float:
+    function()  # warm-up: allocator, kernels, caches
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - start)
+    return stats.median(times)
+
+
+# ---------------------------------------------------------------------------- inputs
+def synthetic_rows(count: int, seed: int = 1000) -> list[dict]:
+    from read_vla.data.synthetic import make_scene
+
+    return [make_scene(seed + i) for i in range(count)]
+
+
+def statistics_of(rows: list[dict]):
+    import numpy as np
+
+    from read_vla.data.statistics import compute_statistics
+
+    return compute_statistics(
+        np.stack([r["trajectory"] for r in rows]),
+        np.stack([r["ego_velocity"] for r in rows]),
+        np.stack([r["ego_acceleration"] for r in rows]),
+        [r["command"] for r in rows],
+    )
+
+
+def tiny_planner(config_overrides: dict, base: Path, statistics):
+    from read_vla.model import ReadVLAConfig, ReadVLAForPlanning
+
+    config = ReadVLAConfig(base_model_name_or_path=str(base), **config_overrides)
+    stats_dict = {**statistics.to_dict(), **statistics.tensors()}
+    return ReadVLAForPlanning.from_base(str(base), config, statistics=stats_dict)
+
+
+def collator_for(processor, model, statistics):
+    from read_vla.data.collator import ReadVLACollator
+
+    return ReadVLACollator(
+        processor, model.config.num_risk_tokens, model.config.num_queries, statistics=statistics
+    )
+
+
+# ---------------------------------------------------------------------------- the three step variants
+def step_full(model, batch) -> None:
+    model.zero_grad(set_to_none=True)
+    model(**batch).loss.backward()
+
+
+def step_without_field(model, batch) -> None:
+    """Backbone + trajectory head + planning losses: the planner with no field at all."""
+    from read_vla.model import planning_losses
+
+    model.zero_grad(set_to_none=True)
+    outputs = model.vision_language_model(
+        input_ids=batch["input_ids"],
+        attention_mask=batch["attention_mask"],
+        mm_token_type_ids=batch["mm_token_type_ids"],
+        pixel_values=batch["pixel_values"],
+        image_grid_thw=batch["image_grid_thw"],
+        use_cache=False,
+    )
+    hidden = outputs.last_hidden_state
+    queries = model._placeholder_states(hidden, batch["input_ids"], model.traj_token_ids, "trajectory")
+    proposals, scores = model.trajectory_head(
+        queries, batch["velocity"], batch["acceleration"], batch["command_index"]
+    )
+    trajectory_loss, score_loss, _ = planning_losses(
+        proposals, scores, batch["trajectory"].float(), model.trajectory_head.error_scale()
+    )
+    (trajectory_loss + model.config.lambda_score * score_loss).backward()
+
+
+def step_field_only(model, batch, risk_states: torch.Tensor) -> None:
+    """The field decoder and the five constraints alone, on fixed risk hidden states."""
+    from read_vla.field import FieldTargets, field_loss
+
+    model.zero_grad(set_to_none=True)
+    states = risk_states.detach().requires_grad_(True)
+    field = model.field_decoder(states)
+    targets = FieldTargets(
+        trajectory=batch["trajectory"].float(),
+        velocity=batch["velocity"].float(),
+        residual_scale=batch["residual_scale"].float(),
+        non_drivable=batch["non_drivable"],
+        agent_occupancy=batch["agent_occupancy"],
+    )
+    total, _ = field_loss(field, targets, model.config.field_loss_weights)
+    total.backward()
+
+
+def field_costs(model, batch, repeats: int) -> dict[str, float]:
+    """Median fwd+bwd seconds of each variant, measured in interleaved rounds (same load for all)."""
+    with torch.no_grad():
+        risk_states = model(**{k: v for k, v in batch.items() if k != "trajectory"}).risk_hidden_states
+    beta = model.config.beta_field
+
+    def with_beta_zero():
+        model.config.beta_field = 0.0
+        try:
+            step_full(model, batch)
+        finally:
+            model.config.beta_field = beta
+
+    variants = {
+        "field on": lambda: step_full(model, batch),
+        "beta = 0": with_beta_zero,
+        "no field": lambda: step_without_field(model, batch),
+        "field part": lambda: step_field_only(model, batch, risk_states),
+    }
+    times: dict[str, list[float]] = {name: [] for name in variants}
+    for round_index in range(repeats + 1):  # round 0 warms up
+        for name, function in variants.items():
+            start = time.perf_counter()
+            function()
+            if round_index:
+                times[name].append(time.perf_counter() - start)
+    return {name: stats.median(values) for name, values in times.items()}
+
+
+def print_costs(title: str, times: dict[str, float]) -> float:
+    """Print the table; returns the field's share of a step, ``field part / no field``."""
+    floor = times["no field"]
+    print(f"\n{title}")
+    print(f"  {'variant':<10} {'fwd+bwd s':>10} {'vs no field':>12}")
+    for name, seconds in times.items():
+        print(f"  {name:<10} {seconds:>10.4f} {seconds / floor:>11.3f}x")
+    overhead = times["field part"] / floor
+    print(
+        f"  the field adds {100 * overhead:.1f}% to a training step (field part alone / no field); "
+        f"whole steps differ by {100 * (times['field on'] / floor - 1):+.1f}%"
+    )
+    return overhead
+
+
+# ---------------------------------------------------------------------------- the 2B shape
+def qwen3_vl_2b_planner(shape_path: Path, planner_overrides: dict, statistics):
+    """The 2B architecture with random weights, wrapped as the 2B preset wraps it (LoRA r=16).
+
+    Returns ``(planner, processor)``: the processor is the tiny one (its tokenizer, Qwen3-VL's
+    image processor), whose vision token ids ``remap_vision_ids`` maps to the 2B vocabulary.
+    """
+    from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration
+
+    from read_vla.model import ReadVLAConfig, ReadVLAForPlanning
+    from read_vla.testing import make_tiny_processor
+
+    base_config = Qwen3VLConfig(**json.loads(shape_path.read_text()))
+    torch.manual_seed(0)
+    backbone = Qwen3VLForConditionalGeneration(base_config)
+    processor = make_tiny_processor()
+    config = ReadVLAConfig(base_model_name_or_path=str(shape_path), **planner_overrides)
+    stats_dict = {**statistics.to_dict(), **statistics.tensors()}
+    return ReadVLAForPlanning.from_backbone(backbone, processor, config, statistics=stats_dict), processor
+
+
+def remap_vision_ids(batch: dict, tiny_tokenizer, base_config) -> dict:
+    """Give the tiny processor's image/vision tokens the 2B vocabulary's ids (text ids fit as they are)."""
+    ids = batch["input_ids"].clone()
+    for token, target in (
+        ("<|image_pad|>", base_config["image_token_id"]),
+        ("<|vision_start|>", base_config["vision_start_token_id"]),
+        ("<|vision_end|>", base_config["vision_end_token_id"]),
+    ):
+        ids[batch["input_ids"] == tiny_tokenizer.convert_tokens_to_ids(token)] = target
+    return {**batch, "input_ids": ids}
+
+
+# ---------------------------------------------------------------------------- main
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--config", default=str(ROOT / "recipes" / "configs" / "tiny.yaml"), help="tiny preset"
+    )
+    parser.add_argument("--shape", default=str(DEFAULT_SHAPE), help="Qwen3-VL-2B config.json (no weights)")
+    parser.add_argument("--steps", type=int, default=10, help="optimizer steps timed on the tiny preset")
+    parser.add_argument(
+        "--repeats", type=int, default=5, help="timed repeats per field variant (2B: --repeats-2b)"
+    )
+    parser.add_argument("--repeats-2b", type=int, default=3, help="timed rounds per variant at the 2B shape")
+    parser.add_argument("--batch-2b", type=int, default=1, help="scenes per batch at the 2B shape")
+    parser.add_argument("--skip-2b", action="store_true", help="skip the 2B-shape measurement")
+    args = parser.parse_args(argv)
+
+    from read_vla.testing import make_tiny_base
+    from read_vla.training.config import load_config
+    from read_vla.training.optim import make_optimizer
+
+    torch.manual_seed(0)
+    config = load_config(args.config)
+    batch_size = config.train.per_device_batch_size
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads; preset {config.preset}, batch {batch_size}"
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        base = make_tiny_base(Path(tmp) / "tiny_base")
+        rows = synthetic_rows(max(batch_size, 8))
+        statistics = statistics_of(rows)
+
+        # ---- 1. tiny preset throughput
+        model = tiny_planner(config.model.config, base, statistics)
+        collator = collator_for(model.processor, model, statistics)
+        batch = collator(rows[:batch_size])
+        optimizer, _ = make_optimizer(model, config.optim)
+
+        def optimizer_step():
+            optimizer.zero_grad(set_to_none=True)
+            model(**batch).loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), config.optim.max_grad_norm)
+            optimizer.step()
+
+        optimizer_step()
+        start = time.perf_counter()
+        for _ in range(args.steps):
+            optimizer_step()
+        step_s = (time.perf_counter() - start) / args.steps
+        collate_s = median_time(lambda: collator(rows[:batch_size]), args.repeats)
+        print(f"\ntiny preset ({config.preset}): one optimizer step at batch {batch_size}")
+        print(f"  training   {step_s:8.4f} s/step  {batch_size / step_s:8.1f} samples/s")
+        print(f"  collating  {collate_s:8.4f} s/batch {batch_size / collate_s:8.1f} samples/s (one process)")
+        print(f"  ratio      collating / training = {(batch_size / collate_s) / (batch_size / step_s):.2f}x")
+
+        # ---- 2a. field cost on the tiny model
+        print_costs(
+            f"tiny model, field on vs off, batch {batch_size}", field_costs(model, batch, args.repeats)
+        )
+
+        # ---- 2b. field cost at the real 2B shape
+        if not args.skip_2b:
+            shape_path = Path(args.shape)
+            if not shape_path.is_file():
+                print(f"no 2B shape file at {shape_path}; pass --shape", file=sys.stderr)
+                return 2
+            full = load_config(ROOT / "recipes" / "configs" / "qwen3vl_2b_navsim.yaml").model.config
+            full = {k: v for k, v in full.items() if k not in ("backbone_dtype", "gradient_checkpointing")}
+            start = time.perf_counter()
+            big, processor = qwen3_vl_2b_planner(shape_path, full, statistics)
+            print(f"\nbuilt the 2B-shape planner with random weights in {time.perf_counter() - start:.0f} s")
+            big_batch = remap_vision_ids(
+                collator_for(processor, big, statistics)(rows[: args.batch_2b]),
+                processor.tokenizer,
+                json.loads(shape_path.read_text()),
+            )
+            length = big_batch["input_ids"].shape[1]
+            overhead = print_costs(
+                f"Qwen3-VL-2B shape (fp32, LoRA r=16), batch {args.batch_2b}, {length} tokens",
+                field_costs(big, big_batch, args.repeats_2b),
+            )
+            verdict = "meets" if overhead <= 0.05 else "misses"
+            print(f"  target: at most +5% at the 2B shape -> {verdict} it")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

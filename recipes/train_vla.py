@@ -309,14 +309,21 @@ def global_batch_size(config: TrainingConfig, accelerator) -> int:
     )
 
 
-def export_model(model, accelerator, folder: Path) -> None:
-    """``save_pretrained`` of the trained planner (gathered first under FSDP/DeepSpeed)."""
+def export_model(model, accelerator, folder: Path, rebuild) -> None:
+    """``save_pretrained`` of the trained planner into ``folder`` (this run's own export).
+
+    Under FSDP/DeepSpeed the weights are sharded: every process takes part in gathering the
+    full state dict, which the first process loads into a fresh CPU copy (``rebuild()``).
+    """
     state = accelerator.get_state_dict(model) if is_sharded(accelerator) else None
     if accelerator.is_main_process:
-        unwrapped = accelerator.unwrap_model(model)
+        planner = accelerator.unwrap_model(model)
         if state is not None:
-            unwrapped.load_state_dict(state, strict=False)
-        unwrapped.save_pretrained(folder, overwrite=True)
+            planner = rebuild()
+            result = planner.load_state_dict(state, strict=False)
+            if result.unexpected_keys:
+                raise RuntimeError(f"gathered weights do not fit the planner: {result.unexpected_keys[:3]}")
+        planner.save_pretrained(folder, overwrite=True)
         print(f"exported the planner to {folder} (read-vla infer --model {folder})")
     accelerator.wait_for_everyone()
 
@@ -480,7 +487,7 @@ def main(argv: list[str] | None = None) -> int:
         log(f"stopped at step {step}/{steps_total}; continue with --resume auto --output-dir {output_dir}")
     else:
         if config.checkpoint.export_final:
-            export_model(model, accelerator, output_dir / "model")
+            export_model(model, accelerator, output_dir / "model", lambda: build_model(config, statistics))
         if test_set is not None:
             results = run_evaluation(
                 model, test_set, config.eval.test_scenes, eval_collator, accelerator, config

@@ -211,7 +211,10 @@ COMMANDS = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="read-vla", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="read-vla",
+        description="read_vla: plan with a learned risk field; draw fields, plans and datasets.",
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add, _ in COMMANDS.values():
         add(sub)

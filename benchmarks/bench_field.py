@@ -80,7 +80,7 @@ def main() -> None:
     points = torch.rand(B, args.points, 2) * torch.tensor([80.0, 64.0]) - torch.tensor([0.0, 32.0])
     index = torch.randint(0, T, (B, args.points))
 
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; batch {B}, grid {T}x{H}x{W}, ")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; batch {B}, grid {T}x{H}x{W}")
     print(f"cut-off radius {field.radius} rows (truncation bound {field.tolerance:g} of the field maximum)\n")
 
     with torch.no_grad():

@@ -77,7 +77,7 @@ def main() -> None:
     trajectories = make_trajectories(grid, args.scenes, args.candidates, gen)
     config = RefineConfig(steps=args.steps)
     total = args.scenes * args.candidates
-    print(f"{args.scenes} scenes x {args.candidates} candidates = {total} trajectories of 8 poses, ")
+    print(f"{args.scenes} scenes x {args.candidates} candidates = {total} trajectories of 8 poses,")
     print(f"{args.steps} steps, query window {2 * field.query_radius + 1}^2 cells\n")
 
     start = time.perf_counter()

@@ -22,6 +22,7 @@ from torch import nn
 
 from read_vla.conventions import COMMANDS
 
+from .precision import Float32LayerNorm, Float32Linear
 from .statistics import check_statistics, default_statistics
 
 EGO_FEATURES = 4 + len(COMMANDS)  # vx, vy, ax, ay (normalised) + command one-hot
@@ -64,13 +65,14 @@ class TrajectoryHead(nn.Module):
         self.num_poses = int(num_poses)
         self.uses_ego_state = bool(uses_ego_state)
         self.predict_residual = bool(predict_residual)
-        self.input_norm = nn.LayerNorm(input_dim)
-        self.input_proj = nn.Linear(input_dim, hidden_size)
-        self.ego_proj = nn.Linear(EGO_FEATURES, hidden_size) if uses_ego_state else None
-        self.hidden = nn.ModuleList(nn.Linear(hidden_size, hidden_size) for _ in range(num_layers - 1))
-        self.pose_out = nn.Linear(hidden_size, num_poses * 3)
+        # Float32 layers: float32 math even when an engine stores the weights in bf16.
+        self.input_norm = Float32LayerNorm(input_dim)
+        self.input_proj = Float32Linear(input_dim, hidden_size)
+        self.ego_proj = Float32Linear(EGO_FEATURES, hidden_size) if uses_ego_state else None
+        self.hidden = nn.ModuleList(Float32Linear(hidden_size, hidden_size) for _ in range(num_layers - 1))
+        self.pose_out = Float32Linear(hidden_size, num_poses * 3)
         # No bias: a bias shared by all proposals cancels in the softmax and never learns.
-        self.score_out = nn.Linear(hidden_size, 1, bias=False)
+        self.score_out = Float32Linear(hidden_size, 1, bias=False)
         self.register_buffer("pose_times", torch.tensor(pose_times, dtype=torch.float32), persistent=False)
         # Statistics are plain (non-persistent) buffers: they are saved as statistics.json.
         for key, value in default_statistics(num_poses).items():
@@ -105,7 +107,7 @@ class TrajectoryHead(nn.Module):
     def statistics(self) -> dict[str, torch.Tensor]:
         """The current statistics as CPU float32 tensors."""
         keys = default_statistics(self.num_poses).keys()
-        return {key: getattr(self, key).detach().cpu().clone() for key in keys}
+        return {key: getattr(self, key).detach().float().cpu().clone() for key in keys}
 
     def error_scale(self) -> torch.Tensor:
         """``(K, 3)`` spread each coordinate's error is divided by in the trajectory loss."""

@@ -21,6 +21,7 @@ import torch
 from torch import nn
 
 from .configuration_read_vla import ReadVLAConfig
+from .precision import upcast_trainable
 
 # Embedding tables are padded to a multiple of this many rows (as Qwen's own tables are).
 EMBEDDING_ROW_MULTIPLE = 64
@@ -139,6 +140,9 @@ def apply_training_mode(backbone, config: ReadVLAConfig):
         backbone.requires_grad_(False)
         unwrap(backbone).model.language_model.requires_grad_(True)
     set_vision_trainable(backbone, config)
+    inner = unwrap(backbone).model
+    full = config.llm_training == "full"
+    upcast_trainable(inner.language_model if full else None, inner.visual)
     if config.gradient_checkpointing:
         unwrap(backbone).activation_checkpointing_enable(
             activation_checkpointing_kwargs={"use_reentrant": False}

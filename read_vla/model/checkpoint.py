@@ -28,6 +28,7 @@ from safetensors.torch import load_file, save_file
 
 from . import backbone as backbone_lib
 from .configuration_read_vla import ReadVLAConfig
+from .precision import upcast_trainable
 from .statistics import STATISTICS_FILE, read_statistics, write_statistics
 
 HEADS_FILE = "heads.safetensors"
@@ -115,6 +116,10 @@ def load(cls, directory, *, base_model_name_or_path=None, is_trainable=False, tr
             backbone = PeftModel.from_pretrained(
                 model, str(directory / ADAPTER_DIR), is_trainable=is_trainable
             )
+        if is_trainable:
+            # Before the copy below: trained vision weights come back into float32 storage exactly.
+            backbone_lib.set_vision_trainable(backbone, config)
+            upcast_trainable(None, backbone_lib.unwrap(backbone).model.visual)
         if (directory / VISION_FILE).is_file():
             tensors = load_file(str(directory / VISION_FILE))
             inner = backbone_lib.unwrap(backbone)
@@ -124,8 +129,6 @@ def load(cls, directory, *, base_model_name_or_path=None, is_trainable=False, tr
             with torch.no_grad():
                 for name, value in tensors.items():
                     inner.get_parameter(name).copy_(value)
-        if is_trainable:
-            backbone_lib.set_vision_trainable(backbone, config)
     else:
         raise FileNotFoundError(
             f"{directory}: holds neither {ADAPTER_DIR}/adapter_config.json nor {BACKBONE_DIR}/config.json; "

@@ -8,7 +8,8 @@ that grid to the field's ``H x W`` cells, predicting ``(w, sigma_x, sigma_y)`` f
 which is how an end-to-end BEV planner uses it (Sec. 3.3.1).
 
 The decoder runs in float32 even under bf16 autocast: the Gaussian scales enter the field as
-``1 / sigma^2`` and bf16 rounding of them is visible in the field values.
+``1 / sigma^2`` and bf16 rounding of them is visible in the field values. Its layers compute in float32 even when
+an engine stores their weights in bf16 (``read_vla.model.precision``).
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from read_vla.field import FieldGrid, GaussianRiskField
+
+from .precision import Float32Conv2d, Float32GroupNorm, Float32LayerNorm, Float32Linear
 
 
 def _group_count(channels: int, preferred: int = 8) -> int:
@@ -36,8 +39,8 @@ class _UpBlock(nn.Module):
 
     def __init__(self, in_channels: int, out_channels: int) -> None:
         super().__init__()
-        self.conv = nn.Conv2d(in_channels, out_channels, kernel_size=3, padding=1)
-        self.norm = nn.GroupNorm(_group_count(out_channels), out_channels)
+        self.conv = Float32Conv2d(in_channels, out_channels, kernel_size=3, padding=1)
+        self.norm = Float32GroupNorm(_group_count(out_channels), out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, C, h, w) -> (B, C', 2h, 2w)
         x = F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
@@ -82,11 +85,11 @@ class RiskFieldDecoder(nn.Module):
         self.sigma_min = float(sigma_min)
         self.sigma_max = float(sigma_max)
         self.initial_weight = float(initial_weight)
-        self.input_norm = nn.LayerNorm(input_dim)
-        self.input_proj = nn.Linear(input_dim, channels[0])
+        self.input_norm = Float32LayerNorm(input_dim)
+        self.input_proj = Float32Linear(input_dim, channels[0])
         self.blocks = nn.ModuleList(_UpBlock(a, b) for a, b in zip(channels[:-1], channels[1:]))
         # One output per slice and parameter: (weight, sigma_x, sigma_y) x T.
-        self.output = nn.Conv2d(channels[-1], 3 * grid.num_slices, kernel_size=1)
+        self.output = Float32Conv2d(channels[-1], 3 * grid.num_slices, kernel_size=1)
         self.reset_parameters()
 
     @torch.no_grad()

@@ -2,11 +2,13 @@
 
     python data_prep/build_from_records.py --records logs.jsonl --image-root images/ --out data/mine
 
-Each record holds the schema's fields (see ``read_vla.data.records`` for the required and
-optional ones) with ``image`` a path under ``--image-root``. Every record is validated; the
-first bad one stops the build with its line, field and reason, unless ``--skip-invalid``
-(then rejected records go to ``OUT/rejects.jsonl``). The output folder appears only when the
-build succeeds, and an existing one is replaced only with ``--overwrite``.
+Each record holds the schema's fields (the README's "Record format", ``read_vla.data.records``)
+with ``image`` a path under ``--image-root``. Every record is validated; the first bad one
+stops the build with its line, field and reason, unless ``--skip-invalid`` (then rejected
+records go to ``OUT/rejects.jsonl``). Records that name no split are grouped by ``log_name``
+and whole logs go to validation and test with the fractions below; a split that comes out
+empty or far from its fraction (too few logs) is reported. The output folder appears only
+when the build succeeds, and an existing one is replaced only with ``--overwrite``.
 """
 
 from __future__ import annotations
@@ -14,9 +16,32 @@ from __future__ import annotations
 import argparse
 import sys
 
+from read_vla.data.builders import RECORD_TEST_FRACTION, RECORD_VAL_FRACTION, SPLIT_METHODS
+from read_vla.data.records import FIELD_GUIDE, RecordLimits, example_record_json
+
+
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Every default shown (flags and required options have none), description and example as written."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if action.default not in (None, False, argparse.SUPPRESS) and "%(default)" not in text:
+            text += " (default: %(default)s)"
+        return text
+
 
 def parse_args(argv=None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    limits = RecordLimits()
+    parser = argparse.ArgumentParser(
+        description=__doc__,
+        formatter_class=_HelpFormatter,
+        epilog=(
+            "Record format (one line of the JSONL file per scene):\n\n"
+            + FIELD_GUIDE
+            + "\nA complete record (in the file it is written on one line):\n\n"
+            + example_record_json()
+        ),
+    )
     parser.add_argument("--records", required=True, help="JSONL file, one record per line")
     parser.add_argument(
         "--image-root", required=True, help="folder that every record's image path is relative to"
@@ -26,18 +51,44 @@ def parse_args(argv=None) -> argparse.Namespace:
         "--skip-invalid", action="store_true", help="skip bad records (listed in OUT/rejects.jsonl)"
     )
     parser.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
-    parser.add_argument("--num-proc", type=int, default=1, help="worker processes (default 1)")
+    parser.add_argument("--num-proc", type=int, default=1, help="worker processes")
     parser.add_argument(
         "--val-fraction",
         type=float,
-        default=0.0,
-        help="share of logs for validation when records name no split",
+        default=RECORD_VAL_FRACTION,
+        help="share of the logs for validation (records that name no split)",
     )
     parser.add_argument(
-        "--test-fraction", type=float, default=0.0, help="share of logs for test when records name no split"
+        "--test-fraction",
+        type=float,
+        default=RECORD_TEST_FRACTION,
+        help="share of the logs for test (records that name no split)",
     )
-    parser.add_argument("--max-speed", type=float, default=70.0, help="m/s; bounds ego speed and 0.5 s steps")
-    parser.add_argument("--max-acceleration", type=float, default=20.0, help="m/s^2; bounds ego acceleration")
+    parser.add_argument(
+        "--split-method",
+        choices=SPLIT_METHODS,
+        default="quota",
+        help="quota: each split gets its share of the logs (at least one log from 3 logs on); "
+        "hash: each log decided by its name alone (stable as the data grows, may leave a split empty)",
+    )
+    parser.add_argument(
+        "--max-speed",
+        type=float,
+        default=limits.max_speed,
+        help="m/s; bounds the ego speed and the speed implied by each 0.5 s trajectory step",
+    )
+    parser.add_argument(
+        "--max-acceleration",
+        type=float,
+        default=limits.max_acceleration,
+        help="m/s^2; bounds the ego acceleration and the acceleration implied by consecutive steps",
+    )
+    parser.add_argument(
+        "--max-velocity-gap",
+        type=float,
+        default=limits.max_velocity_gap,
+        help="m/s; largest difference between ego_velocity and the mean velocity up to the first pose",
+    )
     parser.add_argument("--format", choices=("arrow", "parquet"), default="arrow", help="storage format")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return parser.parse_args(argv)
@@ -46,9 +97,13 @@ def parse_args(argv=None) -> argparse.Namespace:
 def main(argv=None) -> int:
     args = parse_args(argv)
     from read_vla.data.builders import build_from_records
-    from read_vla.data.records import RecordLimits
 
     try:
+        limits = RecordLimits(
+            max_speed=args.max_speed,
+            max_acceleration=args.max_acceleration,
+            max_velocity_gap=args.max_velocity_gap,
+        )
         report = build_from_records(
             args.records,
             args.image_root,
@@ -58,13 +113,16 @@ def main(argv=None) -> int:
             num_proc=args.num_proc,
             val_fraction=args.val_fraction,
             test_fraction=args.test_fraction,
-            limits=RecordLimits(max_speed=args.max_speed, max_acceleration=args.max_acceleration),
+            split_method=args.split_method,
+            limits=limits,
             format=args.format,
             progress=not args.no_progress,
         )
     except (ValueError, OSError) as error:  # RecordError is a ValueError
         print(f"build_from_records: error: {error}", file=sys.stderr)
         return 2
+    for note in report.warnings:
+        print(f"build_from_records: warning: {note}", file=sys.stderr)
     print(report.summary())
     return 0
 

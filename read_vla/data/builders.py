@@ -33,7 +33,14 @@ from pathlib import Path
 
 import numpy as np
 
-from read_vla.data.records import SPLITS, RecordError, RecordLimits, parse_record_line, record_to_row
+from read_vla.data.records import (
+    SPLITS,
+    RecordError,
+    RecordLimits,
+    parse_record_line,
+    record_to_row,
+    reverses,
+)
 from read_vla.data.schema import SCHEMA_VERSION, encode_row, scene_features
 from read_vla.data.statistics import STATISTICS_FILE, DatasetStatistics, StatisticsAccumulator
 
@@ -51,12 +58,16 @@ class BuildReport:
     split_sizes: dict[str, int]  # scenes per split
     statistics: DatasetStatistics  # of the train split
     num_rejected: int = 0  # records skipped (build_from_records with skip_invalid)
-    reject_reasons: dict[str, int] = field(default_factory=dict)  # skipped records per field
+    reject_reasons: dict[str, int] = field(default_factory=dict)  # skipped records per field ("record": whole)
     rejects_path: Path | None = None  # rejects.jsonl, when anything was skipped
+    num_reversing: int = 0  # kept records whose ego drives backwards (records.reverses)
+    warnings: list[str] = field(default_factory=list)  # e.g. a split far from its asked fraction
 
     def summary(self) -> str:
         sizes = ", ".join(f"{name} {count}" for name, count in self.split_sizes.items())
         text = f"wrote {sum(self.split_sizes.values())} scenes to {self.out} ({sizes})"
+        if self.num_reversing:
+            text += f"; {self.num_reversing} drive backwards (kept)"
         if self.num_rejected:
             reasons = ", ".join(f"{name}: {count}" for name, count in sorted(self.reject_reasons.items()))
             text += f"; rejected {self.num_rejected} record(s) ({reasons}), see {self.rejects_path}"
@@ -273,14 +284,97 @@ def build_synthetic(
 
 
 # ---------------------------------------------------------------------------- records
+RECORD_VAL_FRACTION = 0.1  # default share of logs for validation (records that name no split)
+RECORD_TEST_FRACTION = 0.1  # and for test
+SPLIT_METHODS = ("quota", "hash")
+
+
+def _unit_hash(key: str) -> float:
+    return int.from_bytes(hashlib.sha256(key.encode()).digest()[:8], "big") / 2.0**64  # uniform in [0, 1)
+
+
 def hashed_split(key: str, val_fraction: float, test_fraction: float) -> str:
     """Deterministic split of ``key`` (a log name or token): the same key always lands in the same split."""
-    value = int.from_bytes(hashlib.sha256(key.encode()).digest()[:8], "big") / 2.0**64  # uniform in [0, 1)
+    value = _unit_hash(key)
     if value < test_fraction:
         return "test"
     if value < test_fraction + val_fraction:
         return "validation"
     return "train"
+
+
+def assign_splits(
+    keys: Iterable[str], val_fraction: float, test_fraction: float, method: str = "quota"
+) -> dict[str, str]:
+    """The split of every distinct ``key`` (a log name, or the token of a record without one).
+
+    ``"quota"`` (the default) orders the keys by a hash and gives test and validation their
+    rounded share of the keys, at least one each when the fraction is above 0 and there are
+    3 keys or more, and train the rest (at least one): splits come out as asked whenever
+    there are enough logs, and a log never straddles two splits. The assignment depends on
+    the whole set of keys, so adding logs can move others. ``"hash"`` (``hashed_split``)
+    decides each key on its own: stable as a dataset grows, but a few logs may leave a split
+    empty.
+    """
+    if method not in SPLIT_METHODS:
+        raise ValueError(f"split method must be one of {', '.join(SPLIT_METHODS)}, got {method!r}")
+    keys = sorted(set(keys), key=lambda k: (_unit_hash(k), k))
+    if method == "hash":
+        return {key: hashed_split(key, val_fraction, test_fraction) for key in keys}
+    n = len(keys)
+    wanted = {}
+    for name, fraction in (("test", test_fraction), ("validation", val_fraction)):
+        count = round(n * fraction)
+        wanted[name] = max(count, 1) if fraction > 0 and n >= 3 else count
+    while n and wanted["test"] + wanted["validation"] > n - 1:  # train keeps at least one key
+        bigger = "validation" if wanted["validation"] >= wanted["test"] else "test"
+        wanted[bigger] -= 1
+    order = ["test"] * wanted["test"] + ["validation"] * wanted["validation"]
+    return {key: order[i] if i < len(order) else "train" for i, key in enumerate(keys)}
+
+
+def _split_key(record, default_token: str) -> str | None:
+    """The key ``assign_splits`` groups a parsed record by, ``None`` when it names its split."""
+    if not isinstance(record, dict):
+        return None
+    if record.get("split") is not None:
+        return None
+    log = record.get("log_name")
+    if isinstance(log, str) and log:
+        return log
+    token = record.get("token")
+    return token if isinstance(token, str) and token else default_token
+
+
+def _row_key(row: dict) -> str:
+    return row["log_name"] or row["token"]
+
+
+def _split_warnings(
+    sizes: dict[str, int], asked: dict[str, float], num_keys: int, num_rejected: int
+) -> list[str]:
+    """Warnings for a split that came out empty or far from its asked share of the scenes."""
+    total = sum(sizes.values())
+    notes = []
+    for name, fraction in asked.items():
+        if fraction <= 0 or total == 0:
+            continue
+        share = sizes.get(name, 0) / total
+        why = (
+            f"splits are made of whole logs and the records come from {num_keys} log(s) "
+            "(a record without log_name counts as its own log)"
+        )
+        if num_rejected:
+            why += f", and {num_rejected} rejected record(s) are missing from their logs"
+        fix = "add logs, or name each record's split in its \"split\" field"
+        if sizes.get(name, 0) == 0:
+            notes.append(f"split {name!r} is empty although {fraction:g} of the logs was asked for: {why}; {fix}")
+        elif abs(share - fraction) > max(0.05, 0.5 * fraction):
+            notes.append(
+                f"split {name!r} holds {100 * share:.0f}% of the scenes, {100 * fraction:.0f}% was asked for: "
+                f"{why}; {fix}"
+            )
+    return notes
 
 
 def _record_task(task: tuple) -> dict:
@@ -293,7 +387,13 @@ def _record_task(task: tuple) -> dict:
         row, split = record_to_row(record, image_root, line=line, default_token=default_token, limits=limits)
     except RecordError as error:
         return {"line": line, "error": error.to_dict(), "text": text}
-    return {"line": line, "row": encode_row(row), "split": split if explicit_split else None, "text": text}
+    return {
+        "line": line,
+        "row": encode_row(row),
+        "split": split if explicit_split else None,
+        "reverses": reverses(row["ego_velocity"], row["trajectory"]),
+        "text": text,
+    }
 
 
 def _read_lines(path: Path) -> Iterator[tuple[int, str]]:
@@ -317,8 +417,9 @@ def build_from_records(
     skip_invalid: bool = False,
     overwrite: bool = False,
     num_proc: int = 1,
-    val_fraction: float = 0.0,
-    test_fraction: float = 0.0,
+    val_fraction: float = RECORD_VAL_FRACTION,
+    test_fraction: float = RECORD_TEST_FRACTION,
+    split_method: str = "quota",
     limits: RecordLimits | None = None,
     format: str = "arrow",
     progress: bool = True,
@@ -329,9 +430,11 @@ def build_from_records(
     build with a ``RecordError`` naming the file, line, field and reason, and nothing is
     written. With ``skip_invalid`` bad records go to ``out/rejects.jsonl`` with their reason.
 
-    Records go to the split they name (``"split"``); the others are assigned by a hash of
-    their ``log_name`` (or their token when it is empty) with ``val_fraction`` and
-    ``test_fraction``, so every scene of a log lands in the same split.
+    Records go to the split they name (``"split"``); the others are grouped by ``log_name``
+    (a record without one is its own group) and whole groups are given to validation and
+    test with ``val_fraction`` and ``test_fraction`` (``assign_splits``), so every scene of
+    a log lands in the same split. A split that comes out empty or far from its fraction
+    (too few logs) is reported in ``BuildReport.warnings``.
 
     Args:
         records: the JSONL file.
@@ -340,7 +443,8 @@ def build_from_records(
         skip_invalid: skip bad records instead of stopping.
         overwrite: replace an existing ``out``.
         num_proc: worker processes validating records and reading images.
-        val_fraction, test_fraction: hashed split shares for records without ``split``.
+        val_fraction, test_fraction: shares of the logs for records without ``split``.
+        split_method: ``"quota"`` or ``"hash"`` (see ``assign_splits``).
         limits: physical plausibility bounds (``RecordLimits``).
         format: ``"arrow"`` or ``"parquet"``.
         progress: show a progress bar.
@@ -361,10 +465,21 @@ def build_from_records(
     if not image_root.is_dir():
         raise FileNotFoundError(f"image root {image_root} is not a directory")
     _check_out(out, overwrite)
+    if split_method not in SPLIT_METHODS:
+        raise ValueError(f"split_method must be one of {', '.join(SPLIT_METHODS)}, got {split_method!r}")
     limits = limits or RecordLimits()
-    with records.open(encoding="utf-8") as handle:
-        total = sum(1 for _ in handle)
     stem = records.stem
+    keys = []  # a first pass over the JSON alone: the split of a log needs every log's name
+    total = 0
+    for line, text in _read_lines(records):
+        total += 1
+        try:
+            key = _split_key(json.loads(text), f"{stem}-{line}") if text.strip() else None
+        except json.JSONDecodeError:
+            key = None  # rejected in the main pass
+        if key is not None:
+            keys.append(key)
+    split_of = assign_splits(keys, val_fraction, test_fraction, split_method)
     tasks = ((line, text, str(image_root), f"{stem}-{line}", limits) for line, text in _read_lines(records))
     out.parent.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix=f".{out.name}.build-", dir=out.parent))
@@ -374,6 +489,7 @@ def build_from_records(
         accumulator = StatisticsAccumulator()
         first_line: dict[str, int] = {}
         rejects: list[dict] = []
+        num_reversing = 0
         results = _imap(_record_task, tasks, num_proc, chunksize=16)
         with _progress(total, f"records {records.name}", progress) as bar, closing(results):
             for item in results:
@@ -401,10 +517,9 @@ def build_from_records(
                     rejects.append(_reject_entry(error, item["text"]))
                     continue
                 first_line[row["token"]] = item["line"]
-                split = item["split"] or hashed_split(
-                    row["log_name"] or row["token"], val_fraction, test_fraction
-                )
+                split = item["split"] or split_of.get(_row_key(row), "train")
                 writers.write(split, row)
+                num_reversing += bool(item["reverses"])
                 if split == "train":
                     accumulator.add(row)
         if not accumulator:
@@ -415,7 +530,10 @@ def build_from_records(
         writers.finish(result, format, progress)
         sizes = {split: count for split, count in writers.sizes.items() if count}
         statistics = accumulator.compute(split_sizes=sizes)
-        reasons = Counter(str(r["field"]) for r in rejects)
+        reasons = Counter(r["field"] or "record" for r in rejects)  # "record": not one field's fault
+        notes = _split_warnings(
+            sizes, {"validation": val_fraction, "test": test_fraction}, len(split_of), len(rejects)
+        )
         _write_metadata(
             result,
             statistics,
@@ -425,8 +543,14 @@ def build_from_records(
                 "records": str(records.resolve()),
                 "image_root": str(image_root.resolve()),
                 "split_sizes": sizes,
+                "split_method": split_method,
+                "val_fraction": val_fraction,
+                "test_fraction": test_fraction,
+                "num_logs": len(split_of),
                 "num_rejected": len(rejects),
-                "limits": {"max_speed": limits.max_speed, "max_acceleration": limits.max_acceleration},
+                "num_reversing": num_reversing,
+                "limits": limits.to_dict(),
+                "warnings": notes,
                 "format": format,
             },
         )
@@ -446,4 +570,6 @@ def build_from_records(
         num_rejected=len(rejects),
         reject_reasons=dict(reasons),
         rejects_path=rejects_path,
+        num_reversing=num_reversing,
+        warnings=notes,
     )

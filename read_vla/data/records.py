@@ -15,13 +15,24 @@ path under an image root. Required: ``image``, ``command``, ``ego_velocity``,
   drivable polygon) when polygons are given, otherwise all False (the constraint is empty).
 - ``route``, ``drivable_area``, ``lanes``, ``intersections``, ``red_lights``: empty.
 - ``ego_history``: zeros with ``has_history`` False.
-- ``split``: not stored; routes the record to ``train``, ``validation`` or ``test``.
+- ``split``: not stored; routes the record to ``train``, ``validation`` or ``test``; without it
+  (or ``null``) the builder assigns the record's log to a split.
 
-Physical plausibility (``RecordLimits``): no step of the trajectory (from the current pose
-to pose 1, then between consecutive poses) may exceed ``max_speed * 0.5 s`` = 35 m with the
-default 70 m/s (252 km/h), the ego speed may not exceed ``max_speed`` and the ego
-acceleration may not exceed ``max_acceleration`` = 20 m/s^2 (about 2 g). Such records
-almost always hold world coordinates instead of ego-frame offsets, or km/h instead of m/s.
+Physical plausibility (``RecordLimits``, every bound an option of ``build_from_records.py``):
+
+- the ego speed may not exceed ``max_speed`` (70 m/s, 252 km/h) and the ego acceleration
+  ``max_acceleration`` (20 m/s^2, about 2 g);
+- the speed implied by each 0.5 s step (current pose to pose 0, then between consecutive
+  poses) may not exceed ``max_speed``, i.e. no step longer than 35 m;
+- the acceleration implied by consecutive steps (the change of their mean velocity over
+  0.5 s, as vectors, so turning counts too) may not exceed ``max_acceleration``;
+- the mean velocity over the first step may differ from ``ego_velocity`` by at most
+  ``max_velocity_gap`` (10 m/s): the poses must continue the motion the ego state describes.
+
+Real logs stay far inside these bounds (hard braking is about 8 m/s^2, 1 g); records beyond
+them almost always hold world coordinates instead of ego-frame offsets, km/h instead of m/s,
+or poses of another scene. Driving backwards is allowed: ``reverses`` tells such records
+apart and the build summary counts them.
 """
 
 from __future__ import annotations
@@ -67,27 +78,156 @@ AGENT_TYPE_SYNONYMS = {
     "cone": "traffic_cone",
 }
 
+# A complete record: every field a record may hold (the README's "Record format" shows the
+# same object; ``build_from_records.py --help`` prints it). In a records file it is one line.
+EXAMPLE_RECORD = {
+    "token": "log-0042-000130",
+    "image": "log-0042/front/000130.jpg",
+    "command": "turn left",
+    "instruction": "yield to the cyclist",
+    "prompt": "",
+    "ego_velocity": [6.2, 0.0],
+    "ego_acceleration": [0.4, 0.0],
+    "trajectory": [
+        [3.15, 0.01, 0.008],
+        [6.41, 0.08, 0.032],
+        [9.76, 0.25, 0.07],
+        [13.2, 0.59, 0.123],
+        [16.71, 1.15, 0.191],
+        [20.26, 2.0, 0.275],
+        [23.81, 3.21, 0.373],
+        [27.31, 4.83, 0.486],
+    ],
+    "agents": [
+        {
+            "type": "car",
+            "boxes": [[18.0 + 2.5 * k, 0.2, 0.0, 4.6, 1.9] for k in range(9)],
+            "velocity": [5.0, 0.0],
+        },
+        {
+            "type": "pedestrian",
+            "boxes": [[30.0, round(-8.0 + 0.6 * k, 1), 1.571, 0.6, 0.6] for k in range(7)] + [None, None],
+            "valid": [True] * 7 + [False, False],
+        },
+    ],
+    "non_drivable": None,
+    "drivable_area": [
+        [[-20.0, -7.0], [100.0, -7.0], [100.0, 7.0], [-20.0, 7.0]],
+        [[25.0, 7.0], [40.0, 7.0], [40.0, 60.0], [25.0, 60.0]],
+    ],
+    "route": [[0.0, 0.0], [15.0, 0.5], [30.0, 6.0], [40.0, 20.0]],
+    "lanes": [
+        {
+            "centerline": [[-20.0, 0.0], [100.0, 0.0]],
+            "polygon": [[-20.0, -1.75], [100.0, -1.75], [100.0, 1.75], [-20.0, 1.75]],
+            "on_route": True,
+            "speed_limit": 13.9,
+        }
+    ],
+    "intersections": [[[25.0, -7.0], [40.0, -7.0], [40.0, 7.0], [25.0, 7.0]]],
+    "red_lights": [],
+    "ego_history": [[-9.0, 0.0, 0.0], [-6.0, 0.0, 0.0], [-3.0, 0.0, 0.0]],
+    "has_history": True,
+    "log_name": "log-0042",
+    "timestamp": 65000000,
+    "source": "records",
+    "split": None,
+}
+
+
+# Plain-text guide to every record field (``build_from_records.py --help``; the README has the
+# same as a table). Frame: NAVSIM's ego frame at the current pose (read_vla/conventions.py).
+FIELD_GUIDE = """\
+Frame and units: every position is in the ego frame of the current pose (origin at the rear
+axle, x forward, y left, metres); headings in radians, counter-clockwise from +x, wrapped to
+(-pi, pi]; speeds m/s, accelerations m/s^2; poses at t = 0.5, 1.0, ..., 4.0 s.
+
+required
+  image             path of the front-camera image at t = 0, relative to --image-root (any size;
+                    PNG/JPEG/WEBP stored as they are, other formats as PNG; the collator resizes
+                    to its pixel budget keeping the aspect ratio)
+  command           turn left | go straight | turn right | unknown (also left, straight, right)
+  ego_velocity      [vx, vy] m/s at t = 0
+  ego_acceleration  [ax, ay] m/s^2 at t = 0
+  trajectory        8 expert poses [x, y, heading] at 0.5 .. 4 s
+optional (default)
+  token             unique id ("<records file stem>-<line>")
+  instruction       extra free text for the prompt ("")
+  prompt            whole user prompt replacing the template ("" = template)
+  agents            list of {"type", "boxes": 9 x [x, y, heading, length, width] at t = 0 then
+                    the 8 pose times, "valid"?: 9 booleans (all true; an invalid box may be null),
+                    "velocity"?: [vx, vy] (from the first two boxes)} (none)
+                    types: vehicle, pedestrian, bicycle, static_object, traffic_cone, barrier,
+                    czone_sign, generic_object (also car, truck, bus, person, cyclist, cone)
+  drivable_area     list of polygons, each a list of [x, y] ([])
+  non_drivable      80 x 64 booleans, row i at x = i + 0.5, column j at y = j - 31.5 (null:
+                    rasterised from drivable_area, else all false)
+  route             [[x, y], ...] route centreline in driving order ([])
+  lanes             list of {"centerline", "polygon", "on_route" (false), "speed_limit" m/s (0 =
+                    unknown)} ([])
+  intersections     list of polygons ([])
+  red_lights        list of stop-zone polygons whose light is red ([])
+  ego_history       3 poses [x, y, heading] at -1.5, -1.0, -0.5 s (zeros)
+  has_history       whether ego_history is known (true when it is given, else false)
+  log_name          log the scene comes from; splits keep a log together ("")
+  timestamp         integer microseconds within the log (0)
+  source            records | synthetic | navsim ("records")
+  split             train | validation | test (null: assigned by log with the fractions)
+"""
+
+
+def example_record_json(one_line: bool = False) -> str:
+    """``EXAMPLE_RECORD`` as JSON: readable (lists of numbers on one line), or the one line a file holds."""
+    if one_line:
+        return json.dumps(EXAMPLE_RECORD)
+
+    def dump(value, depth: int) -> str:
+        pad, inner = "  " * depth, "  " * (depth + 1)
+        flat = isinstance(value, list) and all(not isinstance(v, (list, dict)) for v in value)
+        if not isinstance(value, (list, dict)) or flat or not value:
+            return json.dumps(value)
+        if isinstance(value, dict):
+            items = [f"{inner}{json.dumps(k)}: {dump(v, depth + 1)}" for k, v in value.items()]
+            return "{\n" + ",\n".join(items) + "\n" + pad + "}"
+        return "[\n" + ",\n".join(inner + dump(v, depth + 1) for v in value) + "\n" + pad + "]"
+
+    return dump(EXAMPLE_RECORD, 0)
+
+
 # Stored as they are (no re-encoding, so JPEGs keep their bytes); other formats become PNG.
 _PASSTHROUGH_FORMATS = ("PNG", "JPEG", "WEBP")
 
 
 @dataclass(frozen=True)
 class RecordLimits:
-    """Bounds beyond which a record is physically absurd for a car."""
+    """Bounds beyond which a record is physically absurd for a car (see the module docstring)."""
 
-    max_speed: float = 70.0  # m/s (252 km/h); bounds ego speed and each 0.5 s trajectory step
-    max_acceleration: float = 20.0  # m/s^2 (about 2 g), bounds the ego acceleration
+    max_speed: float = 70.0  # m/s (252 km/h); bounds ego speed and the speed implied by each 0.5 s step
+    max_acceleration: float = 20.0  # m/s^2 (about 2 g); bounds ego and implied acceleration
+    max_velocity_gap: float = 10.0  # m/s between ego_velocity and the mean velocity of the first step
 
     def __post_init__(self) -> None:
-        for name in ("max_speed", "max_acceleration"):
+        for name in ("max_speed", "max_acceleration", "max_velocity_gap"):
             value = getattr(self, name)
-            if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, (int, float))
+                or not math.isfinite(value)
+                or value <= 0
+            ):
                 raise ValueError(f"RecordLimits.{name} must be a positive finite number, got {value!r}")
 
     @property
     def max_step(self) -> float:
         """Longest distance in metres between consecutive poses (0.5 s apart)."""
         return self.max_speed * POSE_DT
+
+    def to_dict(self) -> dict:
+        return {
+            "max_speed": self.max_speed,
+            "max_acceleration": self.max_acceleration,
+            "max_velocity_gap": self.max_velocity_gap,
+        }
 
 
 class RecordError(ValueError):
@@ -129,9 +269,19 @@ def _array(value, shape: tuple[int | None, ...], field: str, allow_nan: bool = F
     if array.ndim != len(shape) or any(n is not None and n != m for n, m in zip(shape, array.shape)):
         raise RecordError(f"expected shape {dims}, got {tuple(array.shape)}", field)
     if not allow_nan and not np.isfinite(array).all():
-        index = tuple(int(i) for i in np.argwhere(~np.isfinite(array))[0])
-        raise RecordError(f"expected finite numbers, got {array[index]} at index {list(index)}", field)
+        index = [int(i) for i in np.argwhere(~np.isfinite(array))[0]]
+        got = "null" if _item(value, index) is None else str(array[tuple(index)])
+        raise RecordError(f"expected finite numbers, got {got} at index {index}", field)
     return array
+
+
+def _item(value, index: list[int]):
+    """``value[i0][i1]...`` of a nested list, or a non-``None`` marker when it cannot be followed."""
+    for i in index:
+        if not isinstance(value, (list, tuple)) or i >= len(value):
+            return 0
+        value = value[i]
+    return value
 
 
 def _bool_array(value, shape: tuple[int | None, ...], field: str) -> np.ndarray:
@@ -336,9 +486,22 @@ def _lanes(value) -> list[dict]:
 
 
 # ---------------------------------------------------------------------------- record -> row
+def _step_velocities(trajectory: np.ndarray) -> np.ndarray:
+    """``(K, 2)`` mean velocity over each 0.5 s step, the current pose (the origin) first."""
+    points = np.concatenate([np.zeros((1, 2)), trajectory[:, :2]], axis=0)
+    return np.diff(points, axis=0) / POSE_DT
+
+
+def _step_name(k: int) -> str:
+    return "the step from the current pose to pose 0" if k == 0 else f"the step from pose {k - 1} to pose {k}"
+
+
 def _check_motion(
     velocity: np.ndarray, acceleration: np.ndarray, trajectory: np.ndarray, limits: RecordLimits
 ):
+    frame_hint = (
+        "; poses must be ego-frame offsets in metres relative to the current pose, 0.5 s apart"
+    )
     speed = float(np.linalg.norm(velocity))
     if speed > limits.max_speed:
         raise RecordError(
@@ -351,17 +514,56 @@ def _check_motion(
             f"ego acceleration {accel:.1f} m/s^2 exceeds {limits.max_acceleration:g} m/s^2",
             "ego_acceleration",
         )
-    points = np.concatenate([np.zeros((1, 2)), trajectory[:, :2]], axis=0)  # current pose is the origin
-    steps = np.linalg.norm(np.diff(points, axis=0), axis=1)  # (K,)
-    worst = int(np.argmax(steps))
-    if steps[worst] > limits.max_step:
+    steps = _step_velocities(trajectory)  # (K, 2) m/s
+    speeds = np.linalg.norm(steps, axis=1)
+    worst = int(np.argmax(speeds))
+    if speeds[worst] > limits.max_speed:
         origin = "the current pose (the origin)" if worst == 0 else f"pose {worst - 1}"
         raise RecordError(
-            f"pose {worst} is {steps[worst]:.1f} m from {origin} in {POSE_DT} s, more than "
-            f"{limits.max_step:g} m ({limits.max_speed:g} m/s); poses must be ego-frame offsets in metres "
-            "relative to the current pose",
+            f"pose {worst} is {speeds[worst] * POSE_DT:.1f} m from {origin} in {POSE_DT} s "
+            f"({speeds[worst]:.1f} m/s), more than {limits.max_step:g} m ({limits.max_speed:g} m/s)"
+            + frame_hint,
             "trajectory",
         )
+    gap = float(np.linalg.norm(steps[0] - velocity))
+    if gap > limits.max_velocity_gap:
+        raise RecordError(
+            f"pose 0 implies a mean velocity of ({steps[0][0]:.1f}, {steps[0][1]:.1f}) m/s over the first "
+            f"{POSE_DT} s but ego_velocity is ({velocity[0]:.1f}, {velocity[1]:.1f}) m/s, {gap:.1f} m/s apart "
+            f"(at most {limits.max_velocity_gap:g} m/s); the poses must continue the ego's motion (same "
+            "units, same scene, ego frame)",
+            "trajectory",
+        )
+    if len(steps) > 1:
+        accels = np.linalg.norm(np.diff(steps, axis=0), axis=1) / POSE_DT  # (K - 1,) m/s^2
+        worst = int(np.argmax(accels))
+        if accels[worst] > limits.max_acceleration:
+            before, after = speeds[worst], speeds[worst + 1]
+            raise RecordError(
+                f"the speed goes from {before:.1f} m/s ({_step_name(worst)}) to {after:.1f} m/s "
+                f"({_step_name(worst + 1)}), an acceleration of {accels[worst]:.1f} m/s^2, more than "
+                f"{limits.max_acceleration:g} m/s^2" + frame_hint,
+                "trajectory",
+            )
+
+
+REVERSE_SPEED = 0.5  # m/s backwards along the heading before a step counts as driving backwards
+
+
+def reverses(velocity, trajectory) -> bool:
+    """Whether the ego drives backwards: backwards ego velocity, or a step against the heading.
+
+    A step counts when its mean velocity along the heading of the pose it starts from (the
+    current pose's heading is 0) is below ``-REVERSE_SPEED``; slower creep is pose noise.
+    """
+    velocity = np.asarray(velocity, dtype=np.float64)
+    trajectory = np.asarray(trajectory, dtype=np.float64)
+    if velocity[0] < -REVERSE_SPEED:
+        return True
+    steps = _step_velocities(trajectory)
+    headings = np.concatenate([[0.0], trajectory[:-1, 2]])
+    along = steps[:, 0] * np.cos(headings) + steps[:, 1] * np.sin(headings)
+    return bool((along < -REVERSE_SPEED).any())
 
 
 def record_to_row(
@@ -496,10 +698,13 @@ def parse_record_line(text: str, line: int) -> dict | None:
     """
     if not text.strip():
         return None
+    text = text.rstrip("\r\n")  # else an error at the end of a truncated line is "line 2, column 1"
     try:
         record = json.loads(text)
     except json.JSONDecodeError as error:
-        raise RecordError(f"not valid JSON ({error.msg} at column {error.colno})", line=line) from None
+        where = f"column {error.pos + 1} of {len(text)}"
+        hint = "; the line looks truncated" if error.pos >= len(text.rstrip()) else ""
+        raise RecordError(f"not valid JSON ({error.msg} at {where}){hint}", line=line) from None
     if not isinstance(record, dict):
         raise RecordError(f"expected a JSON object, got {type(record).__name__}", line=line)
     return record

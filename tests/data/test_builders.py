@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+from collections import Counter
 import sys
 from pathlib import Path
 
@@ -11,7 +12,13 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from read_vla.data.builders import build_from_records, hashed_split, scene_seed, split_sizes
+from read_vla.data.builders import (
+    assign_splits,
+    build_from_records,
+    hashed_split,
+    scene_seed,
+    split_sizes,
+)
 from read_vla.data.io import load_scenes
 from read_vla.data.records import RecordError
 from tests.data.test_records import good_record, straight_trajectory
@@ -53,7 +60,12 @@ def test_records_build_round_trips_rows_and_writes_statistics(workspace):
     records[1]["command"] = "RIGHT"
     write_records(workspace / "r.jsonl", records)
     report = build_from_records(
-        workspace / "r.jsonl", workspace / "images", workspace / "out", progress=False
+        workspace / "r.jsonl",
+        workspace / "images",
+        workspace / "out",
+        val_fraction=0.0,
+        test_fraction=0.0,
+        progress=False,
     )
     assert report.split_sizes == {"train": 5} and report.num_rejected == 0
     train, stats = load_scenes(workspace / "out", "train")
@@ -86,15 +98,31 @@ def test_skip_invalid_writes_rejects_with_reasons(workspace):
     records[4]["trajectory"] = straight_trajectory()[:5]
     records[5]["token"] = "t0"  # duplicate of line 1
     write_records(workspace / "r.jsonl", records)
+    write_records(workspace / "r.jsonl", records)
+    with (workspace / "r.jsonl").open("a") as handle:  # a truncated line: no field to blame
+        handle.write('{"token": "t9", "image": "0.png"\n')
     report = build_from_records(
-        workspace / "r.jsonl", workspace / "images", workspace / "out", skip_invalid=True, progress=False
+        workspace / "r.jsonl",
+        workspace / "images",
+        workspace / "out",
+        skip_invalid=True,
+        val_fraction=0.0,
+        test_fraction=0.0,
+        progress=False,
     )
-    assert report.split_sizes == {"train": 3} and report.num_rejected == 3
-    assert report.reject_reasons == {"command": 1, "trajectory": 1, "token": 1}
+    assert report.split_sizes == {"train": 3} and report.num_rejected == 4
+    assert report.reject_reasons == {"command": 1, "trajectory": 1, "token": 1, "record": 1}
+    assert "None" not in report.summary() and "record: 1" in report.summary()
     rejects = [json.loads(line) for line in (workspace / "out" / "rejects.jsonl").read_text().splitlines()]
-    assert [(r["line"], r["field"]) for r in rejects] == [(2, "command"), (5, "trajectory"), (6, "token")]
+    assert [(r["line"], r["field"]) for r in rejects] == [
+        (2, "command"),
+        (5, "trajectory"),
+        (6, "token"),
+        (7, None),
+    ]
+    assert "column 33 of 32" in rejects[3]["reason"] and "truncated" in rejects[3]["reason"]
     assert "first on line 1" in rejects[2]["reason"] and rejects[0]["record"]["command"] == "north"
-    assert "rejected 3 record(s)" in report.summary()
+    assert "rejected 4 record(s)" in report.summary()
 
 
 def test_existing_output_is_kept_unless_overwrite(workspace):
@@ -104,9 +132,9 @@ def test_existing_output_is_kept_unless_overwrite(workspace):
     write_records(workspace / "r.jsonl", records_for(3))
     with pytest.raises(FileExistsError, match="--overwrite"):
         build_from_records(*args, progress=False)
-    assert len(load_scenes(workspace / "out", "train")[0]) == 2
+    assert len(load_scenes(workspace / "out", "train")[0]) == 2  # 2 logs: too few to hold out one
     build_from_records(*args, overwrite=True, progress=False)
-    assert len(load_scenes(workspace / "out", "train")[0]) == 3
+    assert sum(len(d) for d in load_scenes(workspace / "out")[0].values()) == 3
     assert leftovers(workspace) == []
 
 
@@ -132,6 +160,7 @@ def test_splits_follow_the_split_field_else_a_hash_of_the_log(workspace):
         workspace / "out",
         val_fraction=0.3,
         test_fraction=0.3,
+        split_method="hash",
         progress=False,
     )
     splits, _ = load_scenes(workspace / "out")
@@ -142,6 +171,48 @@ def test_splits_follow_the_split_field_else_a_hash_of_the_log(workspace):
             assert expected[log] == name or (log == "log0" and name == "test")
     assert "t0" in splits["test"]["token"]
     assert sum(report.split_sizes.values()) == 12
+
+
+def test_default_split_holds_out_whole_logs_and_warns_when_logs_are_few(workspace):
+    records = records_for(12)
+    for i, record in enumerate(records):
+        record["log_name"] = f"log{i % 4}"
+    write_records(workspace / "r.jsonl", records)
+    report = build_from_records(workspace / "r.jsonl", workspace / "images", workspace / "out", progress=False)
+    # 4 logs at the default 0.1 / 0.1: one log each for validation and test, two for train.
+    assert report.split_sizes == {"train": 6, "validation": 3, "test": 3}
+    splits, _ = load_scenes(workspace / "out")
+    logs = {name: set(ds["log_name"]) for name, ds in splits.items()}
+    assert len(logs["test"]) == 1 and len(logs["validation"]) == 1 and len(logs["train"]) == 2
+    assert not set.intersection(*logs.values())
+    assert len(report.warnings) == 2 and all("4 log(s)" in w for w in report.warnings)
+    assert "25% of the scenes, 10% was asked for" in report.warnings[0]
+    build = json.loads((workspace / "out" / "build.json").read_text())
+    assert build["warnings"] == report.warnings and build["num_logs"] == 4
+
+
+def test_assign_splits_quotas():
+    keys = [f"log{i}" for i in range(50)]
+    split = assign_splits(keys, 0.1, 0.2)
+    assert Counter(split.values()) == {"train": 35, "validation": 5, "test": 10}
+    assert split == assign_splits(list(reversed(keys)), 0.1, 0.2)  # order of appearance does not matter
+    assert Counter(assign_splits(keys[:2], 0.1, 0.1).values()) == {"train": 2}  # too few to hold out
+    assert Counter(assign_splits(keys[:3], 0.1, 0.1).values()) == {"train": 1, "validation": 1, "test": 1}
+    assert Counter(assign_splits(keys[:10], 0.0, 0.0).values()) == {"train": 10}
+    with pytest.raises(ValueError, match="quota, hash"):
+        assign_splits(keys, 0.1, 0.1, method="random")
+
+
+def test_reversing_records_are_kept_and_counted(workspace):
+    records = records_for(3)
+    backwards = [[-0.5 * (k + 1), 0.0, 0.0] for k in range(8)]
+    records[1].update(trajectory=backwards, ego_velocity=[-1.0, 0.0], ego_acceleration=[0.0, 0.0])
+    write_records(workspace / "r.jsonl", records)
+    report = build_from_records(
+        workspace / "r.jsonl", workspace / "images", workspace / "out", test_fraction=0.0, progress=False
+    )
+    assert sum(report.split_sizes.values()) == 3 and report.num_reversing == 1
+    assert "1 drive backwards (kept)" in report.summary()
 
 
 def test_num_proc_gives_the_same_dataset(workspace):

@@ -144,9 +144,8 @@ def test_step_bound_between_poses_is_max_speed_times_half_a_second(image_root):
         trajectory[k][0] += 40.0  # pose 3 -> pose 4 jumps 42.5 m
     error = reject(good_record(trajectory=trajectory), image_root)
     assert "pose 4 is 42.5 m from pose 3 in 0.5 s" in error.reason
-    row, _ = record_to_row(
-        good_record(trajectory=trajectory), image_root, limits=RecordLimits(max_speed=90.0)
-    )
+    limits = RecordLimits(max_speed=90.0, max_acceleration=200.0)  # the jump is also a 160 m/s^2 one
+    row, _ = record_to_row(good_record(trajectory=trajectory), image_root, limits=limits)
     assert row["trajectory"][4, 0] == pytest.approx(52.5)
     fast = straight_trajectory(69.0)  # 34.5 m per step is within the default bound
     record_to_row(good_record(trajectory=fast, ego_velocity=[69.0, 0.0]), image_root)

@@ -703,8 +703,10 @@ def parse_record_line(text: str, line: int) -> dict | None:
         record = json.loads(text)
     except json.JSONDecodeError as error:
         where = f"column {error.pos + 1} of {len(text)}"
-        hint = "; the line looks truncated" if error.pos >= len(text.rstrip()) else ""
-        raise RecordError(f"not valid JSON ({error.msg} at {where}){hint}", line=line) from None
+        message = error.msg if error.msg.endswith(" at") else f"{error.msg} at"
+        truncated = error.pos >= len(text.rstrip()) or error.msg.startswith("Unterminated string")
+        hint = "; the line looks truncated" if truncated else ""
+        raise RecordError(f"not valid JSON ({message} {where}){hint}", line=line) from None
     if not isinstance(record, dict):
         raise RecordError(f"expected a JSON object, got {type(record).__name__}", line=line)
     return record

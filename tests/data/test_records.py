@@ -244,3 +244,50 @@ def test_error_text_names_file_line_and_field():
         "field": "trajectory",
         "reason": "expected shape (8, 3), got (7, 3)",
     }
+
+
+def test_implied_acceleration_and_first_step_velocity_are_bounded(image_root):
+    jump = [[2.5 * (k + 1), 0.0, 0.0] for k in range(4)]  # 5 m/s for 2 s ...
+    jump += [[jump[-1][0] + 32.5 * (k + 1), 0.0, 0.0] for k in range(4)]  # ... then 65 m/s
+    error = reject(good_record(trajectory=jump), image_root)
+    assert error.field == "trajectory"
+    assert "from 5.0 m/s (the step from pose 2 to pose 3) to 65.0 m/s" in error.reason
+    assert "120.0 m/s^2, more than 20 m/s^2" in error.reason
+    error = reject(good_record(trajectory=straight_trajectory(30.0)), image_root)  # ego says 5 m/s
+    assert error.field == "trajectory" and "mean velocity of (30.0, 0.0) m/s" in error.reason
+    assert "ego_velocity is (5.0, 0.0) m/s, 25.0 m/s apart (at most 10 m/s)" in error.reason
+    wide = RecordLimits(max_velocity_gap=30.0, max_acceleration=150.0)
+    record_to_row(good_record(trajectory=jump), image_root, limits=wide)
+    record_to_row(good_record(trajectory=straight_trajectory(30.0)), image_root, limits=wide)
+    with pytest.raises(ValueError, match="max_velocity_gap"):
+        RecordLimits(max_velocity_gap=0.0)
+
+
+def test_real_braking_and_turning_pass(image_root):
+    # 15 m/s braking at 8 m/s^2 to a stop, and a 10 m/s quarter circle of radius 12 m (8.3 m/s^2).
+    braking, x, v = [], 0.0, 15.0
+    for _ in range(8):
+        step_v = max(v - 4.0, 0.0)
+        x += 0.5 * (v + step_v) / 2
+        braking.append([x, 0.0, 0.0])
+        v = step_v
+    record_to_row(good_record(trajectory=braking, ego_velocity=[15.0, 0.0]), image_root)
+    angles = [10.0 * 0.5 * (k + 1) / 12.0 for k in range(8)]
+    turn = [[12.0 * math.sin(a), 12.0 * (1 - math.cos(a)), a] for a in angles]
+    record_to_row(good_record(trajectory=turn, ego_velocity=[10.0, 0.0]), image_root)
+
+
+def test_null_is_reported_as_null_and_truncated_lines_by_their_column(image_root):
+    trajectory = straight_trajectory()
+    trajectory[3][1] = None
+    error = reject(good_record(trajectory=trajectory), image_root)
+    assert "got null at index [3, 1]" in error.reason and "nan" not in error.reason
+    full = json.dumps(good_record())
+    text = full[: full.index("5.0, 0.0]") + 3]  # cut after a number
+    with pytest.raises(RecordError) as info:
+        parse_record_line(text + "\n", 3)
+    assert f"at column {len(text) + 1} of {len(text)}" in info.value.reason
+    assert "truncated" in info.value.reason and info.value.line == 3
+    with pytest.raises(RecordError) as info:
+        parse_record_line(full[:14] + "\n", 3)  # inside a string: where the string starts
+    assert "Unterminated string starting at column" in info.value.reason

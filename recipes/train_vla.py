@@ -205,7 +205,8 @@ def predict(model, dataset, indices: list[int], collator, accelerator, batch_siz
 
 def run_evaluation(model, dataset, limit, collator, accelerator, config: TrainingConfig) -> dict:
     """Score the model and the baselines on the first ``limit`` scenes of ``dataset``."""
-    from read_vla.eval import evaluate, scenes_from_dataset
+    from read_vla.eval import OpenLoopScorer, evaluate, scenes_from_dataset
+    from read_vla.eval.command_following import CommandScorer
     from read_vla.training.runtime import gather_rows, shard_rows
 
     total = len(dataset) if limit is None else min(limit, len(dataset))
@@ -216,7 +217,101 @@ def run_evaluation(model, dataset, limit, collator, accelerator, config: Trainin
         accelerator, predict(planner, dataset, mine, collator, accelerator, config.eval.batch_size), total
     )
     scenes = scenes_from_dataset(dataset, total)
-    return evaluate({"model": plans}, scenes, baselines=config.eval.baselines)
+    scorers = [OpenLoopScorer(), CommandScorer()]
+    return evaluate({"model": plans}, scenes, scorers=scorers, baselines=config.eval.baselines)
+
+
+@torch.no_grad()
+def forward_rows(model, rows: list[dict], collator, accelerator, batch_size: int, with_field: bool = False):
+    """Plans ``(N, K, 3)`` of ``rows`` and, ``with_field``, the field's grid samples
+    ``(N, T, H, W)``, the risk states ``(N, Nr, d)`` and the collator's masks."""
+    from read_vla.training.runtime import to_device
+
+    planner = accelerator.unwrap_model(model)
+    targets = {"non_drivable", "agent_occupancy", "trajectory", "residual_scale"}
+    keep = set(inspect.signature(planner.forward).parameters) - targets
+    plans, values, states, non_drivable, agents = [], [], [], [], []
+    was_training = model.training
+    model.eval()
+    for begin in range(0, len(rows), batch_size):
+        batch = collator(rows[begin : begin + batch_size])
+        output = model(**to_device({k: v for k, v in batch.items() if k in keep}, accelerator.device))
+        plans.append(output.trajectory.float().cpu().numpy())
+        if with_field:
+            values.append(planner.risk_field(output).sample_grid().float().cpu().numpy())
+            states.append(output.risk_hidden_states.float().cpu().numpy())
+            non_drivable.append(batch["non_drivable"].numpy())
+            agents.append(batch["agent_occupancy"].numpy())
+    model.train(was_training)
+    if not with_field:
+        return np.concatenate(plans)
+    return tuple(np.concatenate(x) for x in (plans, values, states, non_drivable, agents))
+
+
+def run_input_checks(model, dataset, target_collator, accelerator, config: TrainingConfig) -> dict:
+    """Does the model read its inputs? Image and command sensitivity, and the field's quality.
+
+    Every process computes the same numbers (a sharded model needs them all in each forward).
+    """
+    from read_vla.eval.field_quality import field_quality, scene_blind_reference
+    from read_vla.eval.sensitivity import command_flip, image_sensitivity, state_spread
+
+    limit = config.eval.input_check_scenes or config.eval.test_scenes
+    total = len(dataset) if limit is None else min(limit, len(dataset))
+    rows = [dataset[i] for i in range(total)]
+    experts = np.stack([np.asarray(row["trajectory"], dtype=np.float64) for row in rows])
+    groups = [row.get("group_id") or "" for row in rows]
+    size = config.eval.batch_size
+    own, values, states, non_drivable, agents = forward_rows(
+        model, rows, target_collator, accelerator, size, with_field=True
+    )
+
+    def plan_with_images(scene_indices, image_indices):
+        if list(scene_indices) == list(image_indices):
+            return own[list(scene_indices)]
+        swapped = [dict(rows[i], image=rows[j]["image"]) for i, j in zip(scene_indices, image_indices)]
+        return forward_rows(model, swapped, target_collator, accelerator, size)
+
+    def plan_with_commands(scene_indices, commands):
+        changed = [dict(rows[i], command=c) for i, c in zip(scene_indices, commands)]
+        return forward_rows(model, changed, target_collator, accelerator, size)
+
+    border = config.eval.field_border
+    return {
+        "sensitivity": {
+            "model": {
+                **image_sensitivity(plan_with_images, experts, groups, seed=config.seed),
+                **command_flip(plan_with_commands, experts),
+                "risk_state_spread": state_spread(states),
+            }
+        },
+        "field": {
+            "model": field_quality(values, non_drivable, agents, border),
+            "scene_blind_reference": scene_blind_reference(non_drivable, agents, border),
+        },
+    }
+
+
+def format_input_checks(results: dict) -> str:
+    """The input checks and the split errors as a few readable lines."""
+    sensitivity = results["sensitivity"]["model"]
+    field, blind = results["field"]["model"], results["field"]["scene_blind_reference"]
+    model, velocity = results["planners"]["model"], results["planners"].get("constant_velocity", {})
+    lines = [
+        f"image: ADE {sensitivity['ade_own_image']:.3f} m own, {sensitivity['ade_shuffled_image']:.3f} m "
+        f"shuffled ({sensitivity['ade_ratio']:.2f}x); risk-state spread {sensitivity['risk_state_spread']:.3f}",
+        f"command: left/right final-pose gap {sensitivity['final_gap']:.2f} m, on "
+        f"{sensitivity['num_turning']} turning scenes {sensitivity['final_gap_turning']:.2f} m; following "
+        f"{model.get('command_following', float('nan')):.3f} (a command-blind plan: "
+        f"{velocity.get('command_following', float('nan')):.3f})",
+        f"turning scenes: ADE {model.get('ade_turning', float('nan')):.3f} m, constant velocity "
+        f"{velocity.get('ade_turning', float('nan')):.3f} m",
+        f"field AUROC non-drivable {field['auroc_non_drivable']:.3f} (scene-blind "
+        f"{blind['auroc_non_drivable']:.3f}), agents {field.get('auroc_agent', float('nan')):.3f} "
+        f"(scene-blind {blind.get('auroc_agent', float('nan')):.3f}); across-scene spread "
+        f"{field['relative_spread']:.3f}",
+    ]
+    return "\n".join(lines)
 
 
 # ---------------------------------------------------------------------------- checkpoints
@@ -492,6 +587,12 @@ def main(argv: list[str] | None = None) -> int:
             results = run_evaluation(
                 model, test_set, config.eval.test_scenes, eval_collator, accelerator, config
             )
+            if config.eval.input_checks:
+                target_collator = make_collator(
+                    config, model, statistics, with_targets=True, padding_side="left"
+                )
+                results.update(run_input_checks(model, test_set, target_collator, accelerator, config))
+                log(format_input_checks(results))
             if accelerator.is_main_process:
                 path = write_eval_results(
                     results, output_dir / "eval_results.json", split=config.data.test_split, step=step

@@ -206,13 +206,13 @@ def _encode_image(image) -> dict:
     return {"bytes": buffer.getvalue(), "path": None}
 
 
-def _synthetic_task(task: tuple) -> tuple[str, dict]:
-    from read_vla.data.synthetic import make_scene
+def _synthetic_task(task: tuple) -> tuple[str, list[dict]]:
+    from read_vla.data.synthetic import make_scene_group
 
     split, seed, config = task
-    row = make_scene(seed, config)
-    row = dict(row, image=_encode_image(row["image"]))
-    return split, encode_row(row)
+    rows = make_scene_group(seed, config)
+    image = _encode_image(rows[0]["image"])  # a counterfactual group shares one image
+    return split, [encode_row(dict(row, image=image)) for row in rows]
 
 
 def build_synthetic(
@@ -230,9 +230,12 @@ def build_synthetic(
 ) -> BuildReport:
     """Build a synthetic scene dataset with train/validation/test splits of disjoint seeds.
 
+    A sampled scene may yield several rows, a counterfactual group (one per reachable
+    branch, see ``read_vla.data.synthetic.make_scene_group``); a group stays in its split.
+
     Args:
         out: output directory (created; see the module docstring for its layout).
-        num_scenes: scenes in all splits together.
+        num_scenes: sampled scenes in all splits together (rows: more, with counterfactual groups).
         seed: base seed; scene seeds come from ``scene_seed(seed, split, index)``.
         val_fraction, test_fraction: shares of ``num_scenes`` for validation and test.
         config: ``read_vla.data.synthetic`` world configuration (``None`` = defaults).
@@ -255,15 +258,19 @@ def build_synthetic(
         writers = _SplitWriters(work)
         accumulator = StatisticsAccumulator()
         results = _imap(_synthetic_task, tasks, num_proc, chunksize=8)
+        num_groups = dict.fromkeys(SPLITS, 0)
         with _progress(len(tasks), "synthetic scenes", progress) as bar, closing(results):
-            for split, encoded in results:
-                writers.write(split, encoded)
-                if split == "train":
-                    accumulator.add(encoded)
+            for split, group in results:
+                num_groups[split] += len(group) > 1
+                for encoded in group:
+                    writers.write(split, encoded)
+                    if split == "train":
+                        accumulator.add(encoded)
                 bar.update()
         result = work / "result"
         writers.finish(result, format, progress)
-        statistics = accumulator.compute(split_sizes=sizes)
+        rows = {split: writers.sizes[split] for split in sizes}
+        statistics = accumulator.compute(split_sizes=rows)
         _write_metadata(
             result,
             statistics,
@@ -272,7 +279,9 @@ def build_synthetic(
                 "schema_version": SCHEMA_VERSION,
                 "num_scenes": num_scenes,
                 "seed": seed,
-                "split_sizes": sizes,
+                "scene_split_sizes": sizes,
+                "split_sizes": rows,
+                "counterfactual_groups": num_groups,
                 "config": repr(config) if config is not None else None,
                 "format": format,
             },

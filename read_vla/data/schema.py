@@ -41,6 +41,10 @@ has_history          bool                   whether ``ego_history`` is known (el
 log_name             str                    log the scene comes from
 timestamp            int64                  microseconds within the log
 source               str                    one of :data:`SOURCES`
+group_id             str                    counterfactual group: rows sharing a non-empty id
+                                            show the same scene (image, ego state, traffic)
+                                            with another command and its own expert; "" = none
+                                            (optional when building a row; default "")
 ===================  =====================  ==================================================
 
 Map polygons should reach at least 100 m around the ego so a scorer can judge every pose
@@ -59,7 +63,16 @@ from datasets import Features, List, Value
 from read_vla.conventions import COMMANDS, NUM_POSES
 from read_vla.field.grid import FieldGrid
 
-SCHEMA_VERSION = "1.0"
+SCHEMA_VERSION = "1.1"
+
+# What each schema version added, so an old dataset's error says what it lacks.
+SCHEMA_HISTORY = {
+    "1.0": "the first release",
+    "1.1": "group_id (counterfactual groups: one scene once per reachable branch)",
+}
+
+# Fields a builder may leave out of a row, with the value they then get.
+OPTIONAL_FIELDS = {"group_id": ""}
 
 # Where a scene came from.
 SOURCES = ("synthetic", "records", "navsim")
@@ -78,7 +91,7 @@ NUM_AGENT_SLICES = NUM_POSES + 1  # t = 0 then the K future slices
 NUM_HISTORY = 3  # poses at -1.5, -1.0, -0.5 s
 NON_DRIVABLE_SHAPE = (FieldGrid().height, FieldGrid().width)  # (80, 64)
 
-STRING_FIELDS = ("token", "command", "instruction", "prompt", "log_name", "source")
+STRING_FIELDS = ("token", "command", "instruction", "prompt", "log_name", "source", "group_id")
 
 # Fixed-shape numeric fields: name -> (shape, numpy dtype). ``None`` marks a free dimension.
 ARRAY_FIELDS: dict[str, tuple[tuple[int | None, ...], type]] = {
@@ -147,6 +160,7 @@ def scene_features() -> Features:
             "log_name": Value("string"),
             "timestamp": Value("int64"),
             "source": Value("string"),
+            "group_id": Value("string"),
         }
     )
 
@@ -223,7 +237,7 @@ def validate_row(row: Mapping) -> None:
     """
     if not isinstance(row, Mapping):
         raise ValueError(f"a scene row must be a dict of fields, got {type(row).__name__}")
-    missing = [name for name in FIELD_NAMES if name not in row]
+    missing = [name for name in FIELD_NAMES if name not in row and name not in OPTIONAL_FIELDS]
     if missing:
         raise ValueError(f"missing field(s) {', '.join(repr(m) for m in missing)}")
     extra = sorted(set(row) - set(FIELD_NAMES))
@@ -231,6 +245,7 @@ def validate_row(row: Mapping) -> None:
         raise ValueError(
             f"unknown field(s) {', '.join(repr(e) for e in extra)}; the schema has {', '.join(FIELD_NAMES)}"
         )
+    row = {**OPTIONAL_FIELDS, **row}
     for name in STRING_FIELDS:
         _check_string(row, name)
     if not row["token"]:
@@ -325,6 +340,7 @@ def encode_row(row: Mapping) -> dict:
 
     The image is passed through; the ``datasets.Image`` feature encodes it.
     """
+    row = {**OPTIONAL_FIELDS, **row}
     out = {name: _listify(row[name]) for name in FIELD_NAMES}
     out["agents"] = {key: _listify(value) for key, value in row["agents"].items()}
     for name in POLYGON_LIST_FIELDS:
@@ -394,6 +410,10 @@ def decode_row(stored: Mapping) -> dict:
 
 
 # ---------------------------------------------------------------------------- compatibility
+def _version_key(version: str) -> tuple[int, ...]:
+    return tuple(int(part) for part in version.split(".") if part.isdigit())
+
+
 def check_compatible(
     found_version, found_features: Features | Mapping | None, where: str = "the dataset"
 ) -> None:
@@ -412,7 +432,20 @@ def check_compatible(
     if found_version is None:
         problems.append(f"no schema version is stored (expected {SCHEMA_VERSION!r})")
     elif str(found_version) != SCHEMA_VERSION:
-        problems.append(f"schema version {str(found_version)!r} found, {SCHEMA_VERSION!r} expected")
+        found = str(found_version)
+        if found in SCHEMA_HISTORY:
+            newer = [v for v in SCHEMA_HISTORY if _version_key(v) > _version_key(found)]
+            added = "; ".join(f"{v} added {SCHEMA_HISTORY[v]}" for v in newer)
+            problems.append(
+                f"schema version {found!r} found, {SCHEMA_VERSION!r} expected (an older dataset: {added})"
+                if newer
+                else f"schema version {found!r} found, {SCHEMA_VERSION!r} expected"
+            )
+        else:
+            problems.append(
+                f"schema version {found!r} found, {SCHEMA_VERSION!r} expected (a version this release "
+                "does not know: upgrade read_vla or rebuild the dataset)"
+            )
     if found_features is not None:
         expected = scene_features()
         missing = [name for name in expected if name not in found_features]

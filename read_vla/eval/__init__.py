@@ -1,6 +1,7 @@
 """Scoring plans: open-loop metrics, cheap baselines, and ``evaluate`` -> ``eval_results.json``."""
 
 from .baselines import BASELINES, constant_acceleration, constant_velocity
+from .command_following import CommandScorer, command_following, command_following_per_scene
 from .evaluate import (
     EvalScene,
     OpenLoopScorer,
@@ -12,6 +13,7 @@ from .evaluate import (
     scenes_from_dataset,
     write_eval_results,
 )
+from .field_quality import auroc, field_quality, scene_blind_reference
 from .metrics import (
     NAVSIM_EGO,
     EgoShape,
@@ -27,9 +29,11 @@ from .metrics import (
     offroad_polygons,
     offroad_raster,
 )
+from .sensitivity import command_flip, image_sensitivity, shuffled_image_indices, state_spread, turning_mask
 
 __all__ = [
     "BASELINES",
+    "CommandScorer",
     "NAVSIM_EGO",
     "EgoShape",
     "EvalScene",
@@ -38,20 +42,30 @@ __all__ = [
     "average_displacement_error",
     "baseline_trajectories",
     "box_corners",
+    "auroc",
     "boxes_overlap",
     "collides",
     "collision_steps",
+    "command_flip",
+    "command_following",
+    "command_following_per_scene",
     "constant_acceleration",
     "constant_velocity",
     "displacement_errors",
     "ego_boxes",
     "ego_corners",
     "evaluate",
+    "field_quality",
     "final_displacement_error",
     "format_table",
+    "image_sensitivity",
     "offroad_polygons",
     "offroad_raster",
+    "scene_blind_reference",
     "scene_from_row",
     "scenes_from_dataset",
+    "shuffled_image_indices",
+    "state_spread",
+    "turning_mask",
     "write_eval_results",
 ]

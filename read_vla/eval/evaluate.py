@@ -52,6 +52,7 @@ class EvalScene:
     agent_valid: np.ndarray  # (A, K) bool
     drivable_area: list[np.ndarray] = field(default_factory=list)  # polygons (V, 2)
     non_drivable: np.ndarray | None = None  # (H, W) bool raster, used when there are no polygons
+    group_id: str = ""  # counterfactual group (same scene, another command); "" = none
 
 
 # Columns ``scene_from_row`` reads: select them so images are never decoded for scoring.
@@ -64,6 +65,7 @@ SCENE_COLUMNS = (
     "agents",
     "drivable_area",
     "non_drivable",
+    "group_id",
 )
 
 
@@ -90,6 +92,7 @@ def scene_from_row(row: Mapping) -> EvalScene:
         agent_valid=valid[:, 1:],
         drivable_area=[np.asarray(p, dtype=np.float64) for p in row["drivable_area"]],
         non_drivable=np.asarray(row["non_drivable"], dtype=bool) if "non_drivable" in row else None,
+        group_id=str(row.get("group_id") or ""),
     )
 
 

@@ -41,6 +41,7 @@ class DataConfig:
     val_fraction: float = 0.1  # synthetic build only: share of scenes in the validation split
     test_fraction: float = 0.1  # synthetic build only: share of scenes in the test split
     build_num_proc: int = 1  # synthetic build only: worker processes generating scenes
+    synthetic: dict = field(default_factory=dict)  # synthetic build only: SyntheticConfig fields to change
     train_split: str = "train"  # split the model trains on
     eval_split: str = "validation"  # split of the periodic evaluation
     test_split: str = "test"  # split of the final evaluation (eval_results.json)
@@ -224,9 +225,20 @@ class EvalConfig:
     batch_size: int = 8  # scenes per forward pass per process
     final: bool = True  # evaluate on the test split at the end and write eval_results.json
     baselines: list[str] = field(default_factory=lambda: ["constant_velocity", "constant_acceleration"])
+    input_checks: bool = True  # final evaluation: image/command sensitivity and field quality too
+    input_check_scenes: int | None = None  # scenes of those checks (null: the test scenes)
+    field_border: int = 4  # field quality: cells this far from the grid's edge count as interior
 
     def __post_init__(self) -> None:
         _require(self.every_steps >= 0, "eval.every_steps", f"must be >= 0, got {self.every_steps}")
+        _require(
+            self.input_check_scenes is None or self.input_check_scenes >= 2,
+            "eval.input_check_scenes",
+            f"must be >= 2 or null, got {self.input_check_scenes}",
+        )
+        _require(
+            0 <= self.field_border < 32, "eval.field_border", f"must lie in [0, 32), got {self.field_border}"
+        )
         for name in ("num_scenes", "test_scenes"):
             value = getattr(self, name)
             _require(value is None or value >= 1, f"eval.{name}", f"must be >= 1 or null, got {value}")

@@ -98,6 +98,27 @@ def required_splits(config: TrainingConfig) -> list[str]:
     return list(dict.fromkeys(splits))
 
 
+def synthetic_config(config: TrainingConfig):
+    """The ``SyntheticConfig`` of ``data.synthetic`` (lists become the config's ranges), or ``None``."""
+    if not config.data.synthetic:
+        return None
+    from dataclasses import fields
+
+    from read_vla.data.synthetic import SyntheticConfig
+
+    known = {item.name for item in fields(SyntheticConfig)}
+    for key in config.data.synthetic:
+        if key not in known:
+            raise ConfigError(
+                f"config key 'data.synthetic.{key}' is not a SyntheticConfig field; known: {', '.join(sorted(known))}"
+            )
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in config.data.synthetic.items()}
+    try:
+        return SyntheticConfig(**values)
+    except (TypeError, ValueError) as error:
+        raise ConfigError(f"config key 'data.synthetic': {error}") from None
+
+
 def preflight(config: TrainingConfig, resume: str | None = None) -> None:
     """Fail fast, before any model is loaded, on whatever can be checked from the configuration.
 
@@ -105,6 +126,8 @@ def preflight(config: TrainingConfig, resume: str | None = None) -> None:
         ConfigError: naming the key or path and what to do.
     """
     read_vla_config(config)
+    if config.data.build_synthetic:
+        synthetic_config(config)
     if "wandb" in config.logging.trackers and importlib.util.find_spec("wandb") is None:
         raise ConfigError(
             "config key 'logging.trackers' asks for wandb, which is not installed; pip install wandb "
@@ -154,6 +177,7 @@ def ensure_inputs(config: TrainingConfig, log=print) -> None:
             seed=config.data.synthetic_seed,
             val_fraction=config.data.val_fraction,
             test_fraction=config.data.test_fraction,
+            config=synthetic_config(config),
             num_proc=config.data.build_num_proc,
             progress=True,
         )

@@ -176,7 +176,7 @@ def test_empty_geometry_is_valid():
 
 def test_check_compatible_reports_what_differs():
     features = scene_features()
-    with pytest.raises(ValueError, match=r"schema version '0.1' found, '1.0' expected"):
+    with pytest.raises(ValueError, match=rf"schema version '0.1' found, '{SCHEMA_VERSION}' expected"):
         check_compatible("0.1", features, where="data/x")
     with pytest.raises(ValueError, match="no schema version is stored"):
         check_compatible(None, features)
@@ -191,3 +191,23 @@ def test_check_compatible_reports_what_differs():
     assert "extra fields: extra_col" in text
     assert "field 'command' is Value('int64'), expected Value('string')" in text
     check_compatible(SCHEMA_VERSION, features)
+
+
+def test_check_compatible_names_what_an_older_dataset_lacks():
+    # A 1.0 dataset: no group_id column. The error says which version added it.
+    old = datasets.Features({k: v for k, v in scene_features().items() if k != "group_id"})
+    with pytest.raises(ValueError) as error:
+        check_compatible("1.0", old, where="data/old")
+    text = str(error.value)
+    assert "schema version '1.0' found, '1.1' expected (an older dataset: 1.1 added group_id" in text
+    assert "missing fields: group_id" in text
+
+
+def test_group_id_is_optional_when_building_a_row():
+    row = _row(0)
+    row.pop("group_id", None)
+    validate_row(row)  # builders that know nothing of groups still write valid rows
+    assert encode_row(row)["group_id"] == ""
+    row["group_id"] = 3
+    with pytest.raises(ValueError, match="field 'group_id': expected a string"):
+        validate_row(row)

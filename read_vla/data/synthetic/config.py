@@ -30,6 +30,13 @@ class SyntheticConfig:
     curve_start: tuple[float, float] = (-30.0, 50.0)  # metres from the ego to where the curve begins
     fillet_radius: tuple[float, float] = (3.0, 9.0)  # kerb corner radius at intersections
     junction_distance: tuple[float, float] = (2.0, 45.0)  # ego front bumper to the stop line
+    # Scenes at the junction's mouth, where the route's branch is taken within the 4 s horizon
+    # (from 45 m at urban speeds the turn often starts beyond it).
+    near_junction_prob: float = 0.5  # share of intersection scenes drawn from near_junction_distance
+    near_junction_distance: tuple[float, float] = (-3.0, 12.0)  # front bumper to stop line; < 0: past it
+    # Counterfactual samples: the same scene (image, ego state, traffic) once per branch
+    # reachable from the ego's lane, each with its command and its own expert, sharing a group id.
+    counterfactual_prob: float = 0.5  # share of intersection scenes emitted as a counterfactual group
     crosswalk_prob: float = 0.5  # zebra crossings at an intersection's mouths
     open_road_speed: tuple[float, float] = (11.0, 16.7)  # speed limits of straight and curved roads, m/s
     urban_speed: tuple[float, float] = (8.3, 13.9)  # speed limits at intersections, m/s
@@ -81,7 +88,7 @@ class SyntheticConfig:
                 raise ValueError(f"SyntheticConfig.{item.name} must lie in [0, 1], got {value}")
             if isinstance(value, tuple) and len(value) == 2 and not item.name.endswith("weights"):
                 low, high = value
-                minimum = -math.inf if item.name == "curve_start" else 0.0
+                minimum = -math.inf if item.name in ("curve_start", "near_junction_distance") else 0.0
                 if not (math.isfinite(low) and math.isfinite(high) and minimum <= low <= high):
                     raise ValueError(
                         f"SyntheticConfig.{item.name} must be a range (low, high) with "
@@ -112,4 +119,9 @@ class SyntheticConfig:
         if self.junction_distance[0] < 1.0:
             raise ValueError(
                 f"SyntheticConfig.junction_distance must start at >= 1 m, got {self.junction_distance}"
+            )
+        if self.near_junction_distance[0] < -4.0:
+            raise ValueError(
+                "SyntheticConfig.near_junction_distance must start at >= -4 m (the ego's rear axle still "
+                f"on its approach lane), got {self.near_junction_distance}"
             )

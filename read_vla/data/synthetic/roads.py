@@ -98,6 +98,9 @@ class RoadMap:
     stop_s: float | None = None  # route arc length of the approach's stop line
     junction_span: tuple[float, float] | None = None  # route arc lengths entering/leaving the junction
     on_route: set = field(default_factory=set)  # (id(road), direction) pairs on the route
+    # The other branches reachable from the ego's lane, as road maps sharing every road, the
+    # junction and the ego's arc length (counterfactual samples); empty when not asked for.
+    alternatives: dict[str, RoadMap] = field(default_factory=dict)
 
     def drivable_polygons(self) -> list[np.ndarray]:
         """Road surfaces (lanes and shoulders) and the junction, each ``(V, 2)``."""
@@ -265,6 +268,8 @@ def _intersection(rng, config, layout: str) -> RoadMap:
         arms = [{"W", "N", "S"}, {"W", "E", "N"}, {"W", "E", "S"}][int(rng.choice(3, p=[0.5, 0.25, 0.25]))]
     choices = [m for m, arm in (("left", "N"), ("straight", "E"), ("right", "S")) if arm in arms]
     maneuver = choices[int(rng.integers(len(choices)))]
+    counterfactual = bool(rng.random() < config.counterfactual_prob)
+    near = bool(rng.random() < config.near_junction_prob)
 
     n_f = 1 + _lanes(rng, config.lane_count_weights)  # ego direction
     n_b = 1 + _lanes(rng, config.lane_count_weights[:2])  # oncoming
@@ -293,31 +298,16 @@ def _intersection(rng, config, layout: str) -> RoadMap:
 
     # Left turns leave from the innermost lane into the innermost lane, right turns from the
     # outermost into the outermost: the lane the ego is in is part of what the image shows.
-    exit_arm = {"left": "N", "straight": "E", "right": "S"}[maneuver]
-    approach, target = roads["W"], roads[exit_arm]
     if maneuver == "left":
-        lane_in, lane_out = 0, 0
+        lane_in = 0
     elif maneuver == "right":
-        lane_in, lane_out = n_f - 1, target.forward_lanes - 1
+        lane_in = n_f - 1
     else:
         lane_in = int(rng.integers(n_f))
-        lane_out = lane_in
-    approach_lane = approach.lane(1, lane_in)
-    exit_lane = target.lane(1, lane_out)
-    start, end = approach_lane.points[-1], exit_lane.points[0]
-    if maneuver == "straight":
-        connector = Path(np.stack([start, end]), np.zeros(2))
-    else:
-        connector = _turn_path(start, 0.0, end, 1 if maneuver == "left" else -1)
-    route = concat_paths([approach_lane, connector, exit_lane])
-    s_in = approach_lane.length
-    s_out = s_in + connector.length
 
     crosswalks = bool(rng.random() < config.crosswalk_prob)
     stop_back = 4.0 if crosswalks else 0.5
-    stop_s = s_in - stop_back
-    front_gap = float(rng.uniform(*config.junction_distance))
-    ego_s = stop_s - front_gap - EGO_FRONT
+    front_gap = float(rng.uniform(*(config.near_junction_distance if near else config.junction_distance)))
 
     # Signal head over the middle of the approach lanes on the far side of the junction, on a
     # mast arm from a pole standing off the road (beyond the far right kerb, which is
@@ -328,27 +318,56 @@ def _intersection(rng, config, layout: str) -> RoadMap:
     else:
         light = pole = (xmax + 1.5, -0.5 * n_f * width)
     junction = Junction(outline, kerbs, roads, stop_back, crosswalks, light, pole)
-    segments = [
-        (0.0, s_in, approach, 1, approach.lane_offset(1, lane_in)),
-        (s_in, s_out, None, 1, 0.0),
-        (s_out, route.length, target, 1, target.lane_offset(1, lane_out)),
-    ]
-    return RoadMap(
-        layout=layout,
-        maneuver=maneuver,
-        roads=list(roads.values()),
-        route=route,
-        route_roads=segments,
-        ego_s=ego_s,
-        speed_limit=speed_limit,
-        urban=True,
-        junction=junction,
-        connector=connector,
-        connector_width=min(width, cross_width),
-        stop_s=stop_s,
-        junction_span=(s_in, s_out),
-        on_route={(id(approach), 1), (id(target), 1)},
-    )
+
+    def branch(choice: str) -> RoadMap:
+        """The road map whose route takes ``choice`` from the ego's lane ``lane_in``."""
+        exit_arm = {"left": "N", "straight": "E", "right": "S"}[choice]
+        approach, target = roads["W"], roads[exit_arm]
+        lane_out = {"left": 0, "straight": lane_in, "right": target.forward_lanes - 1}[choice]
+        approach_lane = approach.lane(1, lane_in)
+        exit_lane = target.lane(1, lane_out)
+        start, end = approach_lane.points[-1], exit_lane.points[0]
+        if choice == "straight":
+            connector = Path(np.stack([start, end]), np.zeros(2))
+        else:
+            connector = _turn_path(start, 0.0, end, 1 if choice == "left" else -1)
+        route = concat_paths([approach_lane, connector, exit_lane])
+        s_in = approach_lane.length
+        s_out = s_in + connector.length
+        stop_s = s_in - stop_back
+        segments = [
+            (0.0, s_in, approach, 1, approach.lane_offset(1, lane_in)),
+            (s_in, s_out, None, 1, 0.0),
+            (s_out, route.length, target, 1, target.lane_offset(1, lane_out)),
+        ]
+        return RoadMap(
+            layout=layout,
+            maneuver=choice,
+            roads=list(roads.values()),
+            route=route,
+            route_roads=segments,
+            ego_s=stop_s - front_gap - EGO_FRONT,
+            speed_limit=speed_limit,
+            urban=True,
+            junction=junction,
+            connector=connector,
+            connector_width=min(width, cross_width),
+            stop_s=stop_s,
+            junction_span=(s_in, s_out),
+            on_route={(id(approach), 1), (id(target), 1)},
+        )
+
+    road_map = branch(maneuver)
+    if counterfactual and road_map.ego_s < road_map.junction_span[0]:
+        # Branches reachable from the ego's lane: left from the innermost, right from the
+        # outermost, straight on from any. The approach lane, and so the ego's pose, is shared.
+        reachable = {"left": lane_in == 0, "straight": True, "right": lane_in == n_f - 1}
+        for choice in choices:
+            if choice != maneuver and reachable[choice]:
+                alternative = branch(choice)
+                if _body_fits(alternative):
+                    road_map.alternatives[choice] = alternative
+    return road_map
 
 
 def route_segment(road_map: RoadMap, s: float):

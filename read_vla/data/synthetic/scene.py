@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Iterator
+from dataclasses import replace
 from functools import lru_cache
 
 import numpy as np
@@ -146,6 +147,7 @@ def world_to_row(world: World, config: SyntheticConfig, token: str) -> dict:
         "log_name": token,
         "timestamp": 0,
         "source": "synthetic",
+        "group_id": "",
     }
 
 
@@ -153,7 +155,26 @@ def make_scene(seed: int, config: SyntheticConfig | None = None) -> dict:
     """One synthetic scene as a schema row (``read_vla.data.schema``), ``image`` a PIL image.
 
     Deterministic: the same ``seed`` and ``config`` give the same row and image bytes. Only
-    ``numpy.random.default_rng(seed)`` is drawn from.
+    ``numpy.random.default_rng(seed)`` is drawn from. This is the first row of
+    :func:`make_scene_group` (the branch the route takes).
+
+    Args:
+        seed: a non-negative integer.
+        config: what to sample; ``SyntheticConfig()`` when ``None``.
+    """
+    return make_scene_group(seed, config)[0]
+
+
+def make_scene_group(seed: int, config: SyntheticConfig | None = None) -> list[dict]:
+    """The rows of one sampled scene: one, or one per reachable branch for a counterfactual group.
+
+    A counterfactual group (``config.counterfactual_prob`` of intersection scenes with more
+    than one branch reachable from the ego's lane) shares the image, the ego state, the
+    agents and the map; each member has its branch's command, route and expert trajectory,
+    and every member carries ``group_id = "synthetic-<seed>"``. The first row is the branch
+    the scene was sampled with (token ``synthetic-<seed>``), the others follow in the order
+    left, straight, right (token ``synthetic-<seed>-<branch>``). A single scene has
+    ``group_id = ""``.
 
     Args:
         seed: a non-negative integer.
@@ -164,10 +185,26 @@ def make_scene(seed: int, config: SyntheticConfig | None = None) -> dict:
     config = config or SyntheticConfig()
     rng = np.random.default_rng(int(seed))
     world = sample_world(rng, config)
-    row = world_to_row(world, config, token=f"synthetic-{int(seed)}")
-    row["command"] = _command(world, config, rng)
+    token = f"synthetic-{int(seed)}"
+    row = world_to_row(world, config, token=token)
+    command = _command(world, config, rng)
     image = _renderer(config).render(build_view(world, rng))
-    return {"token": row.pop("token"), "image": image, **row}
+    if not world.branches:
+        row["command"] = command
+        return [{"token": row.pop("token"), "image": image, **row}]
+    # Every member names its branch: an "unknown" command would make two members alike.
+    row["command"] = TURN_COMMANDS[world.road_map.maneuver]
+    rows = [row]
+    for road_map, s, v, a in world.branches:
+        branch = replace(world, road_map=road_map, s=s, v=v, a=a, branches=[])
+        other = world_to_row(branch, config, token=f"{token}-{road_map.maneuver}")
+        other["command"] = TURN_COMMANDS[road_map.maneuver]
+        rows.append(other)
+    out = []
+    for member in rows:
+        member["group_id"] = token
+        out.append({"token": member.pop("token"), "image": image, **member})
+    return out
 
 
 def iter_scenes(seeds: Iterable[int], config: SyntheticConfig | None = None) -> Iterator[dict]:
@@ -175,3 +212,10 @@ def iter_scenes(seeds: Iterable[int], config: SyntheticConfig | None = None) -> 
     config = config or SyntheticConfig()
     for seed in seeds:
         yield make_scene(seed, config)
+
+
+def iter_scene_groups(seeds: Iterable[int], config: SyntheticConfig | None = None) -> Iterator[dict]:
+    """Every row of :func:`make_scene_group` for each seed in ``seeds``, generated lazily."""
+    config = config or SyntheticConfig()
+    for seed in seeds:
+        yield from make_scene_group(seed, config)

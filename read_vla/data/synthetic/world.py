@@ -61,6 +61,9 @@ class World:
     red_light: bool | None  # None when the scene has no signal
     crosswalks: list[Crosswalk] = field(default_factory=list)
     hazard: list[int] = field(default_factory=list)  # agents with hazard lights on (broken down)
+    # Counterfactual branches: the same scene with another route branch and its own expert
+    # (road map, s, v, a); a[0] is the scene's measured acceleration, shared by every branch.
+    branches: list[tuple[RoadMap, np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -122,8 +125,10 @@ def sample_world(rng: np.random.Generator, config: SyntheticConfig) -> World:
         if rng.random() < config.stopped_ego_prob
         else driver.desired_speed * float(rng.uniform(0.45, 1.0))
     )
-    # A driver near a curve or a turn is already at a speed from which it can take it.
-    v0 = min(v0, float(curve_speed_cap(route, ego_s, driver)[1][0]))
+    # A driver near a curve or a turn is already at a speed from which it can take it (every
+    # branch it might take, for a counterfactual group: they share the ego state).
+    for candidate in [road_map, *road_map.alternatives.values()]:
+        v0 = min(v0, float(curve_speed_cap(candidate.route, ego_s, driver)[1][0]))
 
     agents: list[Agent] = []
     obstacles: list[Obstacle] = []
@@ -220,7 +225,50 @@ def sample_world(rng: np.random.Generator, config: SyntheticConfig) -> World:
 
     # ------------------------------------------------------------ keep only consistent agents
     agents, hazard = _prune(agents, hazard, route, s, road_map)
-    return World(road_map, driver, agents, s, v, a, red_light, crosswalks, hazard)
+    world = World(road_map, driver, agents, s, v, a, red_light, crosswalks, hazard)
+    if road_map.alternatives:
+        world.branches = _branches(world, stops, arrivals, times)
+    return world
+
+
+def _branches(world: World, stops: list[float], arrivals, times: np.ndarray):
+    """The expert on every other branch reachable from the ego's lane, with the same agents.
+
+    Everything the expert follows on the shared approach lane (a stop line, a crossing on the
+    approach, a lead vehicle until it has left the approach) constrains every branch; a left
+    branch also yields to oncoming traffic arriving soon. A branch whose expert would touch an
+    agent, or would have to brake harder than the chosen branch, is left out: the agents and
+    the image belong to the scene and cannot change per branch.
+    """
+    road_map, driver = world.road_map, world.driver
+    s_in = road_map.junction_span[0]
+    ego_s, v0 = float(world.s[0]), float(world.v[0])
+    ego_front = ego_s + EGO_FRONT
+    shared = [_stop(s, times) for s in stops if s < s_in]
+    for agent in world.agents:
+        if agent.role == "lead":
+            obstacle = _route_obstacle(agent, times)
+            # Once its rear is a few metres into the junction it is on its own branch.
+            obstacle.rear = np.where(obstacle.rear > s_in + 5.0, math.inf, obstacle.rear)
+            shared.append(obstacle)
+    kept = []
+    for choice, alternative in road_map.alternatives.items():
+        obstacles = list(shared)
+        if choice == "left" and not world.red_light and any(t < 7.0 for _, t in arrivals):
+            if v0 > stop_speed(alternative.stop_s - 0.5 - ego_front, COMFORT_STOP):
+                continue  # it could neither yield nor turn across the oncoming car
+            obstacles.append(_stop(alternative.stop_s - 0.5, times))
+        s, v, a = drive(alternative.route, ego_s, v0, driver, obstacles)
+        if a.min() < min(-COMFORT_STOP, float(world.a.min())) - 1e-9:
+            continue
+        if world.agents:
+            boxes = np.stack([agent.boxes(times) for agent in world.agents])
+            if boxes_overlap(boxes, _ego_boxes(alternative.route, s)[None], margin=0.1).any():
+                continue
+        a = a.copy()
+        a[0] = world.a[0]  # the measured acceleration is the scene's, whichever branch follows
+        kept.append((alternative, s, v, a))
+    return kept
 
 
 def _lateral_offsets(route: Path, s: float, points: np.ndarray) -> np.ndarray:

@@ -5,6 +5,7 @@ from .command_following import CommandScorer, command_following, command_followi
 from .evaluate import (
     EvalScene,
     OpenLoopScorer,
+    PDMScorer,
     Scorer,
     baseline_trajectories,
     evaluate,
@@ -29,6 +30,7 @@ from .metrics import (
     offroad_polygons,
     offroad_raster,
 )
+from .pdm import ScoreTable, score_dataset, score_scene
 from .sensitivity import command_flip, image_sensitivity, shuffled_image_indices, state_spread, turning_mask
 
 __all__ = [
@@ -38,6 +40,8 @@ __all__ = [
     "EgoShape",
     "EvalScene",
     "OpenLoopScorer",
+    "PDMScorer",
+    "ScoreTable",
     "Scorer",
     "average_displacement_error",
     "baseline_trajectories",
@@ -64,6 +68,8 @@ __all__ = [
     "scene_blind_reference",
     "scene_from_row",
     "scenes_from_dataset",
+    "score_dataset",
+    "score_scene",
     "shuffled_image_indices",
     "state_spread",
     "turning_mask",

@@ -37,6 +37,7 @@ from .metrics import (
     offroad_polygons,
     offroad_raster,
 )
+from .pdm import score_dataset
 
 
 @dataclass
@@ -52,6 +53,7 @@ class EvalScene:
     agent_valid: np.ndarray  # (A, K) bool
     drivable_area: list[np.ndarray] = field(default_factory=list)  # polygons (V, 2)
     non_drivable: np.ndarray | None = None  # (H, W) bool raster, used when there are no polygons
+    row: Mapping | None = None  # the row's scoring columns (map, agents, history) for ``PDMScorer``
     group_id: str = ""  # counterfactual group (same scene, another command); "" = none
 
 
@@ -151,6 +153,43 @@ class OpenLoopScorer:
             "collision": collides(plans, boxes, valid, self.ego).double().numpy(),
             "offroad": offroad,
         }
+
+
+@dataclass
+class PDMScorer:
+    """NAVSIM's PDM score per scene (``read_vla.eval.pdm``): ``pdms`` (v1) or ``epdms`` (v2)
+    and every sub-score under NAVSIM's names. NaN where a scene has no map (not judged)."""
+
+    version: str = "v1"
+    human_penalty_filter: bool = True
+    num_proc: int = 1
+    progress: bool = False
+    name: str = "pdm"
+
+    def __post_init__(self) -> None:
+        if self.version not in ("v1", "v2"):
+            raise ValueError(f"PDMScorer version must be 'v1' or 'v2', got {self.version!r}")
+
+    def __call__(self, trajectories: np.ndarray, scenes: Sequence[EvalScene]) -> dict[str, np.ndarray]:
+        missing = [s.token for s in scenes if s.row is None]
+        if missing:
+            raise ValueError(
+                f"scene {missing[0]!r} carries no map row; build scenes with scene_from_row / scenes_from_dataset"
+            )
+        table = score_dataset(
+            np.asarray(trajectories, dtype=np.float64),
+            [{"token": s.token, **s.row} for s in scenes],
+            version=self.version,
+            num_proc=self.num_proc,
+            human_penalty_filter=self.human_penalty_filter,
+            progress=self.progress,
+        )
+        headline = "pdms" if self.version == "v1" else "epdms"
+        out = {headline: table.columns["score"]}
+        for key, values in table.columns.items():
+            if key not in ("score", "multiplicative_metrics_prod", "weighted_metrics"):
+                out[key] = values
+        return out
 
 
 # Per-scene key -> name of its mean in the results (rates read better as rates).

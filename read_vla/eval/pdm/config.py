@@ -121,3 +121,9 @@ HISTORY_SECONDS = 1.5
 ADJACENT_GAP_S = 0.55
 
 VEHICLE_TYPES = ("vehicle", "pedestrian", "bicycle")  # nuplan AGENT_TYPES (dynamic tracks)
+
+# Default instances (module-level so signatures can name them).
+TRACKER = TrackerConfig()
+BICYCLE = BicycleConfig()
+IDM = IDMConfig()
+SCORER = ScorerConfig()

@@ -95,7 +95,10 @@ def _hits(ego_boxes: np.ndarray, observation: Observation, steps: np.ndarray) ->
 
 # ---------------------------------------------------------------------------- multiplicative
 def no_at_fault_collisions(
-    states: np.ndarray, geometry: EgoGeometry, observation: Observation, cfg: C.ScorerConfig = C.ScorerConfig()
+    states: np.ndarray,
+    geometry: EgoGeometry,
+    observation: Observation,
+    cfg: C.ScorerConfig = C.SCORER,
 ) -> np.ndarray:
     """NC ``(N,)``: 0 for an at-fault collision with an agent, 0.5 with a static object, else 1.
 
@@ -140,7 +143,7 @@ def drivable_area_compliance(geometry: EgoGeometry) -> np.ndarray:
     return np.where(geometry.non_drivable.any(axis=-1), 0.0, 1.0)
 
 
-def driving_direction_compliance(geometry: EgoGeometry, cfg: C.ScorerConfig = C.ScorerConfig()) -> np.ndarray:
+def driving_direction_compliance(geometry: EgoGeometry, cfg: C.ScorerConfig = C.SCORER) -> np.ndarray:
     """DDC ``(N,)``: distance driven against traffic (centre in no on-route lane, outside
     intersections) summed over 1 s windows; its maximum < 2 m -> 1, < 6 m -> 0.5, else 0."""
     centres = geometry.centres
@@ -185,7 +188,7 @@ def time_to_collision_within_bound(
     geometry: EgoGeometry,
     observation: Observation,
     version: str,
-    cfg: C.ScorerConfig = C.ScorerConfig(),
+    cfg: C.ScorerConfig = C.SCORER,
 ) -> np.ndarray:
     """TTC ``(N,)``: 0 when the ego box, moved ahead 0 / 0.3 / 0.6 / 0.9 s at its current speed,
     meets an agent ahead (or one not behind while the ego is in several lanes, off-road or in
@@ -221,7 +224,9 @@ def time_to_collision_within_bound(
         pose = states[p, t, :3]
         centroid = observation.boxes[a, min(t + shifts[j], observation.num_steps - 1), :2]
         risky_area = (
-            geometry.multiple_lanes[p, t] or geometry.non_drivable[p, t] or geometry.rear_axle_in_intersection[p, t]
+            geometry.multiple_lanes[p, t]
+            or geometry.non_drivable[p, t]
+            or geometry.rear_axle_in_intersection[p, t]
         )
         if _is_ahead(pose, centroid, cfg) or (risky_area and not _is_behind(pose, centroid, cfg)):
             scores[p] = 0.0
@@ -230,7 +235,7 @@ def time_to_collision_within_bound(
     return scores
 
 
-def lane_keeping(geometry: EgoGeometry, pdm_map: PDMMap, cfg: C.ScorerConfig = C.ScorerConfig()) -> np.ndarray:
+def lane_keeping(geometry: EgoGeometry, pdm_map: PDMMap, cfg: C.ScorerConfig = C.SCORER) -> np.ndarray:
     """LK ``(N,)``: 0 when the centre stays > 0.5 m from the centreline for 2 s running
     (steps in intersections are skipped without resetting the count)."""
     deviation = pdm_map.centerline.distance(geometry.centres) > cfg.lane_keeping_deviation_limit  # (N, T)
@@ -257,12 +262,16 @@ def _center_acceleration(states: np.ndarray, vehicle: C.Vehicle) -> np.ndarray:
 
 
 def _smoothed(values: np.ndarray, window: int) -> np.ndarray:
-    return np.round(savgol_filter(values, polyorder=2, window_length=min(window, values.shape[-1]), axis=-1), 8)
+    return np.round(
+        savgol_filter(values, polyorder=2, window_length=min(window, values.shape[-1]), axis=-1), 8
+    )
 
 
 def _derivative(values: np.ndarray, window: int, poly_order: int, deriv: int) -> np.ndarray:
     window = min(window, values.shape[-1])
-    return savgol_filter(values, polyorder=poly_order, window_length=window, deriv=deriv, delta=C.INTERVAL, axis=-1)
+    return savgol_filter(
+        values, polyorder=poly_order, window_length=window, deriv=deriv, delta=C.INTERVAL, axis=-1
+    )
 
 
 def _unwrap(headings: np.ndarray) -> np.ndarray:

@@ -76,7 +76,7 @@ def idm_proposals(
     start: np.ndarray,
     pdm_map: PDMMap,
     observation: Observation,
-    idm: C.IDMConfig = C.IDMConfig(),
+    idm: C.IDMConfig = C.IDM,
     vehicle: C.Vehicle = C.PACIFICA,
     num_steps: int = C.NUM_STEPS,
 ) -> np.ndarray:
@@ -107,7 +107,16 @@ def idm_proposals(
         for t in range(1, num_steps + 1):
             if t % idm.leading_agent_update_rate == 0:
                 lead = _leading_agents(
-                    t, path, corridor, progress, poses[:, t - 1], observation, corners, agent_speed, pdm_map, vehicle
+                    t,
+                    path,
+                    corridor,
+                    progress,
+                    poses[:, t - 1],
+                    observation,
+                    corners,
+                    agent_speed,
+                    pdm_map,
+                    vehicle,
                 )
             # batch_idm_policy.py ``propagate``.
             s_star = (
@@ -175,7 +184,7 @@ def pdm_closed(
     pdm_map: PDMMap,
     observation: Observation,
     score: Callable[[np.ndarray], np.ndarray],
-    idm: C.IDMConfig = C.IDMConfig(),
+    idm: C.IDMConfig = C.IDM,
 ) -> tuple[np.ndarray, np.ndarray]:
     """PDM-Closed's chosen reference poses ``(41, 3)`` and all its proposals ``(P, 41, 3)``.
 

@@ -65,8 +65,11 @@ class CenterlinePath:
         """``(..., 3)`` poses at arc lengths ``distances`` (clipped to [1e-5, length], as NAVSIM)."""
         d = np.clip(np.asarray(distances, dtype=np.float64), 1e-5, self.length)
         out = np.stack(
-            [np.interp(d, self.progress, self.points[:, 0]), np.interp(d, self.progress, self.points[:, 1]),
-             np.interp(d, self.progress, self.headings)],
+            [
+                np.interp(d, self.progress, self.points[:, 0]),
+                np.interp(d, self.progress, self.points[:, 1]),
+                np.interp(d, self.progress, self.headings),
+            ],
             axis=-1,
         )
         out[..., 2] = wrap_angle(out[..., 2])
@@ -171,8 +174,12 @@ class Observation:
 
     def subset(self, keep: np.ndarray) -> Observation:
         return Observation(
-            self.boxes[keep], self.present[keep], self.dynamic[keep], self.stopped[keep],
-            self.velocity[keep], self.ignored[keep],
+            self.boxes[keep],
+            self.present[keep],
+            self.dynamic[keep],
+            self.stopped[keep],
+            self.velocity[keep],
+            self.ignored[keep],
         )
 
 
@@ -194,7 +201,9 @@ def ego_box(state: np.ndarray, vehicle: C.Vehicle = C.PACIFICA) -> np.ndarray:
     return np.stack([cx, cy, h, np.full_like(h, vehicle.length), np.full_like(h, vehicle.width)], axis=-1)
 
 
-def logged_observation(row: Mapping, num_steps: int = C.NUM_STEPS, remove_colliding: bool = True) -> Observation:
+def logged_observation(
+    row: Mapping, num_steps: int = C.NUM_STEPS, remove_colliding: bool = True
+) -> Observation:
     """Logged agents interpolated to ``num_steps + 1`` states at 0.1 s (NAVSIM's metric cache).
 
     A track exists between its first and last observed slice (gaps are interpolated); a
@@ -232,20 +241,22 @@ def logged_observation(row: Mapping, num_steps: int = C.NUM_STEPS, remove_collid
         if seen[0] == 0:
             velocity[a] = velocity0[a]
         elif len(seen) > 1:
-            velocity[a] = (boxes[a, seen[1], :2] - boxes[a, seen[0], :2]) / (slice_times[seen[1]] - slice_times[seen[0]])
+            velocity[a] = (boxes[a, seen[1], :2] - boxes[a, seen[0], :2]) / (
+                slice_times[seen[1]] - slice_times[seen[0]]
+            )
     out[~present] = np.nan
     dynamic = np.array([k in C.VEHICLE_TYPES for k in kinds], dtype=bool)
-    stopped = ~dynamic | (np.hypot(velocity[:, 0], velocity[:, 1]) <= C.ScorerConfig().track_stopped_speed)
+    stopped = ~dynamic | (np.hypot(velocity[:, 0], velocity[:, 1]) <= C.SCORER.track_stopped_speed)
     observation = Observation(out, present, dynamic, stopped, velocity, np.zeros(A, dtype=bool))
     if remove_colliding and A:
         ego0 = ego_box(np.zeros(3))
-        colliding = present[:, 0] & boxes_overlap(np.nan_to_num(out[:, 0]), ego0[None]) 
+        colliding = present[:, 0] & boxes_overlap(np.nan_to_num(out[:, 0]), ego0[None])
         observation = observation.subset(~colliding)
     return observation
 
 
 def forecast_observation(
-    row: Mapping, num_steps: int = C.NUM_STEPS + 10, map_radius: float = C.IDMConfig().map_radius
+    row: Mapping, num_steps: int = C.NUM_STEPS + 10, map_radius: float = C.IDM.map_radius
 ) -> Observation:
     """Agents seen at t = 0, moved at constant velocity: what PDM-Closed plans against.
 
@@ -265,11 +276,13 @@ def forecast_observation(
     speed = np.hypot(velocity[:, 0], velocity[:, 1])
     forward = np.abs(wrap_angle(boxes[:, 2] - np.arctan2(velocity[:, 1], velocity[:, 0]))) < np.pi / 2
     direction = np.where(forward, boxes[:, 2], boxes[:, 2] + np.pi)
-    dxy = np.where(dynamic[:, None], speed[:, None] * np.stack([np.cos(direction), np.sin(direction)], -1), 0.0)
+    dxy = np.where(
+        dynamic[:, None], speed[:, None] * np.stack([np.cos(direction), np.sin(direction)], -1), 0.0
+    )
     times = C.INTERVAL * np.arange(num_steps + 1)
     out = np.repeat(boxes[:, None], num_steps + 1, axis=1)
     out[..., :2] += times[None, :, None] * dxy[:, None]
-    stopped = ~dynamic | (speed <= C.ScorerConfig().track_stopped_speed)
+    stopped = ~dynamic | (speed <= C.SCORER.track_stopped_speed)
     ignored = boxes_overlap(boxes, ego_box(np.zeros(3))[None]) if A else np.zeros(0, dtype=bool)
     present = np.ones((A, num_steps + 1), dtype=bool)
     return Observation(out, present, dynamic, stopped, velocity, ignored)

@@ -83,7 +83,11 @@ def score_keys(version: str) -> tuple[str, ...]:
     """The sub-score names of ``version`` followed by ``multiplicative_metrics_prod``,
     ``weighted_metrics`` and ``score``."""
     _check_version(version)
-    return (V1_KEYS if version == "v1" else V2_KEYS) + ("multiplicative_metrics_prod", "weighted_metrics", "score")
+    return (V1_KEYS if version == "v1" else V2_KEYS) + (
+        "multiplicative_metrics_prod",
+        "weighted_metrics",
+        "score",
+    )
 
 
 def _check_version(version: str) -> None:
@@ -114,7 +118,7 @@ def evaluate_states(
     observation: Observation,
     version: str,
     history: np.ndarray | None = None,
-    cfg: C.ScorerConfig = C.ScorerConfig(),
+    cfg: C.ScorerConfig = C.SCORER,
 ) -> dict[str, np.ndarray]:
     """Every sub-score ``(N,)`` of simulated states ``(N, 41, 11)`` scored together.
 
@@ -125,7 +129,9 @@ def evaluate_states(
     out = {
         "no_at_fault_collisions": M.no_at_fault_collisions(states, geometry, observation, cfg),
         "drivable_area_compliance": M.drivable_area_compliance(geometry),
-        "time_to_collision_within_bound": M.time_to_collision_within_bound(states, geometry, observation, version, cfg),
+        "time_to_collision_within_bound": M.time_to_collision_within_bound(
+            states, geometry, observation, version, cfg
+        ),
     }
     raw = M.raw_progress(geometry, pdm_map)
     if version == "v1":
@@ -157,7 +163,7 @@ def evaluate_states(
     return out
 
 
-def finalise(values: dict[str, float], version: str, cfg: C.ScorerConfig = C.ScorerConfig()) -> dict[str, float]:
+def finalise(values: dict[str, float], version: str, cfg: C.ScorerConfig = C.SCORER) -> dict[str, float]:
     """Recompute the product, the weighted mean and ``score`` of one plan's sub-scores
     (EC's weight dropped when EC is NaN), as ``compute_final_scores`` does."""
     values = dict(values)
@@ -194,7 +200,7 @@ class PreparedScene:
 
     row: Mapping
     version: str
-    cfg: C.ScorerConfig = field(default_factory=C.ScorerConfig)
+    cfg: C.ScorerConfig = field(default_factory=lambda: C.SCORER)
 
     def __post_init__(self) -> None:
         _check_version(self.version)
@@ -230,7 +236,9 @@ class PreparedScene:
     def human_scores(self) -> dict[str, float]:
         """The logged trajectory scored alone, without history (NAVSIM's human-penalty filter)."""
         if self._human is None:
-            states = self.simulate(plan_to_reference(np.asarray(self.row["trajectory"], dtype=np.float64)[None]))
+            states = self.simulate(
+                plan_to_reference(np.asarray(self.row["trajectory"], dtype=np.float64)[None])
+            )
             result = evaluate_states(states, self.map, self.observation, self.version, None, self.cfg)
             self._human = {k: float(v[0]) for k, v in result.items()}
         return self._human
@@ -271,7 +279,9 @@ class PreparedScene:
 def _as_plan(trajectory) -> np.ndarray:
     plan = np.asarray(trajectory, dtype=np.float64)
     if plan.shape != (8, 3):
-        raise ValueError(f"trajectory must have shape (8, 3) of ego-frame (x, y, heading) poses, got {plan.shape}")
+        raise ValueError(
+            f"trajectory must have shape (8, 3) of ego-frame (x, y, heading) poses, got {plan.shape}"
+        )
     if not np.isfinite(plan).all():
         raise ValueError("trajectory contains NaN or Inf poses")
     return plan
@@ -282,7 +292,9 @@ def _decoded(scene: Mapping) -> dict:
 
     missing = [c for c in ("trajectory", "ego_velocity", "ego_acceleration", "agents") if c not in scene]
     if missing:
-        raise ValueError(f"scene {scene.get('token', '?')!r} lacks field(s) {', '.join(missing)} the PDM score needs")
+        raise ValueError(
+            f"scene {scene.get('token', '?')!r} lacks field(s) {', '.join(missing)} the PDM score needs"
+        )
     return decode_row({k: scene[k] for k in PDM_COLUMNS if k in scene})
 
 
@@ -338,7 +350,8 @@ class ScoreTable:
 
     def rows(self) -> list[dict]:
         return [
-            {"token": token, **{k: float(v[i]) for k, v in self.columns.items()}} for i, token in enumerate(self.tokens)
+            {"token": token, **{k: float(v[i]) for k, v in self.columns.items()}}
+            for i, token in enumerate(self.tokens)
         ]
 
     def to_csv(self, path: str | os.PathLike, overwrite: bool = False) -> Path:
@@ -410,7 +423,9 @@ def score_dataset(
     if isinstance(plans, Mapping):
         missing = [t for t in tokens if t not in plans]
         if missing:
-            raise ValueError(f"no plan for {len(missing)} scene(s), e.g. {missing[0]!r}; plans must cover every token")
+            raise ValueError(
+                f"no plan for {len(missing)} scene(s), e.g. {missing[0]!r}; plans must cover every token"
+            )
         plan_list = [_as_plan(plans[t]) for t in tokens]
     else:
         array = np.asarray(plans, dtype=np.float64)

@@ -146,9 +146,12 @@ def _track_step(
         # One-step longitudinal LQR on v_{k+H} = v_k + H dt a.
         b = H * dt
         error = velocity[go] - ref_velocity[go]
-        accel[go] = -(b * tracker.q_longitudinal * error) / (b * tracker.q_longitudinal * b + tracker.r_longitudinal)
+        accel[go] = -(b * tracker.q_longitudinal * error) / (
+            b * tracker.q_longitudinal * b + tracker.r_longitudinal
+        )
         v_profile = velocity[go, None] + np.concatenate(
-            [np.zeros((go.sum(), 1)), np.cumsum(np.repeat(accel[go, None], H - 1, axis=1) * dt, axis=1)], axis=1
+            [np.zeros((go.sum(), 1)), np.cumsum(np.repeat(accel[go, None], H - 1, axis=1) * dt, axis=1)],
+            axis=1,
         )  # (n, H)
         steering_rate[go] = _lateral_lqr(lateral[go], v_profile, curvature[go], dt, tracker, wheel_base)
     return accel, steering_rate
@@ -209,7 +212,9 @@ def _propagate(
     out[:, C.HEADING] = wrap_angle(heading + dt * speed * np.tan(steer) / wheel_base)
     out[:, C.VX] = speed + dt * new_accel
     out[:, C.VY] = 0.0
-    out[:, C.STEER] = np.clip(steer + dt * new_steering_rate, -bicycle.max_steering_angle, bicycle.max_steering_angle)
+    out[:, C.STEER] = np.clip(
+        steer + dt * new_steering_rate, -bicycle.max_steering_angle, bicycle.max_steering_angle
+    )
     out[:, C.YAW_RATE] = out[:, C.VX] * np.tan(out[:, C.STEER]) / wheel_base
     out[:, C.AX] = new_accel
     out[:, C.AY] = 0.0
@@ -222,8 +227,8 @@ def simulate(
     reference: np.ndarray,
     start: np.ndarray,
     dt: float = C.INTERVAL,
-    tracker: C.TrackerConfig = C.TrackerConfig(),
-    bicycle: C.BicycleConfig = C.BicycleConfig(),
+    tracker: C.TrackerConfig = C.TRACKER,
+    bicycle: C.BicycleConfig = C.BICYCLE,
     vehicle: C.Vehicle = C.PACIFICA,
 ) -> np.ndarray:
     """Track reference poses with the LQR controller and the kinematic bicycle.
@@ -251,7 +256,9 @@ def simulate(
             tracker,
             vehicle.wheel_base,
         )
-        states[:, index] = _propagate(states[:, index - 1], accel, steering_rate, dt, bicycle, vehicle.wheel_base)
+        states[:, index] = _propagate(
+            states[:, index - 1], accel, steering_rate, dt, bicycle, vehicle.wheel_base
+        )
     return states
 
 

@@ -65,6 +65,54 @@ def resolve_config(args: argparse.Namespace) -> TrainingConfig:
     return load_config(args.config, overrides)
 
 
+def present_splits(config: TrainingConfig) -> list[str] | None:
+    """The splits the dataset holds (or a synthetic build will hold); ``None`` when unknown."""
+    import json
+
+    path = Path(config.data.path)
+    if not path.exists():
+        if not config.data.build_synthetic:
+            return None
+        from read_vla.data.builders import split_sizes
+
+        sizes = split_sizes(config.data.num_scenes, config.data.val_fraction, config.data.test_fraction)
+        return [name for name, count in sizes.items() if count]
+    if (path / "dataset_dict.json").is_file():
+        try:
+            return list(json.loads((path / "dataset_dict.json").read_text()).get("splits", []))
+        except (OSError, ValueError):
+            return None
+    if (path / "state.json").is_file():
+        return ["train"]
+    return sorted(p.name for p in path.iterdir() if p.is_dir() and any(p.glob("*.parquet"))) or None
+
+
+def fit_evaluation_to_splits(config: TrainingConfig, log=print) -> None:
+    """Evaluate on the splits that exist: a missing test split falls back to validation (one line
+    says so), and an evaluation with no split to run on is skipped with one line.
+
+    Only the standard split names fall back; a custom name that is missing stays an error.
+    """
+    present = present_splits(config)
+    if present is None:
+        return
+    data, evaluation = config.data, config.eval
+    where = config.data.path
+    if evaluation.final and data.test_split not in present and data.test_split == "test":
+        if "validation" in present:
+            log(f"note: {where} has no 'test' split; the final evaluation runs on 'validation' instead")
+            data.test_split = "validation"
+        else:
+            log(
+                f"note: {where} has no 'test' or 'validation' split (it has {', '.join(present)}); skipping "
+                "the final evaluation (rebuild with --test-fraction above 0 to get one)"
+            )
+            evaluation.final = False
+    if evaluation.every_steps > 0 and data.eval_split not in present and data.eval_split == "validation":
+        log(f"note: {where} has no 'validation' split; skipping the periodic evaluation")
+        evaluation.every_steps = 0
+
+
 # ---------------------------------------------------------------------------- setup
 def make_accelerator(config: TrainingConfig):
     from accelerate import Accelerator
@@ -218,7 +266,19 @@ def run_evaluation(model, dataset, limit, collator, accelerator, config: Trainin
     )
     scenes = scenes_from_dataset(dataset, total)
     scorers = [OpenLoopScorer(), CommandScorer()]
+    if config.eval.pdm:
+        from read_vla.eval import PDMScorer
+
+        scorers.append(PDMScorer(version=config.eval.pdm_version, num_proc=config.eval.pdm_num_proc))
     return evaluate({"model": plans}, scenes, scorers=scorers, baselines=config.eval.baselines)
+
+
+def table_columns(config: TrainingConfig) -> tuple[str, ...]:
+    """Columns of the logged evaluation tables: the PDM score first when it is computed."""
+    open_loop = ("ade", "fde", "collision_rate", "offroad_rate")
+    if not config.eval.pdm:
+        return open_loop
+    return ("pdms" if config.eval.pdm_version == "v1" else "epdms", *open_loop)
 
 
 @torch.no_grad()
@@ -341,7 +401,7 @@ def checkpoint_payload(
     )
 
 
-def save(config, model, optimizer, scheduler, accelerator, step, samples, steps_total) -> Path:
+def save(config, model, optimizer, scheduler, accelerator, step, samples, steps_total, written=None) -> Path:
     from read_vla.training.checkpoint import save_checkpoint
 
     payload = checkpoint_payload(config, model, optimizer, scheduler, accelerator, step, samples, steps_total)
@@ -353,6 +413,8 @@ def save(config, model, optimizer, scheduler, accelerator, step, samples, steps_
         accelerator,
         config.checkpoint.keep_last,
         writer,
+        written=written,
+        log=accelerator.print,
     )
     accelerator.print(f"saved checkpoint {folder}")
     return folder
@@ -424,13 +486,28 @@ def export_model(model, accelerator, folder: Path, rebuild) -> None:
 
 
 # ---------------------------------------------------------------------------- main
+def _is_main_process() -> bool:
+    """Before the Accelerator exists: whether this is the first process (launchers set RANK)."""
+    return os.environ.get("RANK", "0") == "0" and os.environ.get("LOCAL_RANK", "0") == "0"
+
+
 def main(argv: list[str] | None = None) -> int:
     from read_vla.training.preflight import ensure_inputs, preflight
 
     args = parse_args(argv)
     try:
         config = resolve_config(args)
+        fit_evaluation_to_splits(config, log=print if _is_main_process() else lambda _: None)
         preflight(config, args.resume)
+        if args.resume not in (None, "auto"):
+            from read_vla.training.checkpoint import verify_checkpoint
+
+            problem = verify_checkpoint(args.resume)
+            if problem is not None:
+                raise ConfigError(
+                    f"--resume {args.resume}: the checkpoint is damaged ({problem}); pass --resume auto to "
+                    "continue from the newest complete checkpoint, or another checkpoint folder"
+                )
         output_dir = config.resolved_output_dir
         checkpoints = output_dir / "checkpoints"
         from read_vla.training.checkpoint import find_resume_checkpoint, list_checkpoints
@@ -497,8 +574,14 @@ def main(argv: list[str] | None = None) -> int:
     )
 
     step, samples = 0, 0
+    written: set[Path] = set()  # checkpoints of this run: the only ones the rotation may delete
     if args.resume is not None:
         path = find_resume_checkpoint(checkpoints, log) if args.resume == "auto" else Path(args.resume)
+        if accelerator.is_main_process:
+            from read_vla.training.checkpoint import set_aside_damaged
+
+            set_aside_damaged(checkpoints, log)  # kept as step-N.damaged, out of the rotation's way
+        accelerator.wait_for_everyone()
         if path is None:
             log(f"--resume auto: no complete checkpoint in {checkpoints}; starting from scratch")
         else:
@@ -564,7 +647,7 @@ def main(argv: list[str] | None = None) -> int:
                     {f"eval/{p}/{m}": v for p, e in results["planners"].items() for m, v in e.items()},
                     step=step,
                 )
-                log(f"validation at step {step}:\n{format_table(results)}")
+                log(f"validation at step {step}:\n{format_table(results, table_columns(config))}")
 
             stop_now = stop.requested or run_steps == config.train.exit_after_steps
             if accelerator.num_processes > 1:  # every process must agree, or the barriers below hang
@@ -572,7 +655,7 @@ def main(argv: list[str] | None = None) -> int:
                 stop_now = bool(accelerator.reduce(flag, reduction="sum").item() > 0)
             every = config.checkpoint.every_steps
             if stop_now or step == steps_total or (every and step % every == 0):
-                save(config, model, optimizer, scheduler, accelerator, step, samples, steps_total)
+                save(config, model, optimizer, scheduler, accelerator, step, samples, steps_total, written)
             if stop_now and step < steps_total:
                 stopped = True
                 break
@@ -598,7 +681,8 @@ def main(argv: list[str] | None = None) -> int:
                     results, output_dir / "eval_results.json", split=config.data.test_split, step=step
                 )
                 log(
-                    f"test split ({results['num_scenes']} scenes), written to {path}:\n{format_table(results)}"
+                    f"test split ({results['num_scenes']} scenes), written to {path}:\n"
+                    f"{format_table(results, table_columns(config))}"
                 )
             accelerator.log(
                 {f"test/{p}/{m}": v for p, e in results["planners"].items() for m, v in e.items()}, step=step

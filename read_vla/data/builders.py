@@ -58,7 +58,7 @@ class BuildReport:
     split_sizes: dict[str, int]  # scenes per split
     statistics: DatasetStatistics  # of the train split
     num_rejected: int = 0  # records skipped (build_from_records with skip_invalid)
-    reject_reasons: dict[str, int] = field(default_factory=dict)  # skipped records per field ("record": whole)
+    reject_reasons: dict[str, int] = field(default_factory=dict)  # skipped per field ("record": whole)
     rejects_path: Path | None = None  # rejects.jsonl, when anything was skipped
     num_reversing: int = 0  # kept records whose ego drives backwards (records.reverses)
     warnings: list[str] = field(default_factory=list)  # e.g. a split far from its asked fraction
@@ -375,9 +375,11 @@ def _split_warnings(
         )
         if num_rejected:
             why += f", and {num_rejected} rejected record(s) are missing from their logs"
-        fix = "add logs, or name each record's split in its \"split\" field"
+        fix = 'add logs, or name each record\'s split in its "split" field'
         if sizes.get(name, 0) == 0:
-            notes.append(f"split {name!r} is empty although {fraction:g} of the logs was asked for: {why}; {fix}")
+            notes.append(
+                f"split {name!r} is empty although {fraction:g} of the logs was asked for: {why}; {fix}"
+            )
         elif abs(share - fraction) > max(0.05, 0.5 * fraction):
             notes.append(
                 f"split {name!r} holds {100 * share:.0f}% of the scenes, {100 * fraction:.0f}% was asked for: "

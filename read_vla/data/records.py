@@ -15,6 +15,7 @@ path under an image root. Required: ``image``, ``command``, ``ego_velocity``,
   drivable polygon) when polygons are given, otherwise all False (the constraint is empty).
 - ``route``, ``drivable_area``, ``lanes``, ``intersections``, ``red_lights``: empty.
 - ``ego_history``: zeros with ``has_history`` False.
+- ``group_id``: ``""``; records sharing a non-empty id show one scene with different commands.
 - ``split``: not stored; routes the record to ``train``, ``validation`` or ``test``; without it
   (or ``null``) the builder assigns the record's log to a split.
 
@@ -131,6 +132,7 @@ EXAMPLE_RECORD = {
     "log_name": "log-0042",
     "timestamp": 65000000,
     "source": "records",
+    "group_id": "",
     "split": None,
 }
 
@@ -172,6 +174,7 @@ optional (default)
   log_name          log the scene comes from; splits keep a log together ("")
   timestamp         integer microseconds within the log (0)
   source            records | synthetic | navsim ("records")
+  group_id          scenes sharing a non-empty id are one scene with different commands ("")
   split             train | validation | test (null: assigned by log with the fractions)
 """
 
@@ -499,9 +502,7 @@ def _step_name(k: int) -> str:
 def _check_motion(
     velocity: np.ndarray, acceleration: np.ndarray, trajectory: np.ndarray, limits: RecordLimits
 ):
-    frame_hint = (
-        "; poses must be ego-frame offsets in metres relative to the current pose, 0.5 s apart"
-    )
+    frame_hint = "; poses must be ego-frame offsets in metres relative to the current pose, 0.5 s apart"
     speed = float(np.linalg.norm(velocity))
     if speed > limits.max_speed:
         raise RecordError(
@@ -679,6 +680,7 @@ def _record_to_row(record, image_root: Path, default_token, limits: RecordLimits
         "log_name": _string(record, "log_name", ""),
         "timestamp": timestamp,
         "source": source,
+        "group_id": _string(record, "group_id", ""),
     }
     try:
         validate_row(row)  # the schema has the last word; this catches anything checked above too late

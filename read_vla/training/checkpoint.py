@@ -16,7 +16,10 @@ manifest.json            written last: every file with its size and SHA-256
 A checkpoint is written into a hidden temporary folder and renamed into place only after
 every file and the manifest are on disk, so a crash never leaves a half checkpoint under
 a real name. On resume, a checkpoint whose manifest is missing or whose files do not match
-it (truncated, edited, missing) is reported and skipped in favour of the previous one.
+it (truncated, edited, missing) is reported and skipped in favour of the previous one, and
+``set_aside_damaged`` renames it to ``step-N.damaged`` so that nothing of it is lost and a
+new checkpoint of the same step cannot replace it. The keep-last-K rotation only deletes
+complete checkpoints, and with ``written`` only those written by the current run.
 """
 
 from __future__ import annotations
@@ -147,6 +150,8 @@ def save_checkpoint(
     process: ProcessInfo,
     keep_last: int,
     engine_writer: Callable[[Path], None] | None = None,
+    written: set[Path] | None = None,
+    log: Callable[[str], None] = print,
 ) -> Path:
     """Write checkpoint ``step`` under ``root`` atomically and prune to the newest ``keep_last``.
 
@@ -161,6 +166,10 @@ def save_checkpoint(
         keep_last: number of complete checkpoints to keep.
         engine_writer: called on every process with ``<tmp>/engine`` to save a sharded
             engine's own state (FSDP, DeepSpeed); ``None`` otherwise.
+        written: the checkpoints this run wrote; the new one is added. When given, only
+            these are ever deleted or replaced: an older run's folder of the same step is
+            moved aside (``step-N.replaced``) and older runs' checkpoints are not pruned.
+        log: where moving a folder aside is reported.
 
     Returns:
         The final checkpoint folder.
@@ -188,6 +197,10 @@ def save_checkpoint(
     process.wait_for_everyone()
     if process.is_main_process:
         _write_manifest(tmp, step)
+        if final.exists() and written is not None and final not in written:
+            aside = _aside_name(final, "replaced")
+            os.replace(final, aside)
+            log(f"moved checkpoint {final}, not written by this run, aside to {aside}")
         if final.exists():
             # The same step saved twice (a stop signal right at a checkpoint step): replace it.
             stale = root / f".{checkpoint_name(step)}.old"
@@ -197,9 +210,21 @@ def save_checkpoint(
             shutil.rmtree(stale, ignore_errors=True)
         else:
             os.replace(tmp, final)
-        prune_checkpoints(root, keep_last)
+        if written is not None:
+            written.add(final)
+        prune_checkpoints(root, keep_last, deletable=written)
     process.wait_for_everyone()
     return final
+
+
+def _aside_name(folder: Path, label: str) -> Path:
+    """``step-N.<label>``, or ``step-N.<label>-2``, ... when that exists already."""
+    aside = folder.with_name(f"{folder.name}.{label}")
+    index = 2
+    while aside.exists():
+        aside = folder.with_name(f"{folder.name}.{label}-{index}")
+        index += 1
+    return aside
 
 
 def _jsonable(state: dict) -> dict:
@@ -257,8 +282,32 @@ def find_resume_checkpoint(root: str | Path, log: Callable[[str], None] = print)
     return None
 
 
-def prune_checkpoints(root: str | Path, keep_last: int) -> list[Path]:
-    """Delete every checkpoint older than the ``keep_last`` newest complete ones.
+def set_aside_damaged(root: str | Path, log: Callable[[str], None] = print) -> list[Path]:
+    """Rename every damaged or incomplete checkpoint under ``root`` to ``step-N.damaged``.
+
+    Nothing is deleted: the files stay for inspection or repair, out of the way of resume,
+    rotation and a new checkpoint of the same step. Call on one process.
+
+    Returns:
+        The new folder names.
+    """
+    moved = []
+    for folder in list_checkpoints(root):
+        problem = verify_checkpoint(folder)
+        if problem is None:
+            continue
+        aside = _aside_name(folder, "damaged")
+        os.replace(folder, aside)
+        log(f"moved damaged checkpoint {folder} aside to {aside} ({problem}); nothing was deleted")
+        moved.append(aside)
+    return moved
+
+
+def prune_checkpoints(root: str | Path, keep_last: int, deletable: set[Path] | None = None) -> list[Path]:
+    """Delete the complete checkpoints older than the ``keep_last`` newest complete ones.
+
+    A damaged or incomplete folder is never deleted (see ``set_aside_damaged``), nor, when
+    ``deletable`` is given, any folder outside it (another run's checkpoints).
 
     Returns:
         The deleted folders.
@@ -268,9 +317,13 @@ def prune_checkpoints(root: str | Path, keep_last: int) -> list[Path]:
     if len(complete) <= keep_last:
         return []
     oldest_kept = checkpoint_step(complete[-keep_last])
-    deleted = [f for f in folders if checkpoint_step(f) < oldest_kept]
+    deleted = [
+        f for f in complete if checkpoint_step(f) < oldest_kept and (deletable is None or f in deletable)
+    ]
     for folder in deleted:
         shutil.rmtree(folder, ignore_errors=True)
+        if deletable is not None:
+            deletable.discard(folder)
     return deleted
 
 
@@ -302,7 +355,10 @@ def load_checkpoint(folder: str | Path, process_index: int = 0, verify: bool = T
     if verify:
         problem = verify_checkpoint(folder)
         if problem is not None:
-            raise CheckpointError(f"checkpoint {folder} is not usable: {problem}")
+            raise CheckpointError(
+                f"checkpoint {folder} is not usable: {problem}; resume from another checkpoint "
+                "(--resume auto picks the newest complete one)"
+            )
     rng_path = folder / "rng" / f"rank-{process_index:05d}.safetensors"
     model_path = folder / "model.safetensors"
     optimizer_path = folder / "optimizer.safetensors"

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 import subprocess
-from collections import Counter
 import sys
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -178,7 +178,9 @@ def test_default_split_holds_out_whole_logs_and_warns_when_logs_are_few(workspac
     for i, record in enumerate(records):
         record["log_name"] = f"log{i % 4}"
     write_records(workspace / "r.jsonl", records)
-    report = build_from_records(workspace / "r.jsonl", workspace / "images", workspace / "out", progress=False)
+    report = build_from_records(
+        workspace / "r.jsonl", workspace / "images", workspace / "out", progress=False
+    )
     # 4 logs at the default 0.1 / 0.1: one log each for validation and test, two for train.
     assert report.split_sizes == {"train": 6, "validation": 3, "test": 3}
     splits, _ = load_scenes(workspace / "out")

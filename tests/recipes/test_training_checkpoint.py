@@ -17,6 +17,7 @@ from read_vla.training.checkpoint import (
     load_checkpoint,
     load_trainable_state,
     save_checkpoint,
+    set_aside_damaged,
     trainable_state_dict,
     verify_checkpoint,
 )
@@ -53,7 +54,7 @@ def make_state(step: int):
     return net, optimizer, scheduler
 
 
-def save(root: Path, step: int, keep_last: int = 3) -> Path:
+def save(root: Path, step: int, keep_last: int = 3, written=None, log=print) -> Path:
     net, optimizer, scheduler = make_state(step)
     payload = CheckpointPayload(
         model_state=trainable_state_dict(net),
@@ -63,7 +64,7 @@ def save(root: Path, step: int, keep_last: int = 3) -> Path:
         config_yaml=f"preset: test\nseed: {step}\n",
         rng_state=rng_state(),
     )
-    return save_checkpoint(root, step, payload, OneProcess(), keep_last)
+    return save_checkpoint(root, step, payload, OneProcess(), keep_last, written=written, log=log)
 
 
 def test_round_trip_restores_model_optimizer_scheduler(tmp_path):
@@ -203,3 +204,38 @@ def test_stop_request_turns_sigterm_into_a_flag():
             signal.raise_signal(signal.SIGINT)
     assert signal.getsignal(signal.SIGTERM) is previous
     assert messages and "saving a checkpoint" in messages[0]
+
+
+def test_damaged_checkpoints_are_moved_aside_never_deleted(tmp_path):
+    for step in (1, 2):
+        weights = save(tmp_path, step) / "model.safetensors"
+        weights.write_bytes(weights.read_bytes()[:-8])  # every checkpoint damaged
+    messages = []
+    assert find_resume_checkpoint(tmp_path, messages.append) is None
+    moved = set_aside_damaged(tmp_path, messages.append)
+    assert [p.name for p in moved] == ["step-00000001.damaged", "step-00000002.damaged"]
+    assert "moved damaged checkpoint" in messages[-1] and "nothing was deleted" in messages[-1]
+    assert list_checkpoints(tmp_path) == []
+    # A new run from scratch writes the same step names and rotates its own checkpoints only.
+    written: set = set()
+    for step in (1, 2, 3, 4):
+        save(tmp_path, step, keep_last=2, written=written)
+    assert [p.name for p in list_checkpoints(tmp_path)] == ["step-00000003", "step-00000004"]
+    assert (tmp_path / "step-00000001.damaged" / "model.safetensors").is_file()
+    assert (tmp_path / "step-00000002.damaged" / "model.safetensors").is_file()
+
+
+def test_rotation_keeps_checkpoints_of_other_runs(tmp_path):
+    save(tmp_path, 1)
+    save(tmp_path, 2)
+    written: set = set()
+    messages = []
+    for step in (2, 3, 4):  # resumed at 1: step 2 exists from the earlier run
+        save(tmp_path, step, keep_last=2, written=written, log=messages.append)
+    assert messages == [
+        f"moved checkpoint {tmp_path / 'step-00000002'}, not written by this run, aside to "
+        f"{tmp_path / 'step-00000002.replaced'}"
+    ]
+    names = [p.name for p in list_checkpoints(tmp_path)]
+    assert names == ["step-00000001", "step-00000003", "step-00000004"]  # 1 is the earlier run's
+    assert verify_checkpoint(tmp_path / "step-00000002.replaced") is None

@@ -37,7 +37,7 @@ from .metrics import (
     offroad_polygons,
     offroad_raster,
 )
-from .pdm import score_dataset
+from .pdm import PDM_COLUMNS, score_dataset
 
 
 @dataclass
@@ -68,6 +68,15 @@ SCENE_COLUMNS = (
     "drivable_area",
     "non_drivable",
     "group_id",
+    # What the PDM score reads besides the above (``read_vla.eval.pdm.PDM_COLUMNS``).
+    "route",
+    "lanes",
+    "intersections",
+    "red_lights",
+    "ego_history",
+    "has_history",
+    "log_name",
+    "timestamp",
 )
 
 
@@ -95,6 +104,7 @@ def scene_from_row(row: Mapping) -> EvalScene:
         drivable_area=[np.asarray(p, dtype=np.float64) for p in row["drivable_area"]],
         non_drivable=np.asarray(row["non_drivable"], dtype=bool) if "non_drivable" in row else None,
         group_id=str(row.get("group_id") or ""),
+        row={key: row[key] for key in PDM_COLUMNS if key in row},
     )
 
 

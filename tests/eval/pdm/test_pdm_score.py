@@ -1,0 +1,149 @@
+"""The PDM score on hand-built scenes with known answers (NAVSIM's rules, NAVSIM_SCORING_FACTS.md)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from read_vla.eval import PDMScorer, evaluate, scene_from_row, score_dataset, score_scene
+from read_vla.eval.pdm import simulate_plans
+from read_vla.eval.pdm.simulation import initial_state
+
+from .conftest import T, rect, road_row, straight_plan
+
+BINARY_V1 = ("no_at_fault_collisions", "drivable_area_compliance", "time_to_collision_within_bound", "comfort")
+BINARY_V2 = (
+    "no_at_fault_collisions",
+    "drivable_area_compliance",
+    "driving_direction_compliance",
+    "traffic_light_compliance",
+    "time_to_collision_within_bound",
+    "lane_keeping",
+    "history_comfort",
+)
+
+
+def test_lane_keeping_on_an_empty_road_passes_every_binary_metric():
+    row = road_row()
+    plan = straight_plan(10.0)
+    v1 = score_scene(plan, row, "v1")
+    v2 = score_scene(plan, row, "v2")
+    assert all(v1[k] == 1.0 for k in BINARY_V1)
+    assert all(v2[k] == 1.0 for k in BINARY_V2)
+    assert math.isnan(v2["two_frame_extended_comfort"])
+    # PDM-Closed drives the same road at the same 10 m/s limit: the plan keeps its progress.
+    assert v1["ego_progress"] > 0.97 and v1["score"] > 0.99
+    assert v2["score"] == pytest.approx((5 * v2["ego_progress"] + 5 + 2 + 2) / 14)
+
+
+def test_leaving_the_road_fails_dac_and_zeroes_the_score():
+    plan = straight_plan(10.0, y=-np.clip(T - 0.5, 0, 2) * 3.0)  # ends 6 m right of a 1.75 m edge
+    for version in ("v1", "v2"):
+        out = score_scene(plan, road_row(), version, human_penalty_filter=False)
+        assert out["drivable_area_compliance"] == 0.0 and out["score"] == 0.0
+    # DDC fails too: the centre leaves every on-route lane for more than 6 m in a second.
+    assert score_scene(plan, road_row(), "v2")["driving_direction_compliance"] == 0.0
+
+
+def test_driving_into_a_stopped_car_is_an_at_fault_collision():
+    row = road_row(agents=[{"box": (25.0, 0.0, 0.0, 4.5, 1.9)}])
+    out = score_scene(straight_plan(10.0), row, "v1", human_penalty_filter=False)
+    assert out["no_at_fault_collisions"] == 0.0 and out["score"] == 0.0
+    # A static object (not a vehicle) costs half.
+    row = road_row(agents=[{"box": (25.0, 0.0, 0.0, 1.0, 1.0), "type": "traffic_cone"}])
+    assert score_scene(straight_plan(10.0), row, "v1", human_penalty_filter=False)["no_at_fault_collisions"] == 0.5
+
+
+def test_rear_ended_while_stopped_is_not_at_fault():
+    # The ego waits; a car 12 m behind comes on at 6 m/s and runs into it after about 1.3 s.
+    row = road_row(speed=0.0, agents=[{"box": (-12.0, 0.0, 0.0, 4.5, 1.9), "velocity": (6.0, 0.0)}])
+    out = score_scene(np.zeros((8, 3)), row, "v1", human_penalty_filter=False)
+    assert out["no_at_fault_collisions"] == 1.0
+
+
+def test_hard_braking_fails_comfort():
+    row = road_row(speed=12.0)
+    assert score_scene(straight_plan(12.0, accel=-8.0), row, "v1", human_penalty_filter=False)["comfort"] == 0.0
+    assert score_scene(straight_plan(12.0, accel=-0.5), row, "v1", human_penalty_filter=False)["comfort"] == 1.0
+
+
+def test_half_the_reference_speed_gets_about_half_the_progress():
+    row = road_row(speed=10.0)
+    half = score_scene(straight_plan(5.0), row, "v2", human_penalty_filter=False)
+    full = score_scene(straight_plan(10.0), row, "v2", human_penalty_filter=False)
+    # The tracker starts at 10 m/s and needs a moment to slow down, so a little over half.
+    assert 0.45 < half["ego_progress"] < 0.65
+    assert full["ego_progress"] > 0.97
+
+
+def test_tracker_flattens_a_one_second_lane_change():
+    plan = straight_plan(10.0, y=3.5 * np.clip(T / 1.0, 0, 1))
+    states = simulate_plans(plan[None], initial_state([10.0, 0.0], [0.0, 0.0]))[0]
+    # NAVSIM: a 1 s lane change overshoots the target lane by about 0.6 m and lags the plan.
+    assert states[10, 1] < 1.0  # at 1 s the plan is already in the next lane
+    assert 3.9 < states[:, 1].max() < 4.4
+    # Braking 12 -> 0 m/s in 1.5 s reaches only about -7.3 m/s^2 and stops about 5 m late.
+    braking = straight_plan(12.0, accel=-8.0)
+    states = simulate_plans(braking[None], initial_state([12.0, 0.0], [0.0, 0.0]))[0]
+    assert -7.8 < states[:, 5].min() < -7.0
+    assert 4.0 < states[-1, 0] - braking[-1, 0] < 6.0
+
+
+def test_red_light_fails_traffic_light_compliance():
+    row = road_row(red_lights=[rect(25.0, 28.0, -1.75, 1.75)])
+    out = score_scene(straight_plan(10.0), row, "v2", human_penalty_filter=False)
+    assert out["traffic_light_compliance"] == 0.0 and out["score"] == 0.0
+    stopping = score_scene(straight_plan(10.0, accel=-3.0), row, "v2", human_penalty_filter=False)
+    assert stopping["traffic_light_compliance"] == 1.0
+
+
+def test_human_penalty_filter_forgives_what_the_expert_fails():
+    row = road_row(agents=[{"box": (25.0, 0.0, 0.0, 4.5, 1.9)}])  # the logged expert drives into it
+    assert score_scene(straight_plan(10.0), row, "v1", human_penalty_filter=True)["no_at_fault_collisions"] == 1.0
+
+
+def test_dataset_score_is_the_mean_of_per_scene_products():
+    rows = [road_row(token="a"), road_row(token="b", agents=[{"box": (25.0, 0.0, 0.0, 4.5, 1.9)}])]
+    plans = {"a": straight_plan(10.0), "b": straight_plan(10.0)}
+    table = score_dataset(plans, rows, "v1", human_penalty_filter=False, progress=False)
+    means = table.means()
+    assert table.tokens == ["a", "b"]
+    assert means["score"] == pytest.approx(table.columns["score"].mean())
+    assert means["score"] == pytest.approx(table.columns["score"][0] / 2)
+    # Not the product of the mean sub-scores (NC's mean is 0.5 and the product would be ~0.5).
+    assert means["no_at_fault_collisions"] == 0.5 and means["score"] < 0.51
+
+
+def test_v2_finds_the_previous_frame_for_extended_comfort(tmp_path):
+    rows = [road_row(token="t0", timestamp=0), road_row(token="t1", timestamp=500_000)]
+    smooth = {"t0": straight_plan(10.0), "t1": straight_plan(10.0)}
+    table = score_dataset(smooth, rows, "v2", progress=False)
+    ec = table.columns["two_frame_extended_comfort"]
+    assert math.isnan(ec[0]) and ec[1] == 1.0
+    jerky = {"t0": straight_plan(10.0, accel=-4.0), "t1": straight_plan(10.0, accel=1.5)}
+    assert score_dataset(jerky, rows, "v2", progress=False).columns["two_frame_extended_comfort"][1] == 0.0
+    path = table.to_csv(tmp_path / "scores.csv")
+    assert path.read_text().splitlines()[0].startswith("token,no_at_fault_collisions")
+    with pytest.raises(FileExistsError):
+        table.to_csv(path)
+
+
+def test_pdm_scorer_plugs_into_evaluate():
+    rows = [road_row(token="a"), road_row(token="b")]
+    scenes = [scene_from_row(r) for r in rows]
+    results = evaluate({"plan": np.stack([straight_plan(10.0)] * 2)}, scenes, scorers=[PDMScorer("v2")], baselines=())
+    entry = results["planners"]["plan"]
+    assert entry["epdms"] > 0.9 and entry["no_at_fault_collisions"] == 1.0
+    assert "expert" in results["planners"]
+
+
+def test_scene_without_a_map_is_not_judged_and_bad_plans_are_refused():
+    row = road_row()
+    row["drivable_area"] = []
+    assert all(math.isnan(v) for v in score_scene(straight_plan(10.0), row).values())
+    with pytest.raises(ValueError, match=r"\(8, 3\)"):
+        score_scene(np.zeros((6, 3)), road_row())
+    with pytest.raises(ValueError, match="version"):
+        score_scene(straight_plan(10.0), road_row(), version="v3")

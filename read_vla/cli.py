@@ -202,10 +202,37 @@ def _run_visualize_data(args) -> None:
     print(f"wrote {out} ({len(rows)} scenes)")
 
 
+# ---------------------------------------------------------------------------- evaluation
+def _add_evaluate(sub) -> None:
+    from read_vla.cli_evaluate import add_evaluate
+
+    add_evaluate(sub)
+
+
+def _run_evaluate(args) -> None:
+    from read_vla.cli_evaluate import run_evaluate
+
+    run_evaluate(args)
+
+
+def _add_refine(sub) -> None:
+    from read_vla.cli_evaluate import add_refine
+
+    add_refine(sub)
+
+
+def _run_refine(args) -> None:
+    from read_vla.cli_evaluate import run_refine
+
+    run_refine(args)
+
+
 # ---------------------------------------------------------------------------- main
 COMMANDS = {
     "field-demo": (_add_field_demo, _run_field_demo),
+    "evaluate": (_add_evaluate, _run_evaluate),
     "infer": (_add_infer, _run_infer),
+    "refine": (_add_refine, _run_refine),
     "visualize-data": (_add_visualize_data, _run_visualize_data),
 }
 

@@ -1,0 +1,307 @@
+"""Score several planners on one scene split with the PDM score and the open-loop metrics.
+
+``score_planners`` takes every planner's trajectories for the same scenes (a ``PlannerRun``
+each: the model, the baselines, the expert, any of them refined) and returns a
+``ScoreReport``: per-scene values of every PDM sub-score, the PDMS (v1) or EPDMS (v2), ADE,
+FDE, open-loop collision and off-road, the terminal risk on a field when one was queried,
+and the planning time. The report writes ``eval_results.json`` (means per planner) and
+``scores.csv`` (one row per scene and planner) and prints one table.
+
+The benchmark figure is NAVSIM's: the mean over scenes of the per-scene score, never a
+product of mean sub-scores. Per-scene NaN (a sub-score that does not apply, e.g. v2's
+extended comfort without a previous frame) is left out of that sub-score's mean only.
+
+This module scores trajectories, whoever made them; it never imports the model.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .evaluate import EvalScene, OpenLoopScorer, write_eval_results
+
+SCORE_NAMES = {"v1": "pdms", "v2": "epdms"}
+# NAVSIM's sub-scores in the order of its tables, with the abbreviations papers use.
+SUBSCORE_ABBREVIATIONS = {
+    "no_at_fault_collisions": "NC",
+    "drivable_area_compliance": "DAC",
+    "driving_direction_compliance": "DDC",
+    "traffic_light_compliance": "TLC",
+    "ego_progress": "EP",
+    "time_to_collision_within_bound": "TTC",
+    "lane_keeping": "LK",
+    "comfort": "C",
+    "history_comfort": "HC",
+    "two_frame_extended_comfort": "EC",
+}
+# Parts of the scorer's output that are intermediate products, not sub-scores.
+_INTERMEDIATE = ("multiplicative_metrics_prod", "weighted_metrics", "weighted_metrics_array")
+OPEN_LOOP_COLUMNS = ("ade", "fde", "collision", "offroad")
+_MEAN_NAMES = {"collision": "collision_rate", "offroad": "offroad_rate"}
+
+
+def score_name(version: str) -> str:
+    """``pdms`` for NAVSIM v1, ``epdms`` for v2."""
+    if version not in SCORE_NAMES:
+        raise ValueError(f"version must be one of {', '.join(SCORE_NAMES)}, got {version!r}")
+    return SCORE_NAMES[version]
+
+
+@dataclass
+class PlannerRun:
+    """One planner's trajectories for the scenes, in scene order.
+
+    Attributes:
+        name: the planner's name in tables and files (e.g. ``model``, ``constant_velocity+refine``).
+        trajectories: ``(N, K, 3)`` poses in the ego frame.
+        plan_seconds: wall time spent planning all ``N`` scenes (``None``: not timed, e.g. the expert).
+        base: for a refined planner, the name of the planner it refines.
+        terminal_risk: ``(N,)`` field value at the final pose (slice ``K - 1``), when a field was queried.
+        mean_risk: ``(N,)`` mean field value along the trajectory (pose ``k`` at slice ``k``).
+        refined: ``(N,)`` bool, for a refined planner: where refinement moved the trajectory.
+    """
+
+    name: str
+    trajectories: np.ndarray
+    plan_seconds: float | None = None
+    base: str | None = None
+    terminal_risk: np.ndarray | None = None
+    mean_risk: np.ndarray | None = None
+    refined: np.ndarray | None = None
+
+
+@dataclass
+class ScoreReport:
+    """Per-scene values of every planner on the same scenes, and their means.
+
+    Attributes:
+        tokens: the ``N`` scene tokens, in scene order.
+        version: ``v1`` or ``v2``.
+        per_scene: planner -> column -> ``(N,)`` float array (NaN: not judged).
+        runs: planner -> its ``PlannerRun``.
+        subscores: the PDM sub-score columns, in NAVSIM's order.
+    """
+
+    tokens: list[str]
+    version: str
+    per_scene: dict[str, dict[str, np.ndarray]]
+    runs: dict[str, PlannerRun]
+    subscores: list[str]
+    metadata: dict = field(default_factory=dict)
+
+    @property
+    def score(self) -> str:
+        """The name of the headline score column (``pdms`` or ``epdms``)."""
+        return score_name(self.version)
+
+    def means(self, planner: str) -> dict[str, float | int]:
+        """Means over the scenes where each value is defined (plus ``*_num_scenes`` where some are not)."""
+        out: dict[str, float | int] = {"num_scenes": len(self.tokens)}
+        for column, values in self.per_scene[planner].items():
+            judged = ~np.isnan(values)
+            name = _MEAN_NAMES.get(column, column)
+            out[name] = float(values[judged].mean()) if judged.any() else float("nan")
+            if not judged.all():
+                out[f"{name}_num_scenes"] = int(judged.sum())
+        run = self.runs[planner]
+        out["plan_time_ms"] = (
+            float("nan") if run.plan_seconds is None else 1000.0 * run.plan_seconds / len(self.tokens)
+        )
+        if run.base is not None:
+            out["refined_of"] = run.base
+        return out
+
+    def results(self) -> dict:
+        """The ``eval_results.json`` content (``evaluate``'s layout plus the refinement pairs)."""
+        planners = {name: self.means(name) for name in self.per_scene}
+        data = {
+            "version": self.version,
+            "score": self.score,
+            "num_scenes": len(self.tokens),
+            "planners": planners,
+        }
+        pairs = {}
+        for name, run in self.runs.items():
+            if run.base is not None and run.base in planners:
+                refined = run.refined if run.refined is not None else np.zeros(len(self.tokens), bool)
+                pairs[run.base] = {
+                    "refined_planner": name,
+                    f"{self.score}_before": planners[run.base][self.score],
+                    f"{self.score}_after": planners[name][self.score],
+                    "refined_scenes": int(np.count_nonzero(refined)),
+                }
+        if pairs:
+            data["refinement"] = pairs
+        return data
+
+    def worst_scenes(self, planner: str, count: int) -> list[int]:
+        """Indices of the ``count`` lowest-scored scenes of ``planner`` (ties: scene order)."""
+        scores = np.nan_to_num(self.per_scene[planner][self.score], nan=-1.0)
+        order = np.argsort(scores, kind="stable")
+        return [int(i) for i in order[: max(0, count)]]
+
+    # ------------------------------------------------------------------ files
+    def write_json(self, path, **metadata) -> Path:
+        """``eval_results.json`` (atomic); ``metadata`` (split, data, model, ...) goes on top."""
+        return write_eval_results(self.results(), path, **{**self.metadata, **metadata})
+
+    def csv_columns(self) -> list[str]:
+        seen: list[str] = []
+        for columns in self.per_scene.values():
+            for column in columns:
+                if column not in seen:
+                    seen.append(column)
+        return ["planner", "token", *seen]
+
+    def write_csv(self, path) -> Path:
+        """``scores.csv``: one row per scene and planner (atomic; empty cells for NaN)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        columns = self.csv_columns()
+        handle, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(handle, "w", newline="") as file:
+                writer = csv.writer(file)
+                writer.writerow(columns)
+                for planner, values in self.per_scene.items():
+                    for n, token in enumerate(self.tokens):
+                        row = [planner, token]
+                        for column in columns[2:]:
+                            value = values.get(column)
+                            cell = float("nan") if value is None else float(value[n])
+                            row.append("" if math.isnan(cell) else f"{cell:.6g}")
+                        writer.writerow(row)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+        return path
+
+    # ------------------------------------------------------------------ table
+    def table(self) -> str:
+        """A Markdown table: the score and every sub-score, open-loop metrics, time per scene."""
+        header = [self.score.upper(), *[SUBSCORE_ABBREVIATIONS.get(s, s) for s in self.subscores]]
+        header += ["ADE", "FDE", "coll.", "off-road", "ms/scene"]
+        keys = [self.score, *self.subscores, "ade", "fde", "collision_rate", "offroad_rate", "plan_time_ms"]
+        if any(run.terminal_risk is not None for run in self.runs.values()):
+            header.append("end risk")
+            keys.append("terminal_risk")
+        lines = [
+            "| planner | scenes | " + " | ".join(header) + " |",
+            "| --- | ---: | " + " | ".join("---:" for _ in header) + " |",
+        ]
+        for name in self.per_scene:
+            means = self.means(name)
+            cells = []
+            for key in keys:
+                value = means.get(key)
+                if value is None or (isinstance(value, float) and math.isnan(value)):
+                    cells.append("n/a")
+                elif key == "plan_time_ms":
+                    cells.append(f"{value:.2f}" if value < 10 else f"{value:.0f}")
+                else:
+                    cells.append(f"{value:.3f}")
+            lines.append(f"| {name} | {len(self.tokens)} | " + " | ".join(cells) + " |")
+        return "\n".join(lines)
+
+
+def _order_subscores(columns: Sequence[str], score: str) -> list[str]:
+    known = [name for name in SUBSCORE_ABBREVIATIONS if name in columns]
+    other = [c for c in columns if c not in known and c not in (score, "score", *_INTERMEDIATE)]
+    return known + other
+
+
+def score_planners(
+    runs: Sequence[PlannerRun],
+    scenes: Sequence[EvalScene],
+    dataset,
+    version: str = "v1",
+    num_proc: int = 1,
+    human_penalty_filter: bool = True,
+    progress: bool = True,
+) -> ScoreReport:
+    """Score every planner on the same scenes with the PDM score and the open-loop metrics.
+
+    Args:
+        runs: the planners; each ``trajectories`` is ``(N, K, 3)`` in the order of ``scenes``.
+        scenes: the ``N`` scenes as ``EvalScene`` (``scenes_from_dataset(dataset)``).
+        dataset: the same ``N`` scene rows as a ``datasets.Dataset`` (for the PDM scorer).
+        version: ``v1`` (PDMS) or ``v2`` (EPDMS).
+        num_proc: processes of the PDM scorer.
+        human_penalty_filter: NAVSIM's option: a sub-score the logged expert fails is set to 1.
+        progress: show the scorer's progress bars.
+
+    Returns:
+        The ``ScoreReport``.
+    """
+    from .pdm import score_dataset
+
+    score = score_name(version)
+    if not scenes:
+        raise ValueError("score_planners needs at least one scene")
+    if len(dataset) != len(scenes):
+        raise ValueError(f"dataset has {len(dataset)} rows but {len(scenes)} scenes were given")
+    names = [run.name for run in runs]
+    duplicates = sorted({n for n in names if names.count(n) > 1})
+    if duplicates:
+        raise ValueError(f"planner names must be unique; repeated: {', '.join(duplicates)}")
+    expected = (len(scenes), *scenes[0].trajectory.shape)
+    open_loop = OpenLoopScorer()
+    per_scene: dict[str, dict[str, np.ndarray]] = {}
+    subscores: list[str] = []
+    for run in runs:
+        plans = np.asarray(run.trajectories, dtype=np.float64)
+        if plans.shape != expected:
+            raise ValueError(
+                f"planner {run.name!r}: expected trajectories of shape {expected}, got {plans.shape}"
+            )
+        if not np.isfinite(plans).all():
+            raise ValueError(f"planner {run.name!r} produced NaN or Inf poses")
+        table = score_dataset(
+            plans,
+            dataset,
+            version=version,
+            num_proc=num_proc,
+            human_penalty_filter=human_penalty_filter,
+            progress=progress,
+        )
+        if list(table.tokens) != [s.token for s in scenes]:
+            raise ValueError("the PDM scorer returned scenes in another order than the dataset's")
+        columns = dict(table.columns)
+        values: dict[str, np.ndarray] = {score: np.asarray(columns["score"], dtype=np.float64)}
+        if not subscores:
+            subscores = _order_subscores(list(columns), score)
+        for name in subscores:
+            values[name] = np.asarray(columns[name], dtype=np.float64)
+        for name, column in open_loop(plans, scenes).items():
+            values[name] = np.asarray(column, dtype=np.float64)
+        for name in ("terminal_risk", "mean_risk"):
+            column = getattr(run, name)
+            if column is not None:
+                values[name] = np.asarray(column, dtype=np.float64).reshape(len(scenes))
+        if run.refined is not None:
+            values["refined"] = np.asarray(run.refined, dtype=np.float64).reshape(len(scenes))
+        per_scene[run.name] = values
+    return ScoreReport(
+        tokens=[s.token for s in scenes],
+        version=version,
+        per_scene=per_scene,
+        runs={run.name: run for run in runs},
+        subscores=subscores,
+    )
+
+
+def trajectories_by_token(trajectories: Mapping[str, np.ndarray], tokens: Sequence[str]) -> np.ndarray:
+    """``(N, K, 3)`` in the order of ``tokens`` from ``{token: (K, 3)}`` (every token must be present)."""
+    missing = [t for t in tokens if t not in trajectories]
+    if missing:
+        raise KeyError(f"no trajectory for {len(missing)} scene(s), e.g. token {missing[0]!r}")
+    return np.stack([np.asarray(trajectories[t], dtype=np.float64) for t in tokens])

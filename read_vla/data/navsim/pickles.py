@@ -14,6 +14,7 @@ under either numpy (the names are resolved against the installed one).
 from __future__ import annotations
 
 import builtins
+import codecs
 import importlib
 import pickle
 from pathlib import Path
@@ -95,10 +96,19 @@ class LogUnpickler(pickle.Unpickler):
             return getattr(importlib.import_module("numpy.dtypes"), name)
         elif module == "builtins" and name in _BUILTIN_NAMES:
             return getattr(builtins, name)
-        raise pickle.UnpicklingError(
+        elif (module, name) == ("_codecs", "encode"):
+            return codecs.encode  # how protocol <= 2 stores bytes (numpy buffers): a str -> bytes transform
+        raise _RefusedGlobal(
             f"the pickle asks for {module}.{name}, which a NAVSIM log never holds; refusing to load it "
             "(only numpy arrays, dtypes, scalars and builtin data types are admitted)"
         )
+
+
+class _RefusedGlobal(pickle.UnpicklingError):
+    """A pickle naming a global outside the admitted set."""
+
+
+_TRUNCATED = "log pickle is truncated (ended early); download or copy the log again"
 
 
 def load_log(path) -> list[dict]:
@@ -120,11 +130,13 @@ def load_log(path) -> list[dict]:
     try:
         with path.open("rb") as handle:
             frames = LogUnpickler(handle).load()
+    except _RefusedGlobal as error:
+        raise NavsimDataError(path, f"{error}; this is not a NAVSIM log") from None
     except EOFError:
-        raise NavsimDataError(
-            path, "log pickle is truncated (ended early); download or copy the log again"
-        ) from None
+        raise NavsimDataError(path, _TRUNCATED) from None
     except (pickle.UnpicklingError, ValueError, TypeError, AttributeError, IndexError, KeyError) as error:
+        if "truncated" in str(error):
+            raise NavsimDataError(path, _TRUNCATED) from None
         raise NavsimDataError(path, f"log pickle cannot be read ({error}); download or copy the log again") from None
     if not isinstance(frames, list) or not all(isinstance(frame, dict) for frame in frames):
         raise NavsimDataError(path, f"expected a list of frame dicts, got {type(frames).__name__}")

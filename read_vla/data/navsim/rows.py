@@ -165,6 +165,10 @@ def complete_row(row: dict) -> dict:
     """
     from datasets import Value
 
+    from read_vla.data import schema
+
+    for name, value in getattr(schema, "OPTIONAL_FIELDS", {}).items():
+        row.setdefault(name, value)
     for name, feature in scene_features().items():
         if name in row or not isinstance(feature, Value):
             continue

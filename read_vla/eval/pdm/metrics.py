@@ -9,6 +9,7 @@ pdm_comfort_metrics.py (comfort, history comfort, two-frame extended comfort). I
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 import shapely
@@ -261,17 +262,30 @@ def _center_acceleration(states: np.ndarray, vehicle: C.Vehicle) -> np.ndarray:
     return np.stack([states[..., C.AX] + d * w**2 + d * alpha, states[..., C.AY]], axis=-1)
 
 
-def _smoothed(values: np.ndarray, window: int) -> np.ndarray:
-    return np.round(
-        savgol_filter(values, polyorder=2, window_length=min(window, values.shape[-1]), axis=-1), 8
+@lru_cache(maxsize=64)
+def _savgol_matrix(length: int, window: int, poly_order: int, deriv: int) -> np.ndarray:
+    """``(T, T)`` operator of scipy's ``savgol_filter`` (mode ``interp``) along a length-T axis.
+
+    The filter is linear, so filtering the identity once gives it exactly; applying it is then
+    a matrix product instead of a least-squares fit per call.
+    """
+    eye = np.eye(length)
+    return savgol_filter(
+        eye, polyorder=poly_order, window_length=window, deriv=deriv, delta=C.INTERVAL, axis=0
     )
+
+
+def _savgol(values: np.ndarray, window: int, poly_order: int, deriv: int) -> np.ndarray:
+    T = values.shape[-1]
+    return values @ _savgol_matrix(T, min(window, T), poly_order, deriv).T
+
+
+def _smoothed(values: np.ndarray, window: int) -> np.ndarray:
+    return np.round(_savgol(values, window, 2, 0), 8)
 
 
 def _derivative(values: np.ndarray, window: int, poly_order: int, deriv: int) -> np.ndarray:
-    window = min(window, values.shape[-1])
-    return savgol_filter(
-        values, polyorder=poly_order, window_length=window, deriv=deriv, delta=C.INTERVAL, axis=-1
-    )
+    return _savgol(values, window, poly_order, deriv)
 
 
 def _unwrap(headings: np.ndarray) -> np.ndarray:

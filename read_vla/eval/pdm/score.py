@@ -27,7 +27,7 @@ import numpy as np
 
 from . import config as C
 from . import metrics as M
-from .planner import pdm_closed
+from .planner import idm_proposals
 from .scene import Observation, PDMMap, build_map, forecast_observation, logged_observation
 from .simulation import initial_state, interpolate_poses, plan_to_reference, simulate
 
@@ -219,27 +219,42 @@ class PreparedScene:
     def simulate(self, references: np.ndarray) -> np.ndarray:
         return simulate(references, self.start)
 
+    def _plan_reference(self) -> None:
+        """PDM-Closed's proposals and the logged trajectory, simulated in one batch."""
+        forecast = forecast_observation(self.row)
+        proposals = idm_proposals(self.start, self.map, forecast)
+        human = plan_to_reference(np.asarray(self.row["trajectory"], dtype=np.float64)[None])
+        states = self.simulate(np.concatenate([proposals, human]))
+        # PDM-Closed keeps its best proposal, scored against the constant-velocity forecast.
+        internal = evaluate_states(states[:-1], self.map, forecast, self.version, None, self.cfg)["score"]
+        best = int(np.argmax(internal))
+        self._reference = proposals[best]
+        self._reference_states = states[best]
+        self._human_states = states[-1]
+
     @property
     def pdm_closed_reference(self) -> np.ndarray:
         """PDM-Closed's ``(41, 3)`` reference poses (planned against the constant-velocity forecast)."""
         if self._reference is None:
-            forecast = forecast_observation(self.row)
-
-            def internal(proposals: np.ndarray) -> np.ndarray:
-                states = self.simulate(proposals)
-                return evaluate_states(states, self.map, forecast, self.version, None, self.cfg)["score"]
-
-            self._reference, _ = pdm_closed(self.start, self.map, forecast, internal)
+            self._plan_reference()
         return self._reference
+
+    @property
+    def pdm_closed_states(self) -> np.ndarray:
+        """``(41, 11)`` simulated states of PDM-Closed's trajectory (the scorer simulates it again)."""
+        if self._reference is None:
+            self._plan_reference()
+        return self._reference_states
 
     @property
     def human_scores(self) -> dict[str, float]:
         """The logged trajectory scored alone, without history (NAVSIM's human-penalty filter)."""
         if self._human is None:
-            states = self.simulate(
-                plan_to_reference(np.asarray(self.row["trajectory"], dtype=np.float64)[None])
+            if self._reference is None:
+                self._plan_reference()
+            result = evaluate_states(
+                self._human_states[None], self.map, self.observation, self.version, None, self.cfg
             )
-            result = evaluate_states(states, self.map, self.observation, self.version, None, self.cfg)
             self._human = {k: float(v[0]) for k, v in result.items()}
         return self._human
 
@@ -255,8 +270,7 @@ class PreparedScene:
         keys = score_keys(self.version)
         if not self.judged:
             return dict.fromkeys(keys, math.nan)
-        references = np.stack([self.pdm_closed_reference, plan_to_reference(trajectory[None])[0]])
-        states = self.simulate(references)
+        states = np.stack([self.pdm_closed_states, self.plan_states(trajectory)])
         result = evaluate_states(states, self.map, self.observation, self.version, self.history, self.cfg)
         values = {k: float(result[k][1]) for k in keys if k in result}
         if human_penalty_filter:

@@ -167,20 +167,17 @@ def _lateral_lqr(
 ) -> np.ndarray:
     """Steering rate ``(n,)`` minimising the lateral state error H steps ahead (batch_lqr.py)."""
     n, H = velocity.shape
-    A = np.tile(np.eye(3), (n, 1, 1))
-    B = np.zeros((n, 3))
-    g = np.zeros((n, 3))
-    step = np.tile(np.eye(3), (n, 1, 1))
+    # The step matrix [[1, v dt, 0], [0, 1, v dt / L], [0, 0, 1]] is applied as scalar
+    # recurrences: ``error`` is the zero-input state after H steps (A x0 + g), ``b`` is B.
+    e0, e1, e2 = lateral[:, 0].copy(), lateral[:, 1].copy(), lateral[:, 2].copy()
+    b0, b1, b2 = np.zeros(n), np.zeros(n), np.zeros(n)
     for k in range(H):
-        step[:, 0, 1] = velocity[:, k] * dt
-        step[:, 1, 2] = velocity[:, k] * dt / wheel_base
-        affine = np.zeros((n, 3))
-        affine[:, 1] = -velocity[:, k] * curvature[:, k] * dt
-        A = step @ A
-        B = np.einsum("bij,bj->bi", step, B)
-        B[:, 2] += dt
-        g = np.einsum("bij,bj->bi", step, g) + affine
-    error = np.einsum("bij,bj->bi", A, lateral) + g
+        vdt = velocity[:, k] * dt
+        e0, e1 = e0 + vdt * e1, e1 + vdt / wheel_base * e2 - vdt * curvature[:, k]
+        b0, b1 = b0 + vdt * b1, b1 + vdt / wheel_base * b2
+        b2 = b2 + dt
+    error = np.stack([e0, e1, e2], axis=-1)
+    B = np.stack([b0, b1, b2], axis=-1)
     error[:, 1:] = np.arctan2(np.sin(error[:, 1:]), np.cos(error[:, 1:]))
     q = np.asarray(tracker.q_lateral)
     bq = B * q  # (n, 3): B^T Q with diagonal Q

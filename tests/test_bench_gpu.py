@@ -1,0 +1,104 @@
+"""benchmarks/bench_gpu.py on CPU at the tiny shape: one table and a JSON with every figure."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+@pytest.fixture(scope="module")
+def bench_gpu():
+    sys.path.insert(0, str(BENCHMARKS))
+    try:
+        import bench_gpu
+
+        yield bench_gpu
+    finally:
+        sys.path.remove(str(BENCHMARKS))
+
+
+def _finite_positive(value) -> bool:
+    return isinstance(value, (int, float)) and math.isfinite(value) and value > 0
+
+
+def test_tiny_run_prints_the_table_and_writes_every_figure(bench_gpu, tmp_path, capsys):
+    out = tmp_path / "bench_gpu.json"
+    argv = ["--shape", "tiny", "--device", "cpu", "--batch", "1", "--plan-batch", "2", "--field-batch", "1"]
+    argv += ["--repeats", "1", "--decode-tokens", "3", "--json", str(out)]
+    assert bench_gpu.main(argv) == 0
+    printed = capsys.readouterr().out
+    result = json.loads(out.read_text())
+
+    assert result["shape"] == "tiny" and result["device_type"] == "cpu"
+    assert result["parameters"]["total"] > result["parameters"]["trainable"] > 0
+    assert result["parameters"]["lora"] > 0 and result["image_tokens"] == 144
+
+    assert [r["gradient_checkpointing"] for r in result["train"]] == [False, True]
+    for run in result["train"]:
+        assert run["batch"] == 1 and run["tokens_per_batch"] == result["prompt_tokens"]
+        assert set(run["variants"]) == {"READ", "beta 0", "no field", "backbone", "field part"}
+        for figures in run["variants"].values():
+            assert set(figures) == {"step_s", "tokens_per_s", "samples_per_s", "peak_memory_gib"}
+            assert all(_finite_positive(v) for v in figures.values())
+        read = run["variants"]["READ"]
+        assert read["samples_per_s"] == pytest.approx(1 / read["step_s"])
+        assert read["tokens_per_s"] == pytest.approx(result["prompt_tokens"] / read["step_s"])
+        assert set(run["ratios"]) == {
+            "read_over_beta0",
+            "read_over_no_field",
+            "field_part_over_no_field",
+            "read_samples_over_backbone",
+        }
+        assert all(_finite_positive(v) for v in run["ratios"].values())
+
+    assert [p["batch"] for p in result["planning"]] == [1, 2]
+    for plan in result["planning"]:
+        assert plan["new_tokens"] == 3 and plan["text_prompt_tokens"] < plan["prompt_tokens"]
+        for key in ("plan_s", "prefill_s", "decode_s", "plan_over_prefill", "decode_over_plan"):
+            assert _finite_positive(plan[key]), key
+
+    field = result["field"]
+    assert field["batch"] == 1 and field["grid"] == [8, 20, 16]
+    assert field["max_relative_error"] < 1e-3  # sample_grid agrees with the dense reference
+    for key in ("losses_fwd_bwd_s", "sample_grid_s", "dense_field_s", "dense_over_sample_grid"):
+        assert _finite_positive(field[key]), key
+
+    full = result["full"]
+    assert full["batch"] == 1 and full["trainable_parameters"] > result["parameters"]["trainable"]
+    assert _finite_positive(full["peak_memory_gib"]) and _finite_positive(full["step_s"])
+
+    assert len(result["targets"]) == 4
+    assert all(set(t) == {"target", "value", "met"} for t in result["targets"])
+
+    # The table: header, one row per figure, the targets, and where the JSON went.
+    lines = printed.splitlines()
+    header = next(i for i, line in enumerate(lines) if line.startswith("section"))
+    for column in ("measure", "batch", "ms", "tokens/s", "samples/s", "peak GiB", "ratio"):
+        assert column in lines[header]
+    rows = [line for line in lines[header + 1 :] if line.split(" ")[0] in ("train", "full", "plan", "field")]
+    assert len(rows) == 2 * 5 + 1 + 2 * 3 + 3
+    assert sum("READ samples/s" in row for row in rows) == 2
+    assert "targets (they apply to the 2B shape on a GPU):" in printed
+    assert f"wrote {out}" in printed
+
+
+def test_existing_json_is_never_overwritten_unasked(bench_gpu, tmp_path):
+    out = tmp_path / "bench_gpu.json"
+    out.write_text("{}")
+    with pytest.raises(SystemExit):
+        bench_gpu.parse_args(["--json", str(out)])
+    assert out.read_text() == "{}"
+    assert bench_gpu.parse_args(["--json", str(out), "--overwrite"]).overwrite
+
+
+def test_missing_shape_file_is_one_clear_error(bench_gpu, tmp_path, capsys):
+    assert (
+        bench_gpu.main(["--shape", "2b", "--device", "cpu", "--shape-file", str(tmp_path / "none.json")]) == 2
+    )
+    assert "no Qwen3-VL-2B shape file" in capsys.readouterr().err

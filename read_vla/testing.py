@@ -17,11 +17,12 @@ from __future__ import annotations
 
 import json
 import shutil
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
+
+from read_vla.files import honour_umask, temporary_dir
 
 # The special tokens of Qwen2/Qwen3 chat models that Qwen3-VL's processor and chat template use.
 QWEN_SPECIAL_TOKENS = (
@@ -330,13 +331,14 @@ def make_tiny_base(
         do_sample=False,
     )
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    tmp = temporary_dir(f".{path.name}.", path.parent)
     try:
         model.save_pretrained(str(tmp), safe_serialization=True)
         processor.save_pretrained(str(tmp))
         (tmp / "read_vla_tiny.json").write_text(
             json.dumps({"seed": seed, "shape": asdict(shape)}, indent=2, sort_keys=True) + "\n"
         )
+        honour_umask(tmp)  # safetensors writes 0600 files
         if path.exists():
             shutil.rmtree(path)
         tmp.rename(path)

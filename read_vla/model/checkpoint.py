@@ -19,12 +19,14 @@ from __future__ import annotations
 
 import copy
 import shutil
-import tempfile
 import warnings
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
 from safetensors.torch import load_file, save_file
+
+from read_vla.files import honour_umask, temporary_dir
 
 from . import backbone as backbone_lib
 from .configuration_read_vla import ReadVLAConfig
@@ -54,7 +56,7 @@ def save(model, save_directory, *, overwrite: bool, merged: bool) -> None:
     if target.exists() and not overwrite:
         raise FileExistsError(f"{target} exists; pass overwrite=True to replace it")
     target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+    tmp = temporary_dir(f".{target.name}.", target.parent)
     try:
         model.config.save_pretrained(str(tmp))
         save_file(_heads_state(model), str(tmp / HEADS_FILE), metadata={"format": "pt"})
@@ -75,12 +77,48 @@ def save(model, save_directory, *, overwrite: bool, merged: bool) -> None:
             if isinstance(backbone, PeftModel):
                 full = copy.deepcopy(backbone).merge_and_unload()
             full.save_pretrained(str(tmp / BACKBONE_DIR), safe_serialization=True)
+        honour_umask(tmp)  # safetensors writes 0600 files
         if target.exists():
             shutil.rmtree(target)
         tmp.rename(target)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def _first_line(error: BaseException) -> str:
+    text = str(error).strip().splitlines()
+    return text[0] if text else type(error).__name__
+
+
+def _load_tensors(path: Path) -> dict[str, torch.Tensor]:
+    """``safetensors.torch.load_file`` with one clear error for a truncated or corrupt file."""
+    try:
+        return load_file(str(path))
+    except Exception as error:  # safetensors raises its own SafetensorError for a bad header
+        raise ValueError(
+            f"{path} cannot be read ({_first_line(error)}); the file is truncated or damaged: copy it again "
+            "from the training run's output or export the model again"
+        ) from None
+
+
+@contextmanager
+def _reading(path, what: str):
+    """Turn a library's error while reading ``path`` into one line naming it and what to do."""
+    try:
+        yield
+    except (OSError, ValueError, RuntimeError, KeyError) as error:
+        raise ValueError(
+            f"{path}: cannot load the {what} ({_first_line(error)}); the files are missing, truncated or "
+            "damaged: copy them again from the training run's output or export the model again"
+        ) from None
+    except Exception as error:
+        if type(error).__name__ != "SafetensorError":
+            raise
+        raise ValueError(
+            f"{path}: cannot load the {what} ({_first_line(error)}); a weights file is truncated or "
+            "damaged: copy it again from the training run's output or export the model again"
+        ) from None
 
 
 def load(cls, directory, *, base_model_name_or_path=None, is_trainable=False, trust_remote_code=False):
@@ -92,16 +130,30 @@ def load(cls, directory, *, base_model_name_or_path=None, is_trainable=False, tr
         raise FileNotFoundError(
             f"{directory}: no config.json; expected a read_vla checkpoint written by save_pretrained"
         )
-    config = ReadVLAConfig.from_pretrained(str(directory))
+    try:
+        config = ReadVLAConfig.from_pretrained(str(directory))
+    except (OSError, ValueError, TypeError, KeyError) as error:
+        raise ValueError(
+            f"{directory / 'config.json'} is not a valid read_vla config ({_first_line(error)}); restore it "
+            "from the training run's output (model/config.json) or export the model again"
+        ) from None
     if not (directory / HEADS_FILE).is_file():
         raise FileNotFoundError(f"{directory}: missing {HEADS_FILE}; the checkpoint is incomplete")
 
     if (directory / BACKBONE_DIR / "config.json").is_file():
-        model = backbone_lib.load_qwen3_vl(directory / BACKBONE_DIR, config, trust_remote_code)
+        with _reading(directory / BACKBONE_DIR, "backbone"):
+            model = backbone_lib.load_qwen3_vl(directory / BACKBONE_DIR, config, trust_remote_code)
         backbone = backbone_lib.apply_training_mode(model, config) if is_trainable else model
     elif (directory / ADAPTER_DIR / "adapter_config.json").is_file():
         base = str(base_model_name_or_path or config.base_model_name_or_path)
-        model = backbone_lib.load_qwen3_vl(base, config, trust_remote_code)
+        try:
+            model = backbone_lib.load_qwen3_vl(base, config, trust_remote_code)
+        except (OSError, ValueError) as error:
+            raise ValueError(
+                f"{directory} is an adapter checkpoint and its base model {base} cannot be loaded "
+                f"({_first_line(error)}); pass the base model's folder or hub id (read-vla infer --base, "
+                "base_model_name_or_path=...)"
+            ) from None
         rows = model.get_input_embeddings().weight.shape[0]
         if config.backbone_vocab_size is not None and rows < config.backbone_vocab_size:
             model.resize_token_embeddings(config.backbone_vocab_size, mean_resizing=False)
@@ -113,15 +165,16 @@ def load(cls, directory, *, base_model_name_or_path=None, is_trainable=False, tr
         with warnings.catch_warnings():
             # See backbone.apply_training_mode: the tied LM head is never run by the planner.
             warnings.filterwarnings("ignore", message=".*tie_word_embeddings.*", category=UserWarning)
-            backbone = PeftModel.from_pretrained(
-                model, str(directory / ADAPTER_DIR), is_trainable=is_trainable
-            )
+            with _reading(directory / ADAPTER_DIR, "LoRA adapter"):
+                backbone = PeftModel.from_pretrained(
+                    model, str(directory / ADAPTER_DIR), is_trainable=is_trainable
+                )
         if is_trainable:
             # Before the copy below: trained vision weights come back into float32 storage exactly.
             backbone_lib.set_vision_trainable(backbone, config)
             upcast_trainable(None, backbone_lib.unwrap(backbone).model.visual)
         if (directory / VISION_FILE).is_file():
-            tensors = load_file(str(directory / VISION_FILE))
+            tensors = _load_tensors(directory / VISION_FILE)
             inner = backbone_lib.unwrap(backbone)
             unknown = [n for n in tensors if n not in dict(inner.named_parameters())]
             if unknown:
@@ -138,7 +191,7 @@ def load(cls, directory, *, base_model_name_or_path=None, is_trainable=False, tr
         backbone_lib.freeze(backbone)
 
     planner = cls(config, backbone)
-    state = load_file(str(directory / HEADS_FILE))
+    state = _load_tensors(directory / HEADS_FILE)
     expected = set(_heads_state(planner))
     missing, unexpected = sorted(expected - set(state)), sorted(set(state) - expected)
     if missing or unexpected:
@@ -155,9 +208,10 @@ def load(cls, directory, *, base_model_name_or_path=None, is_trainable=False, tr
     if (directory / PROCESSOR_DIR).is_dir():
         from transformers import AutoProcessor
 
-        planner.processor = AutoProcessor.from_pretrained(
-            str(directory / PROCESSOR_DIR), trust_remote_code=trust_remote_code
-        )
+        with _reading(directory / PROCESSOR_DIR, "processor"):
+            planner.processor = AutoProcessor.from_pretrained(
+                str(directory / PROCESSOR_DIR), trust_remote_code=trust_remote_code
+            )
     if is_trainable:
         return planner.train()
     planner.requires_grad_(False)

@@ -37,6 +37,8 @@ from typing import Protocol
 import torch
 from safetensors.torch import load_file, save_file
 
+from read_vla.files import honour_umask
+
 from .serialization import load_structure, save_structure
 
 MANIFEST = "manifest.json"
@@ -196,6 +198,7 @@ def save_checkpoint(
         (tmp / "config.yaml").write_text(payload.config_yaml)
     process.wait_for_everyone()
     if process.is_main_process:
+        honour_umask(tmp)  # safetensors writes 0600 files
         _write_manifest(tmp, step)
         if final.exists() and written is not None and final not in written:
             aside = _aside_name(final, "replaced")

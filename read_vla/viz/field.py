@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -23,6 +22,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Polygon
 
 from read_vla.field.grid import FieldGrid
+from read_vla.files import temporary_path
 
 X_LABEL = "y left (m)"  # the axis runs right to left: +y is to the left of the page
 Y_LABEL = "x forward (m)"
@@ -43,8 +43,7 @@ def save_figure(fig: Figure, out, overwrite: bool = False) -> Path:
         raise FileExistsError(f"{out} exists; pass overwrite=True to replace it")
     out.parent.mkdir(parents=True, exist_ok=True)
     fmt = out.suffix.lstrip(".").lower() or "png"
-    handle, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
-    os.close(handle)
+    tmp = temporary_path(f".{out.name}.", out.parent)  # savefig creates it: the umask sets its mode
     try:
         fig.savefig(tmp, format=fmt, dpi=fig.dpi, bbox_inches="tight")
         os.replace(tmp, out)

@@ -92,7 +92,13 @@ def idm_proposals(
     F = len(fractions)
     dt = C.INTERVAL
     all_poses = []
-    corners = box_corners(observation.boxes) if len(observation.boxes) else np.zeros((0, 0, 4, 2))
+    A = len(observation.boxes)
+    steps = np.arange(num_steps + 1)
+    step_of = np.minimum(steps, observation.num_steps - 1)
+    if A:
+        polygons = polygons_from_corners(box_corners(observation.boxes[:, step_of]))  # (A, T)
+        usable = observation.present[:, step_of] & ~observation.ignored[:, None]
+        centres = observation.boxes[:, step_of, :2]
     agent_speed = np.hypot(observation.velocity[:, 0], observation.velocity[:, 1])
     for path in paths:
         progress = np.full(F, float(path.project(np.zeros(2))))
@@ -101,23 +107,35 @@ def idm_proposals(
         poses[:, 0] = path.interpolate(progress)
         corridor = _corridor(path, progress[0], abs(target.max()) * idm.trajectory_steps * dt, vehicle.width)
         shapely.prepare(corridor)
+        # Objects in the corridor at every step, with their progress along the path.
+        if A:
+            in_corridor = shapely.intersects(corridor, polygons) & usable  # (A, T)
+            agent_progress = np.where(in_corridor, path.project(np.nan_to_num(centres)), np.nan)
+        zones = [z for z in pdm_map.red_lights if shapely.intersects(corridor, z)]
+        zone_progress = np.array([float(path.project(np.asarray(z.centroid.coords[0]))) for z in zones])
         # Leading agents are searched on even steps and held on odd ones; at step 1 NAVSIM holds
         # the zero-initialised entry of step 0 (a lead at progress 0), which brakes the first step.
         lead = np.zeros((F, 3))  # progress, velocity, rear length
         for t in range(1, num_steps + 1):
             if t % idm.leading_agent_update_rate == 0:
-                lead = _leading_agents(
-                    t,
-                    path,
-                    corridor,
-                    progress,
-                    poses[:, t - 1],
-                    observation,
-                    corners,
-                    agent_speed,
-                    pdm_map,
-                    vehicle,
-                )
+                lead = np.zeros((F, 3))
+                lead[:, 0] = path.length
+                lead[:, 2] = vehicle.length / 2
+                index = np.flatnonzero(in_corridor[:, t]) if A else np.zeros(0, dtype=int)
+                objects = (list(polygons[index, t]) if A else []) + zones
+                object_progress = np.concatenate([agent_progress[index, t] if A else [], zone_progress])
+                if objects:
+                    footprints = polygons_from_corners(box_corners(ego_box(poses[:, t - 1], vehicle)))  # (F,)
+                    distance = shapely.distance(footprints[:, None], np.array(objects, dtype=object)[None])
+                    distance = np.where(object_progress[None] > progress[:, None], distance, np.inf)
+                    nearest = np.argmin(distance, axis=1)
+                    for f in np.flatnonzero(np.isfinite(distance.min(axis=1))):
+                        j = nearest[f]
+                        lead[f] = (progress[f] + distance[f, j], 0.0, 0.0)
+                        if j < len(index) and observation.dynamic[index[j]]:
+                            a = index[j]
+                            relative = wrap_angle(observation.boxes[a, 0, 2] - poses[f, t - 1, 2])
+                            lead[f, 1] = agent_speed[a] * np.cos(relative)
             # batch_idm_policy.py ``propagate``.
             s_star = (
                 idm.min_gap_to_lead_agent
@@ -133,50 +151,6 @@ def idm_proposals(
             poses[:, t] = path.interpolate(progress)
         all_poses.append(poses)
     return np.concatenate(all_poses, axis=0)
-
-
-def _leading_agents(
-    t: int,
-    path: CenterlinePath,
-    corridor,
-    progress: np.ndarray,
-    previous_poses: np.ndarray,
-    observation: Observation,
-    corners: np.ndarray,
-    agent_speed: np.ndarray,
-    pdm_map: PDMMap,
-    vehicle: C.Vehicle,
-) -> np.ndarray:
-    """``(F, 3)`` leading (progress, velocity, rear length) per policy (pdm_generator.py)."""
-    F = len(progress)
-    lead = np.zeros((F, 3))
-    lead[:, 0] = path.length
-    lead[:, 2] = vehicle.length / 2
-    step = min(t, observation.num_steps - 1)
-    objects = []  # (polygon, velocity along the path)
-    if len(observation.boxes):
-        polygons = polygons_from_corners(corners[:, step])
-        hit = shapely.intersects(corridor, polygons) & observation.present[:, step] & ~observation.ignored
-        for a in np.flatnonzero(hit):
-            objects.append((polygons[a], a, float(path.project(observation.boxes[a, step, :2]))))
-    for zone in pdm_map.red_lights:
-        if shapely.intersects(corridor, zone):
-            objects.append((zone, -1, float(path.project(np.asarray(zone.centroid.coords[0])))))
-    if not objects:
-        return lead
-    for f in range(F):
-        ahead = [(poly, a) for poly, a, s in objects if s > progress[f]]
-        if not ahead:
-            continue
-        footprint = polygons_from_corners(box_corners(ego_box(previous_poses[f], vehicle)))
-        distances = [float(shapely.distance(footprint, poly)) for poly, _ in ahead]
-        nearest = int(np.argmin(distances))
-        poly, a = ahead[nearest]
-        lead[f] = (progress[f] + distances[nearest], 0.0, 0.0)
-        if a >= 0 and observation.dynamic[a]:
-            relative = wrap_angle(observation.boxes[a, 0, 2] - previous_poses[f, 2])
-            lead[f, 1] = agent_speed[a] * np.cos(relative)
-    return lead
 
 
 def pdm_closed(

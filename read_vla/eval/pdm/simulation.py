@@ -91,9 +91,11 @@ def _fit_profiles(poses: np.ndarray, dt: float, tracker: C.TrackerConfig) -> tup
     band[:, :-1] -= np.eye(M - 2)
     R = np.concatenate([np.zeros((M - 2, 1)), band], axis=1)  # (M - 2, M): jerk of the accelerations
     At = A.transpose(0, 2, 1)
-    x = np.einsum(
-        "bij,bj->bi", np.linalg.pinv(At @ A + tracker.jerk_penalty * (R.T @ R)[None]) @ At, y
-    )  # (N, M): v0, a_0 .. a_{M-2}
+    # NAVSIM takes the pseudo-inverse; the regularised normal matrix is positive definite,
+    # so solving it gives the same least-squares solution at a fraction of the cost.
+    x = np.linalg.solve(
+        At @ A + tracker.jerk_penalty * (R.T @ R)[None], np.einsum("bij,bj->bi", At, y)[..., None]
+    )[..., 0]  # (N, M): v0, a_0 .. a_{M-2}
     velocity = x[:, :1] + np.concatenate([np.zeros((N, 1)), np.cumsum(x[:, 1:] * dt, axis=1)], axis=1)
 
     # Curvature: dheading_k = dt * v_k * (kappa0 + dt * sum_{j<k} kappa_rate_j).
@@ -103,7 +105,7 @@ def _fit_profiles(poses: np.ndarray, dt: float, tracker: C.TrackerConfig) -> tup
     Q = tracker.curvature_rate_penalty * np.eye(M)
     Q[0, 0] = tracker.initial_curvature_penalty
     Bt = B.transpose(0, 2, 1)
-    k = np.einsum("bij,bj->bi", np.linalg.pinv(Bt @ B + Q[None]) @ Bt, dheading)
+    k = np.linalg.solve(Bt @ B + Q[None], np.einsum("bij,bj->bi", Bt, dheading)[..., None])[..., 0]
     curvature = k[:, :1] + np.concatenate([np.zeros((N, 1)), np.cumsum(k[:, 1:] * dt, axis=1)], axis=1)
     return velocity, curvature
 

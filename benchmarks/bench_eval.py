@@ -1,0 +1,94 @@
+"""Scoring speed of the PDM score against the open-loop scorer, and the expert's PDM score.
+
+    python benchmarks/bench_eval.py [--scenes 1000] [--versions v1,v2] [--num-proc 1]
+
+Builds ``--scenes`` synthetic test scenes (``make_scene`` on the builder's test seeds; the
+rendering is not timed), then on the same rows and in the same run times
+
+1. the open-loop scorer (``OpenLoopScorer``: ADE, FDE, collision, off-road) on the expert's
+   and the constant-velocity plans: the baseline;
+2. ``score_dataset`` (NAVSIM's PDM score: PDM-Closed, LQR + bicycle simulation of the plan,
+   the human filter, every sub-score) on the same plans, per version,
+
+and prints scenes per second per process for each, the ratio of the PDM score's rate to the
+open-loop scorer's, and the mean score and sub-scores of the expert (a sanity row: the
+logged expert should score high) and of constant velocity.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+
+
+def parse_args() -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenes", type=int, default=1000, help="synthetic test scenes to score")
+    parser.add_argument("--versions", default="v1,v2", help="PDM versions to time, comma-separated")
+    parser.add_argument("--num-proc", type=int, default=1, help="processes of the PDM scorer")
+    parser.add_argument("--seed", type=int, default=0, help="base seed of the synthetic test split")
+    return parser.parse_args()
+
+
+def main() -> None:
+    args = parse_args()
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import torch
+
+    torch.set_num_threads(1)
+    from read_vla.data.builders import scene_seed
+    from read_vla.data.synthetic import make_scene
+    from read_vla.eval import OpenLoopScorer, baseline_trajectories, scene_from_row, score_dataset
+
+    start = time.perf_counter()
+    rows = []
+    for index in range(args.scenes):
+        row = make_scene(scene_seed(args.seed, "test", index))
+        row.pop("image")
+        rows.append(row)
+    scenes = [scene_from_row(row) for row in rows]
+    print(f"built {len(rows)} synthetic test scenes in {time.perf_counter() - start:.1f} s (not timed below)")
+
+    plans = {"expert": np.stack([s.trajectory for s in scenes])}
+    plans.update(baseline_trajectories(["constant_velocity"], scenes))
+
+    open_loop = OpenLoopScorer()
+    start = time.perf_counter()
+    for trajectories in plans.values():
+        open_loop(trajectories, scenes)
+    open_loop_rate = len(plans) * len(scenes) / (time.perf_counter() - start)
+    print(f"\nopen-loop scorer (baseline): {open_loop_rate:,.0f} scenes/s on one process")
+
+    print("\n| scorer | planner | scenes/s per process | vs open loop | score | sub-scores |")
+    print("| --- | --- | ---: | ---: | ---: | --- |")
+    for version in args.versions.split(","):
+        for name, trajectories in plans.items():
+            start = time.perf_counter()
+            table = score_dataset(trajectories, rows, version=version, num_proc=args.num_proc, progress=False)
+            seconds = time.perf_counter() - start
+            rate = len(rows) / seconds / max(1, args.num_proc)
+            means = table.means()
+            subs = ", ".join(
+                f"{k} {v:.3f}"
+                for k, v in means.items()
+                if k
+                not in (
+                    "score",
+                    "num_scenes",
+                    "num_judged",
+                    "multiplicative_metrics_prod",
+                    "weighted_metrics",
+                )
+            )
+            label = "PDMS" if version == "v1" else "EPDMS"
+            print(
+                f"| {label} ({version}) | {name} | {rate:.1f} | {rate / open_loop_rate:.4f} | "
+                f"{means['score']:.3f} | {subs} |"
+            )
+
+
+if __name__ == "__main__":
+    main()

@@ -23,7 +23,6 @@ model); heavy imports happen inside the functions so ``read-vla --help`` stays f
 from __future__ import annotations
 
 import shutil
-import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -317,7 +316,8 @@ def field_pass(dataset, source, runs: dict, refine, batch_size: int, progress: b
                     continue
                 started = time.perf_counter()
                 result = refine_trajectories(
-                    torch.as_tensor(plans, dtype=torch.float32, device=chunk.field.weight.device),
+                    # float64 in: trajectories left alone come back bit for bit
+                    torch.as_tensor(plans, dtype=torch.float64, device=chunk.field.weight.device),
                     chunk.field,
                     refine,
                 )
@@ -405,7 +405,7 @@ def _draw_worst(report, dataset, source, primary: str, refine, count: int, folde
         after = after_run.trajectories[indices]
     else:  # refine for the picture alone
         result = refine_trajectories(
-            torch.as_tensor(before, dtype=torch.float32, device=chunk.field.weight.device),
+            torch.as_tensor(before, dtype=torch.float64, device=chunk.field.weight.device),
             chunk.field,
             refine,
         )
@@ -649,8 +649,9 @@ def run_refine(args) -> None:
     after_score = float(np.nanmean(report.per_scene[after.name][score]))
     field_name = f"the learned field of {model}" if model is not None else "the rule-based field"
     print(report.table())
+    moved = int(sum(not np.array_equal(a, b) for a, b in zip(after.trajectories, plans)))
     print(
-        f"refined {int(after.refined.sum())} of {len(tokens)} trajectories (mean risk > rho = {refine.rho:g}) on "
-        f"{field_name}: {score.upper()} {before_score:.3f} -> {after_score:.3f}"
+        f"refined {int(after.refined.sum())} of {len(tokens)} trajectories (mean risk > rho = {refine.rho:g}; "
+        f"{moved} moved) on {field_name}: {score.upper()} {before_score:.3f} -> {after_score:.3f}"
     )
-    print(f"wrote {out}", file=sys.stdout)
+    print(f"wrote {out}")

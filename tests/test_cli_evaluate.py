@@ -1,0 +1,137 @@
+"""``read-vla evaluate``: the table, eval_results.json, scores.csv, plots, and one-line errors."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from read_vla.cli import main
+from read_vla.data.builders import build_synthetic
+from read_vla.model import ReadVLAForPlanning
+from read_vla.testing import make_tiny_base
+from tests.model.conftest import tiny_config
+
+
+@pytest.fixture(scope="session")
+def scene_data(tmp_path_factory):
+    """A synthetic dataset with a test split of 3 scenes."""
+    root = tmp_path_factory.mktemp("scenes") / "data"
+    report = build_synthetic(root, 10, val_fraction=0.2, test_fraction=0.3, progress=False)
+    assert report.split_sizes["test"] >= 3
+    return root
+
+
+@pytest.fixture(scope="session")
+def tiny_planner(tmp_path_factory):
+    root = tmp_path_factory.mktemp("planner")
+    model = ReadVLAForPlanning.from_base(make_tiny_base(root / "base"), tiny_config())
+    model.save_pretrained(root / "planner")
+    return root / "planner"
+
+
+def _evaluate(data, out, *extra):
+    return main(["evaluate", "--data", str(data), "--out", str(out), "--quiet", *extra])
+
+
+def _csv(path):
+    with open(path, newline="") as file:
+        return list(csv.DictReader(file))
+
+
+def test_baselines_with_rule_based_refinement(scene_data, tmp_path, capsys):
+    out = tmp_path / "eval"
+    assert _evaluate(scene_data, out, "--limit", "3", "--refine", "--rho", "0.02", "--num-worst", "1") == 0
+    printed = capsys.readouterr().out
+    assert "| planner | scenes | PDMS | NC | DAC | EP | TTC | C | ADE | FDE |" in printed
+    assert "refined constant_velocity: PDMS " in printed
+
+    results = json.loads((out / "eval_results.json").read_text())
+    names = ["constant_velocity", "constant_acceleration", "expert"]
+    assert list(results["planners"]) == [n + s for n in names for s in ("", "+refine")]
+    assert results["split"] == "test" and results["num_scenes"] == 3 and results["version"] == "v1"
+    assert results["refinement_field"] == "rule_based" and results["rho"] == 0.02
+    expert = results["planners"]["expert"]
+    assert expert["ade"] == 0.0 and expert["pdms"] > 0.9  # the logged drive is a sanity row
+
+    rows = _csv(out / "scores.csv")
+    assert len(rows) == 6 * 3
+    for name, entry in results["planners"].items():
+        mine = [float(r["pdms"]) for r in rows if r["planner"] == name]
+        # The benchmark figure is the mean of per-scene scores.
+        assert entry["pdms"] == pytest.approx(np.mean(mine), abs=1e-5)
+    # Trajectories refinement left alone score exactly as before, scene by scene.
+    for name in names:
+        base = {r["token"]: r for r in rows if r["planner"] == name}
+        for row in (r for r in rows if r["planner"] == f"{name}+refine"):
+            if float(row["refined"]) == 0.0:
+                assert row["pdms"] == base[row["token"]]["pdms"] and row["ade"] == base[row["token"]]["ade"]
+        pair = results["refinement"][name]
+        assert pair["pdms_before"] == results["planners"][name]["pdms"]
+        assert pair["pdms_after"] == results["planners"][f"{name}+refine"]["pdms"]
+    plots = out / "plots"
+    assert (plots / "subscores.png").stat().st_size > 0
+    assert (plots / "terminal_risk_survival.png").stat().st_size > 0
+    assert len(list((plots / "worst").glob("01_*.png"))) == 1
+
+
+def test_model_with_v2_and_overwrite(scene_data, tiny_planner, tmp_path, capsys):
+    out = tmp_path / "eval"
+    out.mkdir()
+    (out / "old.txt").write_text("old")
+    args = [
+        "--model",
+        str(tiny_planner),
+        "--baselines",
+        "constant_velocity",
+        "--limit",
+        "2",
+        "--version",
+        "v2",
+    ]
+    assert _evaluate(scene_data, out, *args, "--num-worst", "1") == 2
+    assert "exists; pass --overwrite" in capsys.readouterr().err
+    assert _evaluate(scene_data, out, *args, "--num-worst", "1", "--overwrite") == 0
+    printed = capsys.readouterr().out
+    assert "| planner | scenes | EPDMS | NC | DAC | DDC | TLC | EP | TTC | LK | HC | EC |" in printed
+    assert not (out / "old.txt").exists()
+    results = json.loads((out / "eval_results.json").read_text())
+    assert list(results["planners"]) == ["model", "constant_velocity"]
+    model = results["planners"]["model"]
+    assert results["model"] == str(tiny_planner) and 0.0 <= model["epdms"] <= 1.0
+    assert model["plan_time_ms"] > 0 and 0.0 <= model["terminal_risk"] <= 1.5
+    rows = _csv(out / "scores.csv")
+    assert {r["planner"] for r in rows} == {"model", "constant_velocity"} and len(rows) == 4
+    assert all(r["terminal_risk"] != "" for r in rows)
+    assert len(list((out / "plots" / "worst").glob("*.png"))) == 1
+    assert (out / "plots" / "terminal_risk_survival.png").is_file()
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--split", "nope"], "has no split 'nope'; it has"),
+        (
+            ["--baselines", "constant_velocity,teleport"],
+            "--baselines: unknown planner 'teleport'; available:",
+        ),
+        (["--limit", "0"], "--limit must be an integer >= 1, got 0"),
+        (["--baselines", ""], "nothing to score: give --model"),
+        (["--rho", "nan"], "--rho: RefineConfig.rho must be a finite number"),
+    ],
+)
+def test_bad_input_fails_with_one_line(scene_data, tmp_path, capsys, extra, message):
+    assert _evaluate(scene_data, tmp_path / "out", *extra) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("read-vla evaluate: error: ") and message in err[0]
+    assert not (tmp_path / "out").exists()
+
+
+def test_missing_data_and_model_fail_with_one_line(scene_data, tmp_path, capsys):
+    assert _evaluate(tmp_path / "none", tmp_path / "out") == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert _evaluate(scene_data, tmp_path / "out", "--model", str(tmp_path)) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not a planner checkpoint (no config.json)" in err[0]

@@ -21,7 +21,9 @@ def straight_plan(speed: float, accel: float = 0.0, y=None) -> np.ndarray:
     return np.stack([x, y, np.zeros(8)], axis=-1)
 
 
-def road_row(speed=10.0, accel=0.0, agents=(), red_lights=(), token="road", log="log", timestamp=0, speed_limit=10.0):
+def road_row(
+    speed=10.0, accel=0.0, agents=(), red_lights=(), token="road", log="log", timestamp=0, speed_limit=10.0
+):
     """Ego in the right lane (y = 0) of two eastbound 3.5 m lanes, drivable y in [-1.75, 5.25]."""
     boxes, valid, kinds, velocity = [], [], [], []
     for agent in agents:
@@ -36,12 +38,22 @@ def road_row(speed=10.0, accel=0.0, agents=(), red_lights=(), token="road", log=
         kinds.append(agent.get("type", "vehicle"))
         velocity.append(v)
     lanes = [
-        {"centerline": np.array([[-50, 0], [250, 0]], np.float32), "polygon": rect(-50, 250, -1.75, 1.75),
-         "on_route": True, "speed_limit": speed_limit},
-        {"centerline": np.array([[-50, 3.5], [250, 3.5]], np.float32), "polygon": rect(-50, 250, 1.75, 5.25),
-         "on_route": True, "speed_limit": speed_limit},
+        {
+            "centerline": np.array([[-50, 0], [250, 0]], np.float32),
+            "polygon": rect(-50, 250, -1.75, 1.75),
+            "on_route": True,
+            "speed_limit": speed_limit,
+        },
+        {
+            "centerline": np.array([[-50, 3.5], [250, 3.5]], np.float32),
+            "polygon": rect(-50, 250, 1.75, 5.25),
+            "on_route": True,
+            "speed_limit": speed_limit,
+        },
     ]
-    history = np.stack([-speed * np.array([1.5, 1.0, 0.5]), np.zeros(3), np.zeros(3)], axis=-1).astype(np.float32)
+    history = np.stack([-speed * np.array([1.5, 1.0, 0.5]), np.zeros(3), np.zeros(3)], axis=-1).astype(
+        np.float32
+    )
     return {
         "token": token,
         "trajectory": straight_plan(speed, accel).astype(np.float32),

@@ -13,7 +13,12 @@ from read_vla.eval.pdm.simulation import initial_state
 
 from .conftest import T, rect, road_row, straight_plan
 
-BINARY_V1 = ("no_at_fault_collisions", "drivable_area_compliance", "time_to_collision_within_bound", "comfort")
+BINARY_V1 = (
+    "no_at_fault_collisions",
+    "drivable_area_compliance",
+    "time_to_collision_within_bound",
+    "comfort",
+)
 BINARY_V2 = (
     "no_at_fault_collisions",
     "drivable_area_compliance",
@@ -53,7 +58,10 @@ def test_driving_into_a_stopped_car_is_an_at_fault_collision():
     assert out["no_at_fault_collisions"] == 0.0 and out["score"] == 0.0
     # A static object (not a vehicle) costs half.
     row = road_row(agents=[{"box": (25.0, 0.0, 0.0, 1.0, 1.0), "type": "traffic_cone"}])
-    assert score_scene(straight_plan(10.0), row, "v1", human_penalty_filter=False)["no_at_fault_collisions"] == 0.5
+    assert (
+        score_scene(straight_plan(10.0), row, "v1", human_penalty_filter=False)["no_at_fault_collisions"]
+        == 0.5
+    )
 
 
 def test_rear_ended_while_stopped_is_not_at_fault():
@@ -65,8 +73,12 @@ def test_rear_ended_while_stopped_is_not_at_fault():
 
 def test_hard_braking_fails_comfort():
     row = road_row(speed=12.0)
-    assert score_scene(straight_plan(12.0, accel=-8.0), row, "v1", human_penalty_filter=False)["comfort"] == 0.0
-    assert score_scene(straight_plan(12.0, accel=-0.5), row, "v1", human_penalty_filter=False)["comfort"] == 1.0
+    assert (
+        score_scene(straight_plan(12.0, accel=-8.0), row, "v1", human_penalty_filter=False)["comfort"] == 0.0
+    )
+    assert (
+        score_scene(straight_plan(12.0, accel=-0.5), row, "v1", human_penalty_filter=False)["comfort"] == 1.0
+    )
 
 
 def test_half_the_reference_speed_gets_about_half_the_progress():
@@ -101,7 +113,10 @@ def test_red_light_fails_traffic_light_compliance():
 
 def test_human_penalty_filter_forgives_what_the_expert_fails():
     row = road_row(agents=[{"box": (25.0, 0.0, 0.0, 4.5, 1.9)}])  # the logged expert drives into it
-    assert score_scene(straight_plan(10.0), row, "v1", human_penalty_filter=True)["no_at_fault_collisions"] == 1.0
+    assert (
+        score_scene(straight_plan(10.0), row, "v1", human_penalty_filter=True)["no_at_fault_collisions"]
+        == 1.0
+    )
 
 
 def test_dataset_score_is_the_mean_of_per_scene_products():
@@ -133,7 +148,9 @@ def test_v2_finds_the_previous_frame_for_extended_comfort(tmp_path):
 def test_pdm_scorer_plugs_into_evaluate():
     rows = [road_row(token="a"), road_row(token="b")]
     scenes = [scene_from_row(r) for r in rows]
-    results = evaluate({"plan": np.stack([straight_plan(10.0)] * 2)}, scenes, scorers=[PDMScorer("v2")], baselines=())
+    results = evaluate(
+        {"plan": np.stack([straight_plan(10.0)] * 2)}, scenes, scorers=[PDMScorer("v2")], baselines=()
+    )
     entry = results["planners"]["plan"]
     assert entry["epdms"] > 0.9 and entry["no_at_fault_collisions"] == 1.0
     assert "expert" in results["planners"]

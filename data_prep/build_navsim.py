@@ -58,51 +58,92 @@ def parse_args(argv=None) -> argparse.Namespace:
         description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument(
-        "--data-root", default=env_data,
+        "--data-root",
+        default=env_data,
         help=f"OPENSCENE_DATA_ROOT: holds navsim_logs/ and sensor_blobs/ (default: $OPENSCENE_DATA_ROOT = {env_data})",
     )
     parser.add_argument("--split", help="log split, e.g. trainval, test, mini (required unless --merge)")
     parser.add_argument(
-        "--maps-root", default=env_maps,
+        "--maps-root",
+        default=env_maps,
         help=f"NUPLAN_MAPS_ROOT: the nuPlan maps (default: $NUPLAN_MAPS_ROOT = {env_maps})",
     )
     parser.add_argument("--out", required=True, help="output dataset folder")
-    parser.add_argument("--num-history", type=int, help="history frames incl. the current one (default: 4, or the YAML's)")
+    parser.add_argument(
+        "--num-history", type=int, help="history frames incl. the current one (default: 4, or the YAML's)"
+    )
     parser.add_argument("--num-future", type=int, help="future frames, >= 8 (default: 8, or the YAML's)")
     parser.add_argument(
-        "--frame-interval", type=_frame_interval,
+        "--frame-interval",
+        type=_frame_interval,
         help="frames between scene starts; none = non-overlapping (default: 1, or the YAML's)",
     )
     parser.add_argument(
-        "--has-route", action=argparse.BooleanOptionalAction, default=None,
+        "--has-route",
+        action=argparse.BooleanOptionalAction,
+        default=None,
         help="keep only scenes whose current frame has a route (default: on, or the YAML's)",
     )
-    parser.add_argument("--tokens", help="token list (text, one per line, or JSON) or NAVSIM scene-filter YAML (default: none, all scenes)")
-    parser.add_argument("--num-proc", type=int, default=1, help="worker processes, over logs (default: 1)")
-    parser.add_argument("--shard", help="I/N: build logs I, I+N, ... into OUT/shard-I-of-N (default: all logs)")
-    parser.add_argument("--skip-invalid", action="store_true", help="skip bad logs and scenes, listed in OUT/rejects.jsonl (default: stop)")
-    parser.add_argument("--overwrite", action="store_true", help="replace OUT and discard an unfinished build (default: off)")
     parser.add_argument(
-        "--output-split", choices=("train", "validation", "test"),
+        "--tokens",
+        help="token list (text, one per line, or JSON) or NAVSIM scene-filter YAML (default: none, all scenes)",
+    )
+    parser.add_argument("--num-proc", type=int, default=1, help="worker processes, over logs (default: 1)")
+    parser.add_argument(
+        "--shard", help="I/N: build logs I, I+N, ... into OUT/shard-I-of-N (default: all logs)"
+    )
+    parser.add_argument(
+        "--skip-invalid",
+        action="store_true",
+        help="skip bad logs and scenes, listed in OUT/rejects.jsonl (default: stop)",
+    )
+    parser.add_argument(
+        "--overwrite", action="store_true", help="replace OUT and discard an unfinished build (default: off)"
+    )
+    parser.add_argument(
+        "--output-split",
+        choices=("train", "validation", "test"),
         help="split the scenes go to (default: test when SPLIT names test logs, else train)",
     )
     parser.add_argument(
-        "--val-fraction", type=float, default=0.0,
+        "--val-fraction",
+        type=float,
+        default=0.0,
         help="share of training logs (hashed by name) put in validation instead (default: 0.0)",
     )
     parser.add_argument(
-        "--image-size", type=_image_size, default=(512, 288),
+        "--image-size",
+        type=_image_size,
+        default=(512, 288),
         help="WIDTHxHEIGHT of the stored front image, or original to keep the file (default: 512x288)",
     )
-    parser.add_argument("--image-quality", type=int, default=90, help="JPEG quality of resized images (default: 90)")
-    parser.add_argument("--map-radius", type=float, default=100.0, help="metres of map kept around the ego (default: 100)")
-    parser.add_argument("--format", choices=("arrow", "parquet"), default="arrow", help="storage format (default: arrow)")
-    parser.add_argument("--merge", nargs="+", metavar="DIR", help="join these datasets (or folders of shards) into OUT instead of building")
+    parser.add_argument(
+        "--image-quality", type=int, default=90, help="JPEG quality of resized images (default: 90)"
+    )
+    parser.add_argument(
+        "--map-radius", type=float, default=100.0, help="metres of map kept around the ego (default: 100)"
+    )
+    parser.add_argument(
+        "--format", choices=("arrow", "parquet"), default="arrow", help="storage format (default: arrow)"
+    )
+    parser.add_argument(
+        "--merge",
+        nargs="+",
+        metavar="DIR",
+        help="join these datasets (or folders of shards) into OUT instead of building",
+    )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar (default: shown)")
     args = parser.parse_args(argv)
     if not args.merge:
-        missing = [flag for flag, value in (("--split", args.split), ("--data-root", args.data_root),
-                                            ("--maps-root", args.maps_root)) if not value]
+        missing = [
+            flag
+            for flag, value in (
+                ("--split", args.split),
+                ("--data-root", args.data_root),
+                ("--maps-root", args.maps_root),
+            )
+            if not value
+        ]
         if missing:
             parser.error(f"{', '.join(missing)} required (or set OPENSCENE_DATA_ROOT / NUPLAN_MAPS_ROOT)")
     return args
@@ -117,8 +158,10 @@ def scene_filter_from_args(args: argparse.Namespace):
     for flag, (key, default) in _FILTER_FLAGS.items():
         given = getattr(args, flag)
         if given is not None and key in settings and settings[key] != given:
-            print(f"build_navsim: --{flag.replace('_', '-')} {given} overrides {args.tokens}'s {key}: {settings[key]}",
-                  file=sys.stderr)
+            print(
+                f"build_navsim: --{flag.replace('_', '-')} {given} overrides {args.tokens}'s {key}: {settings[key]}",
+                file=sys.stderr,
+            )
         values[key] = given if given is not None else settings.get(key, default)
     for key in ("tokens", "log_names", "max_scenes"):
         if settings.get(key) is not None:
@@ -133,8 +176,13 @@ def main(argv=None) -> int:
 
     try:
         if args.merge:
-            report = merge_datasets(args.merge, args.out, overwrite=args.overwrite, format=args.format,
-                                    progress=not args.no_progress)
+            report = merge_datasets(
+                args.merge,
+                args.out,
+                overwrite=args.overwrite,
+                format=args.format,
+                progress=not args.no_progress,
+            )
         else:
             report = build_navsim(
                 args.data_root,

@@ -45,8 +45,11 @@ def _annotations(frame: dict, file, token: str) -> tuple[np.ndarray, list[str], 
     anns = frame.get("anns")
     if anns is None:
         raise NavsimDataError(
-            file, f"frame {frame.get('token')!r} has no 'anns' (annotations); "
-            "OpenScene's test logs lack them: use NAVSIM's navtest logs", token=token, kind="frame",
+            file,
+            f"frame {frame.get('token')!r} has no 'anns' (annotations); "
+            "OpenScene's test logs lack them: use NAVSIM's navtest logs",
+            token=token,
+            kind="frame",
         )
     try:
         boxes = np.asarray(anns["gt_boxes"], dtype=np.float64).reshape(-1, 7)
@@ -62,13 +65,17 @@ def _annotations(frame: dict, file, token: str) -> tuple[np.ndarray, list[str], 
             file,
             f"frame {frame.get('token')!r}: 'anns' lists disagree in length (gt_boxes {len(boxes)}, "
             f"gt_names {len(names)}, gt_velocity_3d {len(velocity)}, track_tokens {len(tracks)})",
-            token=token, kind="frame",
+            token=token,
+            kind="frame",
         )
     unknown = sorted(set(names) - set(NAVSIM_AGENT_TYPES))
     if unknown:
         raise NavsimDataError(
-            file, f"frame {frame.get('token')!r}: unknown object class(es) {', '.join(map(repr, unknown))}; "
-            f"NAVSIM knows {', '.join(NAVSIM_AGENT_TYPES)}", token=token, kind="frame",
+            file,
+            f"frame {frame.get('token')!r}: unknown object class(es) {', '.join(map(repr, unknown))}; "
+            f"NAVSIM knows {', '.join(NAVSIM_AGENT_TYPES)}",
+            token=token,
+            kind="frame",
         )
     velocity = np.where(np.isfinite(velocity), velocity, 0.0)  # nuPlan stores NaN for unknown speeds
     return boxes, names, velocity, tracks
@@ -104,7 +111,9 @@ def scene_agents(frames: list[dict], current: int, file=None) -> dict:
         headings = wrap_angle(raw[:, 6] + pose[2])
         relative = to_ego_frame(origin, np.concatenate([centres, headings[:, None]], axis=1))
         c, s = np.cos(pose[2] - origin[2]), np.sin(pose[2] - origin[2])
-        moved = np.stack([c * velocity[:, 0] - s * velocity[:, 1], s * velocity[:, 0] + c * velocity[:, 1]], axis=1)
+        moved = np.stack(
+            [c * velocity[:, 0] - s * velocity[:, 1], s * velocity[:, 0] + c * velocity[:, 1]], axis=1
+        )
         for i, track in enumerate(tracks):
             if track not in order:
                 order[track] = len(order)

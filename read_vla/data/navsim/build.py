@@ -18,6 +18,7 @@ and rename of ``read_vla.data.builders``, only once every log is done.
 
 from __future__ import annotations
 
+import gc
 import json
 import multiprocessing
 import os
@@ -34,7 +35,6 @@ from read_vla.data.builders import (
     BuildReport,
     _check_out,
     _commit,
-    _progress,
     _SplitWriters,
     _write_metadata,
     hashed_split,
@@ -100,13 +100,25 @@ def _write_json(path: Path, data) -> None:
 
 def _build_log(log_path: str) -> dict:
     """Rows of one log into ``PARTS_DIR/<log>.arrow``; returns the log's summary (or its error)."""
+    # Encoding a row makes thousands of small lists; with the map and the imports alive every
+    # cyclic-GC pass walks them all (measured: encode_row 16 ms with it, 0.8 ms without).
+    # Rows hold no reference cycles, so collection waits until the log is done.
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        return _build_log_rows(Path(log_path))
+    finally:
+        if enabled:
+            gc.enable()
+
+
+def _build_log_rows(log_path: Path) -> dict:
     from datasets.arrow_writer import ArrowWriter
 
     from .maps import get_map
     from .rows import scene_row
 
     settings = _WORKER
-    log_path = Path(log_path)
     name = log_path.stem
     parts = Path(settings["work"]) / PARTS_DIR
     summary = {"log": name, "file": str(log_path), "scenes": 0, "tokens": [], "rejects": []}
@@ -133,8 +145,12 @@ def _build_log(log_path: str) -> dict:
         try:
             rows.append(
                 scene_row(
-                    frames, current, log_file=log_path, sensor_root=settings["sensor_root"],
-                    map_=map_, options=settings["row_options"],
+                    frames,
+                    current,
+                    log_file=log_path,
+                    sensor_root=settings["sensor_root"],
+                    map_=map_,
+                    options=settings["row_options"],
                 )
             )
         except NavsimDataError as error:
@@ -165,8 +181,12 @@ def _log_failed(summary: dict, error: NavsimDataError, settings: dict, parts: Pa
 
 def _pool(num_proc: int, settings: dict):
     """Worker processes started fresh (forkserver, or spawn where it is missing): no forked map caches or locks."""
-    method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
-    return multiprocessing.get_context(method).Pool(num_proc, initializer=_init_worker, initargs=(settings,))
+    if "forkserver" in multiprocessing.get_all_start_methods():
+        context = multiprocessing.get_context("forkserver")
+        context.set_forkserver_preload(["read_vla.data.navsim.rows"])  # imported once, not once per worker
+    else:
+        context = multiprocessing.get_context("spawn")
+    return context.Pool(num_proc, initializer=_init_worker, initargs=(settings,))
 
 
 # ---------------------------------------------------------------------------- the build
@@ -183,6 +203,7 @@ def _log_files(logs_dir: Path, scene_filter: SceneFilter) -> tuple[list[Path], l
 def _prepare_work(work: Path, settings: dict, overwrite: bool) -> None:
     """Create the resumable work folder, or check that the one found was made with ``settings``."""
     file = work / SETTINGS_FILE
+    settings = json.loads(json.dumps(settings))  # tuples as lists, as the file holds them
     if work.exists() and overwrite:
         shutil.rmtree(work)
     if work.exists():
@@ -270,20 +291,27 @@ def build_navsim(
         raise FileNotFoundError(f"maps root {maps_root} does not exist; set --maps-root (NUPLAN_MAPS_ROOT)")
     files, missing_logs = _log_files(logs_dir, scene_filter)
     missing_rejects = [
-        NavsimDataError(logs_dir / f"{name}.pkl", "log pickle named by the scene filter's log_names does not exist; "
-                        "download it or drop it from the filter").to_dict()
+        NavsimDataError(
+            logs_dir / f"{name}.pkl",
+            "log pickle named by the scene filter's log_names does not exist; "
+            "download it or drop it from the filter",
+        ).to_dict()
         for name in missing_logs
     ]
     if missing_rejects and not skip_invalid:
         first = missing_rejects[0]
         more = f" (and {len(missing_rejects) - 1} more)" if len(missing_rejects) > 1 else ""
-        raise NavsimDataError(first["file"], first["reason"] + more + "; pass --skip-invalid to build without them")
+        raise NavsimDataError(
+            first["file"], first["reason"] + more + "; pass --skip-invalid to build without them"
+        )
     if shard is not None:
         index, count = shard
         files = files[index::count]
         out = out / shard_name(index, count)
     if not files:
-        raise FileNotFoundError(f"{logs_dir} holds no log pickle to build" + (f" for shard {shard}" if shard else ""))
+        raise FileNotFoundError(
+            f"{logs_dir} holds no log pickle to build" + (f" for shard {shard}" if shard else "")
+        )
     _check_out(out, overwrite)
     settings = {
         "schema_version": SCHEMA_VERSION,
@@ -293,13 +321,12 @@ def build_navsim(
         "sensor_root": str(sensor_root.resolve()),
         "scene_filter": _filter_settings(scene_filter),
         "row_options": asdict(row_options),
-        "skip_invalid": bool(skip_invalid),
         "shard": list(shard) if shard else None,
     }
     out.parent.mkdir(parents=True, exist_ok=True)
     work = out.parent / f".{out.name}.partial"
     _prepare_work(work, settings, overwrite=overwrite)
-    settings["work"] = str(work)
+    settings.update(work=str(work), skip_invalid=bool(skip_invalid))  # a rerun may add --skip-invalid
     parts = work / PARTS_DIR
     todo = [f for f in files if not (parts / f"{f.stem}.json").is_file()]
     _run_logs(todo, settings, num_proc, len(files), progress, work)
@@ -307,7 +334,14 @@ def build_navsim(
     if missing_rejects and (shard is None or shard[0] == 0):  # listed once, by the first shard
         summaries.append({"log": None, "file": None, "scenes": 0, "tokens": [], "rejects": missing_rejects})
     report = _assemble(
-        work, out, summaries, scene_filter, output_split, val_fraction, format, progress,
+        work,
+        out,
+        summaries,
+        scene_filter,
+        output_split,
+        val_fraction,
+        format,
+        progress,
         info={
             "builder": "navsim",
             **{k: v for k, v in settings.items() if k != "work"},
@@ -329,12 +363,16 @@ def _filter_settings(scene_filter: SceneFilter) -> dict:
     return values
 
 
-def _run_logs(todo: list[Path], settings: dict, num_proc: int, total: int, progress: bool, work: Path) -> None:
+def _run_logs(
+    todo: list[Path], settings: dict, num_proc: int, total: int, progress: bool, work: Path
+) -> None:
     """Build every log of ``todo``; stop at the first error unless ``skip_invalid``."""
     from tqdm.auto import tqdm
 
     done = total - len(todo)
-    with tqdm(total=total, initial=done, desc="NAVSIM logs", unit="log", disable=not progress, dynamic_ncols=True) as bar:
+    with tqdm(
+        total=total, initial=done, desc="NAVSIM logs", unit="log", disable=not progress, dynamic_ncols=True
+    ) as bar:
         if num_proc <= 1:
             _init_worker(settings)
             results = map(_build_log, map(str, todo))
@@ -362,8 +400,17 @@ def _run_logs(todo: list[Path], settings: dict, num_proc: int, total: int, progr
                 pool.terminate()
 
 
-def _assemble(work: Path, out: Path, summaries: list[dict], scene_filter: SceneFilter, output_split: str,
-              val_fraction: float, format: str, progress: bool, info: dict) -> BuildReport:
+def _assemble(
+    work: Path,
+    out: Path,
+    summaries: list[dict],
+    scene_filter: SceneFilter,
+    output_split: str,
+    val_fraction: float,
+    format: str,
+    progress: bool,
+    info: dict,
+) -> BuildReport:
     """Join the finished log parts into the dataset at ``out`` (staged, then renamed into place)."""
     from datasets import Dataset
 
@@ -381,7 +428,9 @@ def _assemble(work: Path, out: Path, summaries: list[dict], scene_filter: SceneF
             continue
         for token in summary["tokens"]:
             if token in tokens:
-                raise NavsimDataError(summary["file"], f"scene token {token} also appears in log {tokens[token]}")
+                raise NavsimDataError(
+                    summary["file"], f"scene token {token} also appears in log {tokens[token]}"
+                )
             tokens[token] = summary["log"]
         split = output_split
         if output_split == "train" and val_fraction:
@@ -396,7 +445,8 @@ def _assemble(work: Path, out: Path, summaries: list[dict], scene_filter: SceneF
     if not any(writers.sizes.values()):
         requested = info["scene_filter"]["tokens"]
         hint = (
-            f"none of the {len(requested)} tokens of --tokens is in these logs" if requested
+            f"none of the {len(requested)} tokens of --tokens is in these logs"
+            if requested
             else "check --split, --num-history/--num-future and the routes of the logs"
         )
         raise ValueError(f"no scene was built from {len(summaries)} log(s) ({len(rejects)} rejected): {hint}")
@@ -408,7 +458,9 @@ def _assemble(work: Path, out: Path, summaries: list[dict], scene_filter: SceneF
     found = set(tokens)
     requested = info["scene_filter"]["tokens"]
     info = dict(info)
-    info["scene_filter"] = dict(info["scene_filter"], tokens=None, num_tokens=None if requested is None else len(requested))
+    info["scene_filter"] = dict(
+        info["scene_filter"], tokens=None, num_tokens=None if requested is None else len(requested)
+    )
     info.update(
         split_sizes=sizes,
         statistics_split="train" if len(accumulator) else "+".join(sizes),
@@ -454,8 +506,9 @@ def _dataset_folders(sources: Sequence) -> list[Path]:
     return folders
 
 
-def merge_datasets(sources: Sequence, out, *, overwrite: bool = False, format: str = "arrow",
-                   progress: bool = True) -> BuildReport:
+def merge_datasets(
+    sources: Sequence, out, *, overwrite: bool = False, format: str = "arrow", progress: bool = True
+) -> BuildReport:
     """Join scene datasets (the shards of one build, or navtrain and navtest) into ``out``.
 
     Splits of the same name are concatenated in the order given; statistics are recomputed
@@ -489,15 +542,21 @@ def merge_datasets(sources: Sequence, out, *, overwrite: bool = False, format: s
             for split, dataset in splits.items():
                 for token in dataset["token"]:
                     if token in seen:
-                        raise ValueError(f"scene token {token} is in both {seen[token]} and {folder}; merge each once")
+                        raise ValueError(
+                            f"scene token {token} is in both {seen[token]} and {folder}; merge each once"
+                        )
                     seen[token] = folder
                 table = dataset.data.table
                 writers.write_table(split, table)
                 for row in table.select(_STATISTICS_COLUMNS).to_pylist():
                     (accumulator if split == "train" else fallback).add(row)
             if (folder / REJECTS_FILE).is_file():
-                rejects.extend(line for line in (folder / REJECTS_FILE).read_text().splitlines() if line.strip())
-            infos.append(json.loads((folder / BUILD_FILE).read_text()) if (folder / BUILD_FILE).is_file() else None)
+                rejects.extend(
+                    line for line in (folder / REJECTS_FILE).read_text().splitlines() if line.strip()
+                )
+            infos.append(
+                json.loads((folder / BUILD_FILE).read_text()) if (folder / BUILD_FILE).is_file() else None
+            )
         sizes = {split: count for split, count in writers.sizes.items() if count}
         result = work / "result"
         writers.finish(result, format, progress)
@@ -505,14 +564,25 @@ def merge_datasets(sources: Sequence, out, *, overwrite: bool = False, format: s
         _write_metadata(
             result,
             statistics,
-            {"builder": "navsim-merge", "schema_version": SCHEMA_VERSION, "sources": [str(f.resolve()) for f in folders],
-             "split_sizes": sizes, "num_rejected": len(rejects), "format": format, "source_builds": infos},
+            {
+                "builder": "navsim-merge",
+                "schema_version": SCHEMA_VERSION,
+                "sources": [str(f.resolve()) for f in folders],
+                "split_sizes": sizes,
+                "num_rejected": len(rejects),
+                "format": format,
+                "source_builds": infos,
+            },
         )
         if rejects:
             (result / REJECTS_FILE).write_text("\n".join(rejects) + "\n")
         _commit(result, out)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    return BuildReport(out=out, split_sizes=sizes, statistics=statistics, num_rejected=len(rejects),
-                       rejects_path=out / REJECTS_FILE if rejects else None)
-
+    return BuildReport(
+        out=out,
+        split_sizes=sizes,
+        statistics=statistics,
+        num_rejected=len(rejects),
+        rejects_path=out / REJECTS_FILE if rejects else None,
+    )

@@ -66,8 +66,10 @@ def map_file(maps_root, location: str) -> Path:
     versions = root / MAP_VERSION_FILE
     if not versions.is_file():
         raise NavsimDataError(
-            versions, "nuPlan map version file is missing; --maps-root (NUPLAN_MAPS_ROOT) must be the folder "
-            "holding nuplan-maps-v1.0.json and one folder per map location", kind="map",
+            versions,
+            "nuPlan map version file is missing; --maps-root (NUPLAN_MAPS_ROOT) must be the folder "
+            "holding nuplan-maps-v1.0.json and one folder per map location",
+            kind="map",
         )
     try:
         table = json.loads(versions.read_text())
@@ -75,15 +77,19 @@ def map_file(maps_root, location: str) -> Path:
         raise NavsimDataError(versions, f"not valid JSON: {error}", kind="map") from None
     if location not in table:
         raise NavsimDataError(
-            versions, f"map location {location!r} is not under the maps root {str(root)!r} "
-            f"(known: {', '.join(sorted(table)) or 'none'}); download the nuPlan maps for it", kind="map",
+            versions,
+            f"map location {location!r} is not under the maps root {str(root)!r} "
+            f"(known: {', '.join(sorted(table)) or 'none'}); download the nuPlan maps for it",
+            kind="map",
         )
     version = table[location].get("version") if isinstance(table[location], dict) else None
     path = root / location / str(version) / "map.gpkg"
     if not version or not path.is_file():
         raise NavsimDataError(
-            path, f"map of location {location!r} (version {version!r}) is not under the maps root; "
-            "download the nuPlan maps again", kind="map",
+            path,
+            f"map of location {location!r} (version {version!r}) is not under the maps root; "
+            "download the nuPlan maps again",
+            kind="map",
         )
     return path
 
@@ -177,8 +183,13 @@ class NuPlanMap:
     """One nuPlan map location, read once, with spatial indexes for per-scene queries."""
 
     def __init__(self, maps_root, location: str):
-        import pyogrio
-        import pyproj
+        try:
+            import pyogrio
+            import pyproj
+        except ImportError as error:
+            raise ImportError(
+                f'reading nuPlan maps needs pyogrio and pyproj ({error}); install them with: pip install -e ".[navsim]"'
+            ) from None
         import shapely
 
         self.location = location
@@ -203,7 +214,9 @@ class NuPlanMap:
             try:
                 info, fids, wkb, values = pyogrio.raw.read(self.path, layer=name, return_fids=True)
             except Exception as error:
-                raise NavsimDataError(self.path, f"cannot read map layer {name!r} ({error})", kind="map") from None
+                raise NavsimDataError(
+                    self.path, f"cannot read map layer {name!r} ({error})", kind="map"
+                ) from None
             geometries = shapely.from_wkb(wkb) if wkb is not None else np.array([], dtype=object)
             geometries = shapely.transform(geometries, project)
             columns = {str(column): data for column, data in zip(info["fields"], values)}
@@ -221,7 +234,9 @@ class NuPlanMap:
 
         paths = self.layers["baseline_paths"]
         by_lane, by_connector = {}, {}
-        for i, (lane, connector) in enumerate(zip(paths.column("lane_fid"), paths.column("lane_connector_fid"))):
+        for i, (lane, connector) in enumerate(
+            zip(paths.column("lane_fid"), paths.column("lane_connector_fid"))
+        ):
             if _int_or_none(lane) is not None:
                 by_lane.setdefault(_int_or_none(lane), i)
             elif _int_or_none(connector) is not None:
@@ -300,9 +315,13 @@ class NuPlanMap:
         start, end = element.centerline[0], element.centerline[-1]
         score = 0.0
         for index in element.successors:
-            score += _distance(self.elements[index].polygon, start) - _distance(self.elements[index].polygon, end)
+            score += _distance(self.elements[index].polygon, start) - _distance(
+                self.elements[index].polygon, end
+            )
         for index in element.predecessors:
-            score += _distance(self.elements[index].polygon, end) - _distance(self.elements[index].polygon, start)
+            score += _distance(self.elements[index].polygon, end) - _distance(
+                self.elements[index].polygon, start
+            )
         if score < -_FLIP_EVIDENCE:
             element.centerline = element.centerline[::-1].copy()
             return True

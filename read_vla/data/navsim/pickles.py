@@ -84,7 +84,12 @@ class LogUnpickler(pickle.Unpickler):
     """An unpickler that admits numpy arrays, dtypes, numpy scalars and builtin data types only."""
 
     def find_class(self, module: str, name: str):
-        if module in ("numpy.core.multiarray", "numpy._core.multiarray", "numpy.core.numeric", "numpy._core.numeric"):
+        if module in (
+            "numpy.core.multiarray",
+            "numpy._core.multiarray",
+            "numpy.core.numeric",
+            "numpy._core.numeric",
+        ):
             submodule = module.rsplit(".", 1)[1]
             if (submodule, name) in _NUMPY_CORE_NAMES:
                 return getattr(_numpy_core(submodule), name)
@@ -137,7 +142,9 @@ def load_log(path) -> list[dict]:
     except (pickle.UnpicklingError, ValueError, TypeError, AttributeError, IndexError, KeyError) as error:
         if "truncated" in str(error):
             raise NavsimDataError(path, _TRUNCATED) from None
-        raise NavsimDataError(path, f"log pickle cannot be read ({error}); download or copy the log again") from None
+        raise NavsimDataError(
+            path, f"log pickle cannot be read ({error}); download or copy the log again"
+        ) from None
     if not isinstance(frames, list) or not all(isinstance(frame, dict) for frame in frames):
         raise NavsimDataError(path, f"expected a list of frame dicts, got {type(frames).__name__}")
     return frames

@@ -41,7 +41,9 @@ def _contains(polygon: np.ndarray, point: np.ndarray) -> bool:
     return len(polygon) >= 3 and bool(shapely.intersects_xy(shapely.Polygon(polygon), point[0], point[1]))
 
 
-def _reach(map_: NuPlanMap, index: int, on_route: dict[str, int], steps: int, forward: bool) -> tuple[int, int]:
+def _reach(
+    map_: NuPlanMap, index: int, on_route: dict[str, int], steps: int, forward: bool
+) -> tuple[int, int]:
     """``(on-route steps, furthest route position)`` reachable from ``index`` within ``steps``."""
     if steps == 0:
         return 0, on_route[map_.elements[index].roadblock]
@@ -88,8 +90,11 @@ def route_centerline(
         current = start
         while length < limit:
             element = map_.elements[current]
-            nexts = [n for n in (element.successors if forward else element.predecessors)
-                     if map_.elements[n].roadblock in on_route and n not in seen]
+            nexts = [
+                n
+                for n in (element.successors if forward else element.predecessors)
+                if map_.elements[n].roadblock in on_route and n not in seen
+            ]
             if not nexts:
                 break
             current = max(nexts, key=lambda n: (*_reach(map_, n, on_route, _LOOKAHEAD_STEPS, forward), -n))

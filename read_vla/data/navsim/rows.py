@@ -33,7 +33,10 @@ FRONT_CAMERA = "CAM_F0"
 class RowOptions:
     """How scenes become rows."""
 
-    image_size: tuple[int, int] | None = (512, 288)  # (width, height) of the stored image; None = original file
+    image_size: tuple[int, int] | None = (
+        512,
+        288,
+    )  # (width, height) of the stored image; None = original file
     image_quality: int = 90  # JPEG quality of resized images
     map_radius: float = 100.0  # metres: map objects intersecting the ego-centred square of this half-size
     route_behind: float = 50.0  # metres of route centreline kept behind the ego
@@ -42,7 +45,9 @@ class RowOptions:
     def __post_init__(self) -> None:
         if self.image_size is not None:
             if len(self.image_size) != 2 or any(not isinstance(n, int) or n < 16 for n in self.image_size):
-                raise ValueError(f"image_size must be (width, height) of at least 16 pixels each, got {self.image_size!r}")
+                raise ValueError(
+                    f"image_size must be (width, height) of at least 16 pixels each, got {self.image_size!r}"
+                )
         if not 1 <= self.image_quality <= 100:
             raise ValueError(f"image_quality must lie in [1, 100], got {self.image_quality}")
         for name in ("map_radius", "route_behind", "route_ahead"):
@@ -55,8 +60,10 @@ def command_of(one_hot, file=None, token: str | None = None) -> str:
     values = np.asarray(one_hot, dtype=np.float64).reshape(-1)
     if values.shape != (len(COMMANDS),):
         raise NavsimDataError(
-            file, f"driving_command must be a one-hot of {len(COMMANDS)} values, got {values.tolist()}",
-            token=token, kind="frame",
+            file,
+            f"driving_command must be a one-hot of {len(COMMANDS)} values, got {values.tolist()}",
+            token=token,
+            kind="frame",
         )
     if np.count_nonzero(values) != 1:
         return "unknown"
@@ -76,12 +83,17 @@ def load_camera_image(sensor_root: Path, frame: dict, options: RowOptions, file=
     try:
         relative = frame["cams"][FRONT_CAMERA]["data_path"]
     except (KeyError, TypeError):
-        raise NavsimDataError(file, f"frame has no cams[{FRONT_CAMERA!r}].data_path", token=token, kind="camera") from None
+        raise NavsimDataError(
+            file, f"frame has no cams[{FRONT_CAMERA!r}].data_path", token=token, kind="camera"
+        ) from None
     path = Path(sensor_root) / str(relative)
     if not path.is_file():
         raise NavsimDataError(
-            path, f"camera image of frame {token} in log {Path(str(file)).name} does not exist; "
-            "download the sensor blobs of this split", token=token, kind="camera",
+            path,
+            f"camera image of frame {token} in log {Path(str(file)).name} does not exist; "
+            "download the sensor blobs of this split",
+            token=token,
+            kind="camera",
         )
     try:
         data = path.read_bytes()
@@ -90,9 +102,13 @@ def load_camera_image(sensor_root: Path, frame: dict, options: RowOptions, file=
                 image.load()  # decode every pixel: truncated files fail here, not in training
                 return {"bytes": data, "path": None}
             image.draft("RGB", options.image_size)  # JPEG: decode at the smallest scale >= the target
-            resized = image.convert("RGB").resize(options.image_size, Image.Resampling.BILINEAR, reducing_gap=2.0)
+            resized = image.convert("RGB").resize(
+                options.image_size, Image.Resampling.BILINEAR, reducing_gap=2.0
+            )
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as error:
-        raise NavsimDataError(path, f"camera image cannot be read ({error})", token=token, kind="camera") from None
+        raise NavsimDataError(
+            path, f"camera image cannot be read ({error})", token=token, kind="camera"
+        ) from None
     buffer = io.BytesIO()
     resized.save(buffer, format="JPEG", quality=options.image_quality)
     return {"bytes": buffer.getvalue(), "path": None}
@@ -153,7 +169,11 @@ def scene_map(map_: NuPlanMap, frame: dict, options: RowOptions, grid: FieldGrid
 def _overlaps_square(polygon: np.ndarray, x: float, y: float, radius: float) -> bool:
     import shapely
 
-    return bool(shapely.intersects(shapely.Polygon(polygon), shapely.box(x - radius, y - radius, x + radius, y + radius)))
+    return bool(
+        shapely.intersects(
+            shapely.Polygon(polygon), shapely.box(x - radius, y - radius, x + radius, y + radius)
+        )
+    )
 
 
 def complete_row(row: dict) -> dict:
@@ -188,8 +208,8 @@ def scene_row(
     log_file,
     sensor_root,
     map_: NuPlanMap,
-    options: RowOptions = RowOptions(),
-    grid: FieldGrid = FieldGrid(),
+    options: RowOptions | None = None,
+    grid: FieldGrid | None = None,
 ) -> dict:
     """The schema row of the scene whose current frame is ``frames[current]``.
 
@@ -199,8 +219,8 @@ def scene_row(
         log_file: the log pickle, for messages.
         sensor_root: ``sensor_blobs/<split>``.
         map_: the map of the log's location.
-        options: image and map settings.
-        grid: the field grid of ``non_drivable``.
+        options: image and map settings (default ``RowOptions()``).
+        grid: the field grid of ``non_drivable`` (default ``FieldGrid()``).
 
     Returns:
         A row that passes ``schema.validate_row`` (images as JPEG or original bytes).
@@ -208,6 +228,8 @@ def scene_row(
     Raises:
         NavsimDataError: for a bad frame (missing keys, camera file, unknown object class).
     """
+    options = options or RowOptions()
+    grid = grid or FieldGrid()
     frame = frames[current]
     token = str(frame.get("token"))
     try:
@@ -219,12 +241,18 @@ def scene_row(
         timestamp = int(frame["timestamp"])
         log_name = str(frame.get("log_name") or Path(str(log_file)).stem)
     except (KeyError, TypeError, ValueError, IndexError) as error:
-        raise NavsimDataError(log_file, f"bad frame dict ({type(error).__name__}: {error})", token=token, kind="frame") from None
+        raise NavsimDataError(
+            log_file, f"bad frame dict ({type(error).__name__}: {error})", token=token, kind="frame"
+        ) from None
     if len(future) != NUM_POSES:
         raise NavsimDataError(log_file, f"scene needs {NUM_POSES} future frames", token=token, kind="frame")
     if dynamic.shape[0] < 4 or not np.isfinite(dynamic[:4]).all():
-        raise NavsimDataError(log_file, f"ego_dynamic_state must hold 4 finite values, got {dynamic.tolist()}",
-                              token=token, kind="frame")
+        raise NavsimDataError(
+            log_file,
+            f"ego_dynamic_state must hold 4 finite values, got {dynamic.tolist()}",
+            token=token,
+            kind="frame",
+        )
     row = {
         "token": token,
         "image": load_camera_image(Path(sensor_root), frame, options, file=log_file),
@@ -236,9 +264,9 @@ def scene_row(
         "trajectory": to_ego_frame(origin, future).astype(np.float32),
         "agents": scene_agents(frames, current, log_file),
         **scene_map(map_, frame, options, grid),
-        "ego_history": (to_ego_frame(origin, history) if history is not None else np.zeros((NUM_HISTORY, 3))).astype(
-            np.float32
-        ),
+        "ego_history": (
+            to_ego_frame(origin, history) if history is not None else np.zeros((NUM_HISTORY, 3))
+        ).astype(np.float32),
         "has_history": history is not None,
         "log_name": log_name,
         "timestamp": timestamp,

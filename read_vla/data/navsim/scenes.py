@@ -37,9 +37,16 @@ _YAML_KEYS = {
     "log_names",
     "tokens",
 }
-_IGNORED_YAML_KEYS = {"_target_", "_convert_", "include_synthetic_scenes", "synthetic_scene_tokens",
-                      "all_mapping", "reactive_synthetic_initial_tokens", "non_reactive_synthetic_initial_tokens",
-                      "synthetic_scenes_path"}
+_IGNORED_YAML_KEYS = {
+    "_target_",
+    "_convert_",
+    "include_synthetic_scenes",
+    "synthetic_scene_tokens",
+    "all_mapping",
+    "reactive_synthetic_initial_tokens",
+    "non_reactive_synthetic_initial_tokens",
+    "synthetic_scenes_path",
+}
 
 
 @dataclass(frozen=True)
@@ -62,7 +69,9 @@ class SceneFilter:
                 f"num_future_frames must be an integer >= {NUM_POSES} (the 4 s trajectory at 2 Hz), "
                 f"got {self.num_future_frames!r}"
             )
-        if self.frame_interval is not None and (not isinstance(self.frame_interval, int) or self.frame_interval < 1):
+        if self.frame_interval is not None and (
+            not isinstance(self.frame_interval, int) or self.frame_interval < 1
+        ):
             raise ValueError(f"frame_interval must be an integer >= 1 or None, got {self.frame_interval!r}")
         if self.max_scenes is not None and (not isinstance(self.max_scenes, int) or self.max_scenes < 1):
             raise ValueError(f"max_scenes must be a positive integer or None, got {self.max_scenes!r}")
@@ -113,15 +122,20 @@ def read_token_file(path) -> dict:
         try:
             data = yaml.safe_load(text)
         except yaml.YAMLError as error:
-            raise NavsimDataError(path, f"not valid YAML: {error}".replace("\n", " "), kind="tokens") from None
+            raise NavsimDataError(
+                path, f"not valid YAML: {error}".replace("\n", " "), kind="tokens"
+            ) from None
         if isinstance(data, list):
             data = {"tokens": data}
         if not isinstance(data, dict):
-            raise NavsimDataError(path, "expected a NAVSIM scene-filter mapping or a list of tokens", kind="tokens")
+            raise NavsimDataError(
+                path, "expected a NAVSIM scene-filter mapping or a list of tokens", kind="tokens"
+            )
         unknown = sorted(set(data) - _YAML_KEYS - _IGNORED_YAML_KEYS)
         if unknown:
             raise NavsimDataError(
-                path, f"unknown scene-filter key(s) {', '.join(unknown)}; expected {', '.join(sorted(_YAML_KEYS))}",
+                path,
+                f"unknown scene-filter key(s) {', '.join(unknown)}; expected {', '.join(sorted(_YAML_KEYS))}",
                 kind="tokens",
             )
         settings = {key: data[key] for key in _YAML_KEYS if key in data}

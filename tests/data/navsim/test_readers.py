@@ -7,7 +7,14 @@ import pickle
 import numpy as np
 import pytest
 
-from read_vla.data.navsim import NavsimDataError, SceneFilter, load_log, quaternion_yaw, read_token_file, select_scenes
+from read_vla.data.navsim import (
+    NavsimDataError,
+    SceneFilter,
+    load_log,
+    quaternion_yaw,
+    read_token_file,
+    select_scenes,
+)
 from read_vla.data.navsim.scenes import global_ego_pose
 
 from .conftest import LOG, log_path, read_frames
@@ -48,8 +55,12 @@ def test_global_ego_pose_uses_navsim_yaw(sample, expected):
         np.testing.assert_allclose(global_ego_pose(frame), want["ego_pose_global"], atol=2e-6)
     # pyquaternion's yaw has "- xy": with pitch and roll the textbook "+ xy" differs.
     w, x, y, z = 0.9, 0.2, 0.3, 0.2
-    assert quaternion_yaw((w, x, y, z)) == pytest.approx(np.arctan2(2 * (w * z - x * y), 1 - 2 * (y * y + z * z)))
-    assert quaternion_yaw((w, x, y, z)) != pytest.approx(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+    assert quaternion_yaw((w, x, y, z)) == pytest.approx(
+        np.arctan2(2 * (w * z - x * y), 1 - 2 * (y * y + z * z))
+    )
+    assert quaternion_yaw((w, x, y, z)) != pytest.approx(
+        np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    )
 
 
 @pytest.mark.parametrize("name", ["navtest_like", "history4_future8_interval1", "all_scenes_default"])
@@ -57,7 +68,10 @@ def test_scene_counts_match_navsim_scene_loader(sample, expected, name):
     want = expected["scene_loader"][name]
     settings = want["scene_filter"]
     frames = read_frames(sample)
-    for interval in {settings["frame_interval"], None if name == "all_scenes_default" else settings["frame_interval"]}:
+    for interval in {
+        settings["frame_interval"],
+        None if name == "all_scenes_default" else settings["frame_interval"],
+    }:
         scene_filter = SceneFilter(
             settings["num_history_frames"], settings["num_future_frames"], interval, settings["has_route"]
         )

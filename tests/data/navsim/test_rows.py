@@ -25,13 +25,24 @@ def built(tmp_path_factory, expected):
     root = copy_sample(tmp_path_factory.mktemp("navsim") / "navsim")
     out = root.parent / "scenes"
     report = build_navsim(root, "mini", root / "maps", out, progress=False)
-    assert report.split_sizes == {"train": expected["scene_loader"]["history4_future8_interval1"]["num_scenes"]}
+    assert report.split_sizes == {
+        "train": expected["scene_loader"]["history4_future8_interval1"]["num_scenes"]
+    }
     dataset, _ = load_scenes(out, "train")
     return {row["token"]: decode_row(row) for row in dataset}
 
 
 def _angle(a, b):
     return np.abs((np.asarray(a) - np.asarray(b) + np.pi) % (2 * np.pi) - np.pi)
+
+
+def _box_error(agents, j, boxes, valid) -> float:
+    """Largest position or heading error of agent ``j`` against the official boxes (inf: other slices)."""
+    if not np.array_equal(agents["valid"][j], valid):
+        return np.inf
+    got = agents["boxes"][j][valid]
+    ref = np.asarray([box for box in boxes if box is not None])
+    return max(np.abs(got[:, :2] - ref[:, :2]).max(), _angle(got[:, 2], ref[:, 2]).max())
 
 
 def test_every_scene_of_the_filter_is_built(built, expected):
@@ -71,19 +82,17 @@ def test_every_agent_present_when_and_where_navsim_says(built, expected):
             boxes = [agent["current_box_ego"], *agent["boxes_ego"]]
             valid = np.array([box is not None for box in boxes])
 
-            def error(j):
-                if not np.array_equal(agents["valid"][j], valid):
-                    return np.inf
-                got = agents["boxes"][j][valid]
-                ref = np.asarray([box for box in boxes if box is not None])
-                return max(np.abs(got[:, :2] - ref[:, :2]).max(), _angle(got[:, 2], ref[:, 2]).max())
-
-            j = min(unmatched, key=error)
-            assert error(j) < POSITION_TOL, (token, agent["track_token"])
+            errors = {j: _box_error(agents, j, boxes, valid) for j in unmatched}
+            j = min(errors, key=errors.get)
+            assert errors[j] < POSITION_TOL, (token, agent["track_token"])
             unmatched.remove(j)
             assert agents["type"][j] == agent["name"]
-            np.testing.assert_allclose(agents["boxes"][j][valid][:, 3:], [agent["size_lwh"][:2]] * valid.sum(), atol=1e-5)
-            first = agent.get("current_velocity_ego") or next(v for v in agent["velocity_ego"] if v is not None)
+            np.testing.assert_allclose(
+                agents["boxes"][j][valid][:, 3:], [agent["size_lwh"][:2]] * valid.sum(), atol=1e-5
+            )
+            first = agent.get("current_velocity_ego") or next(
+                v for v in agent["velocity_ego"] if v is not None
+            )
             np.testing.assert_allclose(agents["velocity"][j], first, atol=1e-4)
             assert not agents["boxes"][j][~valid].any()  # invalid slices hold zeros
 
@@ -100,8 +109,14 @@ def test_drivable_area_within_3_percent(built, expected):
 def test_lane_under_the_ego_is_among_the_lanes(built, expected):
     for token, want in expected["frames"].items():
         sample_lane = want["map"]["sample_lane"]
-        under = [lane for lane in built[token]["lanes"] if shapely.Polygon(lane["polygon"]).covers(shapely.Point(0, 0))]
-        assert len(under) == len(want["map"]["ego_on_lane_ids"]) + len(want["map"]["ego_on_lane_connector_ids"])
+        under = [
+            lane
+            for lane in built[token]["lanes"]
+            if shapely.Polygon(lane["polygon"]).covers(shapely.Point(0, 0))
+        ]
+        assert len(under) == len(want["map"]["ego_on_lane_ids"]) + len(
+            want["map"]["ego_on_lane_connector_ids"]
+        )
         reference = np.asarray(sample_lane["centerline_ego"])[:, :2]
         matches = [lane for lane in under if lane["centerline"].shape == reference.shape]
         assert matches, token
@@ -109,7 +124,9 @@ def test_lane_under_the_ego_is_among_the_lanes(built, expected):
         assert np.abs(lane["centerline"] - reference).max() < POSITION_TOL
         assert lane["speed_limit"] == pytest.approx(sample_lane["speed_limit_mps"], abs=1e-4)
         assert lane["on_route"] == (sample_lane["roadblock_id"] in want["route_roadblock_ids"])
-        in_intersection = any(shapely.Polygon(p).covers(shapely.Point(0, 0)) for p in built[token]["intersections"])
+        in_intersection = any(
+            shapely.Polygon(p).covers(shapely.Point(0, 0)) for p in built[token]["intersections"]
+        )
         assert in_intersection == want["map"]["in_intersection"]
 
 
@@ -137,4 +154,7 @@ def test_non_drivable_uses_the_rasteriser_rule(built):
 def test_front_camera_is_resized(built, expected):
     row = built[next(iter(expected["frames"]))]
     assert row["image"].size == (512, 288)
-    assert np.asarray(row["image"]).mean() == pytest.approx(np.mean(expected["frames"][next(iter(expected["frames"]))]["cameras"]["CAM_F0"]["image_mean_rgb"]), abs=6)
+    assert np.asarray(row["image"]).mean() == pytest.approx(
+        np.mean(expected["frames"][next(iter(expected["frames"]))]["cameras"]["CAM_F0"]["image_mean_rgb"]),
+        abs=6,
+    )

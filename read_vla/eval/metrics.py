@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import torch
 
+from read_vla import geometry
 from read_vla.field.grid import FieldGrid
-from read_vla.field.targets import points_in_polygon
 
 
 @dataclass(frozen=True)
@@ -89,15 +89,9 @@ def ego_boxes(poses: torch.Tensor, shape: EgoShape = NAVSIM_EGO) -> torch.Tensor
 
 
 def box_corners(boxes: torch.Tensor) -> torch.Tensor:
-    """Corners ``(..., 4, 2)`` of boxes ``(..., 5)``: front-left, front-right, rear-right, rear-left."""
-    boxes = boxes.double()
-    cos, sin = torch.cos(boxes[..., 2]), torch.sin(boxes[..., 2])
-    half_l, half_w = boxes[..., 3] / 2, boxes[..., 4] / 2
-    along = torch.stack([half_l, half_l, -half_l, -half_l], dim=-1)  # (..., 4)
-    across = torch.stack([half_w, -half_w, -half_w, half_w], dim=-1)
-    x = boxes[..., 0, None] + along * cos[..., None] - across * sin[..., None]
-    y = boxes[..., 1, None] + along * sin[..., None] + across * cos[..., None]
-    return torch.stack([x, y], dim=-1)
+    """Corners ``(..., 4, 2)`` of boxes ``(..., 5)`` in ``read_vla.geometry``'s order
+    (front-left, rear-left, rear-right, front-right)."""
+    return torch.from_numpy(geometry.box_corners(boxes.detach().double().cpu().numpy()))
 
 
 def boxes_overlap(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -108,28 +102,11 @@ def boxes_overlap(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         b: ``(..., 5)`` boxes, broadcastable against ``a``.
 
     Returns:
-        ``(...)`` bool; a box with a NaN coordinate (padding) overlaps nothing.
+        ``(...)`` bool; a box with a NaN coordinate (padding) overlaps nothing
+        (``read_vla.geometry.boxes_overlap``).
     """
     a, b = torch.broadcast_tensors(a.double(), b.double())
-    corners_a, corners_b = box_corners(a), box_corners(b)  # (..., 4, 2)
-    # Two rectangles are disjoint iff their projections separate on one of the four edge normals.
-    axes = torch.stack(
-        [
-            torch.stack([torch.cos(a[..., 2]), torch.sin(a[..., 2])], dim=-1),
-            torch.stack([-torch.sin(a[..., 2]), torch.cos(a[..., 2])], dim=-1),
-            torch.stack([torch.cos(b[..., 2]), torch.sin(b[..., 2])], dim=-1),
-            torch.stack([-torch.sin(b[..., 2]), torch.cos(b[..., 2])], dim=-1),
-        ],
-        dim=-2,
-    )  # (..., 4 axes, 2)
-    proj_a = torch.einsum("...ad,...cd->...ac", axes, corners_a)  # (..., 4 axes, 4 corners)
-    proj_b = torch.einsum("...ad,...cd->...ac", axes, corners_b)
-    eps = 1e-9  # rounding slack so boxes that exactly touch count as overlapping
-    separated = (proj_a.max(-1).values < proj_b.min(-1).values - eps) | (
-        proj_b.max(-1).values < proj_a.min(-1).values - eps
-    )
-    finite = torch.isfinite(a).all(dim=-1) & torch.isfinite(b).all(dim=-1)
-    return ~separated.any(dim=-1) & finite
+    return torch.from_numpy(geometry.boxes_overlap(a.cpu().numpy(), b.cpu().numpy()))
 
 
 # ---------------------------------------------------------------------------- collisions
@@ -209,7 +186,9 @@ def offroad_polygons(
         ).any(dim=-1)
         candidates = ~inside & ~outside_box
         if candidates.any():
-            inside[candidates] = points_in_polygon(corners[candidates], polygon)
+            inside[candidates] = torch.from_numpy(
+                geometry.points_in_polygon(corners[candidates].numpy(), polygon.numpy())
+            )
         if inside.all():
             break
     return ~inside.reshape(trajectory.shape[0], 4).all(dim=-1)

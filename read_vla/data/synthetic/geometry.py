@@ -11,15 +11,11 @@ import math
 import numpy as np
 
 from read_vla.field.grid import FieldGrid
+from read_vla.geometry import box_corners, boxes_overlap, wrap_angle  # noqa: F401 (re-exported)
 
 # Arcs are sampled at this angular step: the chord of a 25 m radius arc then deviates from
 # the arc by under 4 mm, far below any tolerance a scorer or raster cares about.
 ARC_STEP = math.radians(2.0)
-
-
-def wrap_angle(angle):
-    """Wrap radians to (-pi, pi]."""
-    return np.pi - np.mod(np.pi - np.asarray(angle, dtype=np.float64), 2.0 * np.pi)
 
 
 class Path:
@@ -165,52 +161,8 @@ def poses_to_frame(poses: np.ndarray, pose: tuple[float, float, float]) -> np.nd
     return np.concatenate([xy, wrap_angle(poses[..., 2:3] - pose[2])], axis=-1)
 
 
-# ---------------------------------------------------------------------------- boxes
-def box_corners(boxes: np.ndarray) -> np.ndarray:
-    """``(..., 4, 2)`` corners (counter-clockwise from front-left) of ``(..., 5)`` boxes."""
-    x, y, h, length, width = (boxes[..., i] for i in range(5))
-    c, s = np.cos(h), np.sin(h)
-    along = np.array([0.5, -0.5, -0.5, 0.5])
-    across = np.array([0.5, 0.5, -0.5, -0.5])
-    dl = length[..., None] * along
-    dw = width[..., None] * across
-    cx = x[..., None] + dl * c[..., None] - dw * s[..., None]
-    cy = y[..., None] + dl * s[..., None] + dw * c[..., None]
-    return np.stack([cx, cy], axis=-1)
-
-
-def boxes_overlap(a: np.ndarray, b: np.ndarray, margin: float = 0.0) -> np.ndarray:
-    """Whether rotated boxes ``a`` and ``b`` (broadcastable ``(..., 5)``) overlap (separating axes).
-
-    ``margin`` inflates every box by that many metres on each side before testing.
-    """
-    a, b = np.broadcast_arrays(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64))
-    shape = a.shape[:-1]
-    a, b = a.reshape(-1, 5), b.reshape(-1, 5)
-    # Boxes whose circumscribed circles are apart cannot overlap: test only the rest.
-    reach = 0.5 * np.hypot(a[:, 3], a[:, 4]) + 0.5 * np.hypot(b[:, 3], b[:, 4]) + 2 * margin
-    near = np.hypot(a[:, 0] - b[:, 0], a[:, 1] - b[:, 1]) <= reach
-    out = np.zeros(len(a), dtype=bool)
-    if near.any():
-        out[near] = _separating_axes_overlap(a[near], b[near], margin)
-    return out.reshape(shape)
-
-
-def _separating_axes_overlap(a: np.ndarray, b: np.ndarray, margin: float) -> np.ndarray:
-    a, b = a.copy(), b.copy()
-    a[:, 3:5] += 2 * margin
-    b[:, 3:5] += 2 * margin
-    ca, cb = box_corners(a), box_corners(b)  # (M, 4, 2)
-    separated = np.zeros(len(a), dtype=bool)
-    for heading in (a[:, 2], a[:, 2] + math.pi / 2, b[:, 2], b[:, 2] + math.pi / 2):
-        axis = np.stack([np.cos(heading), np.sin(heading)], axis=-1)[:, None, :]  # (M, 1, 2)
-        pa = np.sum(ca * axis, axis=-1)
-        pb = np.sum(cb * axis, axis=-1)
-        separated |= (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))
-    return ~separated
-
-
 # ---------------------------------------------------------------------------- rasters
+# Boxes (corners, overlap) and angle wrapping live in read_vla.geometry (imported above).
 def rasterize_polygons_fast(polygons: list[np.ndarray], grid: FieldGrid) -> np.ndarray:
     """``(H, W)`` bool union of filled polygons by the cell-centre rule of ``rasterize_polygons``.
 

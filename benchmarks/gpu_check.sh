@@ -38,7 +38,7 @@ set -uo pipefail
 
 REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 read -r -a CONFIGS <<<"${CONFIGS:-single_gpu fsdp deepspeed_zero2 deepspeed_zero3}"
-WHEELS="$REPO/.gpu/wheels"
+WHEELS="${WHEELS:-$REPO/.gpu/wheels}"
 
 usage() {
     sed -n '2,12p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
@@ -137,8 +137,12 @@ launch() { # launch CONFIG LOG [extra args...]: one accelerate launch of the deb
         "$@" >"$log" 2>&1
 }
 
-why() { # the last error line of a log
-    grep -E "Error|error:|not run" "$1" | tail -n 1 | cut -c1-200
+why() { # the exception that ended a run (the launcher's own ChildFailedError says nothing)
+    local line
+    line=$(grep -E "^(\[rank[0-9]+\]: )?[A-Za-z_.]*(Error|Exception)(: |$)|error:|not run" "$1" |
+        grep -v ChildFailedError | tail -n 1)
+    [ -n "$line" ] || line=$(tail -n 1 "$1")
+    echo "${line#\[rank0\]: }" | cut -c1-240
 }
 
 run_config() {

@@ -1,0 +1,77 @@
+"""read_vla.geometry: closed-form answers for the shared geometric tests."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import shapely
+
+from read_vla.geometry import (
+    as_polygon,
+    box_corners,
+    boxes_overlap,
+    cell_centres_in_polygons,
+    contains_points,
+    points_in_any,
+    points_in_boxes,
+    points_in_polygon,
+    polygons_from_corners,
+    wrap_angle,
+)
+
+
+def test_wrap_angle_lands_in_half_open_interval():
+    angles = np.array([np.pi, -np.pi, 3 * np.pi / 2, -3 * np.pi / 2, 0.25, 7.0])
+    expected = np.array([np.pi, np.pi, -np.pi / 2, np.pi / 2, 0.25, 7.0 - 2 * np.pi])
+    np.testing.assert_allclose(wrap_angle(angles), expected, atol=1e-12)
+
+
+def test_box_corners_are_counter_clockwise_from_front_left():
+    corners = box_corners(np.array([1.0, 2.0, np.pi / 2, 4.0, 2.0]))
+    # Heading +y: the front is at y = 4, the left side at x = 0.
+    np.testing.assert_allclose(corners, [[0.0, 4.0], [0.0, 0.0], [2.0, 0.0], [2.0, 4.0]], atol=1e-12)
+    assert shapely.Polygon(corners).exterior.is_ccw
+
+
+def test_boxes_overlap_touching_counts_and_separating_axis_is_found():
+    a = np.array([0.0, 0.0, 0.0, 4.0, 2.0])
+    assert boxes_overlap(a, [3.9, 0.0, 0.0, 4.0, 2.0])
+    assert boxes_overlap(a, [4.0, 0.0, 0.0, 4.0, 2.0])  # touching
+    assert not boxes_overlap(a, [4.1, 0.0, 0.0, 4.0, 2.0])
+    # Only the turned box's own axis separates these two.
+    assert not boxes_overlap(a, [2.9, 1.9, math.pi / 4, 2.0, 2.0])
+    assert boxes_overlap(a, [4.5, 0.0, 0.0, 4.0, 2.0], margin=0.3)
+    assert not boxes_overlap(a, [np.nan, 0.0, 0.0, 4.0, 2.0])
+    # Agrees with shapely on random pairs.
+    rng = np.random.default_rng(0)
+    boxes = np.column_stack(
+        [rng.uniform(-5, 5, (200, 2)), rng.uniform(-4, 4, 200), rng.uniform(0.5, 5, (200, 2))]
+    )
+    ours = boxes_overlap(boxes[:100], boxes[100:])
+    polys = polygons_from_corners(box_corners(boxes))
+    np.testing.assert_array_equal(ours, shapely.intersects(polys[:100], polys[100:]))
+
+
+def test_points_in_polygon_and_boxes_with_and_without_boundary():
+    square = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]])
+    points = np.array([[1.0, 1.0], [2.0, 1.0], [3.0, 1.0]])
+    assert points_in_polygon(points, square).tolist() == [True, True, False]
+    assert points_in_polygon(points, square, boundary=False).tolist() == [True, False, False]
+    assert contains_points(as_polygon(square), points).tolist() == [True, False, False]  # shapely is strict
+    assert points_in_any(points, [square, square + [2.0, 0.0]]).tolist() == [True, True, True]
+    inside = points_in_boxes(points, np.array([[1.0, 1.0, 0.0, 2.0, 2.0]]))
+    assert inside.tolist() == [[True, True, False]]
+
+
+def test_rasterisation_rule_counts_cell_centres_on_the_boundary():
+    triangle = np.array([[0.0, 0.0], [4.0, 0.0], [0.0, 4.0]])
+    centres = np.stack(np.meshgrid(np.arange(5.0), np.arange(5.0), indexing="ij"), axis=-1)
+    mask = cell_centres_in_polygons([triangle], centres)
+    np.testing.assert_array_equal(mask, (centres.sum(-1) <= 4))
+
+
+def test_as_polygon_repairs_a_bow_tie():
+    polygon = as_polygon(np.array([[0.0, 0.0], [2.0, 2.0], [2.0, 0.0], [0.0, 2.0]]))
+    assert polygon.is_valid and polygon.area == pytest.approx(2.0)

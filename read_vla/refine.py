@@ -13,9 +13,10 @@ of its neighbours). ``L_traj`` is a weighted sum of six terms, all per trajector
 
 * ``keep``: mean squared displacement from the initial positions (m^2) plus, with its own
   weight, ``mean_k (1 - cos(theta_k - theta_k^0))`` for the headings;
-* ``heading``: ``mean_k (1 - cos(theta_k - phi_k))`` with ``phi_k`` the direction of motion
-  at pose ``k`` (central difference, the ego origin prepended), faded out where the poses
-  around ``k`` are closer than ``min_motion`` (a standing car has no direction of motion);
+* ``heading``: ``mean_k f_k (1 - cos(theta_k - phi_k))`` with ``phi_k`` the direction of
+  motion at pose ``k`` (central difference, the ego origin prepended) and
+  ``f_k = min(1, v_k / turn_speed)`` its speed's share (``v_k`` the slower of the current
+  and the initial speed at pose ``k``): a standing car has no direction of motion to follow;
 * ``smooth``: mean squared acceleration (finite differences, the ego origin at ``t = 0``
   prepended) of the *displacement* from the initial trajectory, so refinement adds no kinks
   but does not straighten a turn the planner chose;
@@ -23,6 +24,11 @@ of its neighbours). ``L_traj`` is a weighted sum of six terms, all per trajector
   refined trajectory beyond ``max_accel`` / ``max_jerk`` (zero inside the bounds);
 * ``progress``: squared shortfall of the final pose's progress along the initial
   trajectory's direction (origin to initial final pose) below the initial progress.
+
+Headings follow motion only where there is motion: refinement turns pose ``k`` away from
+its initial heading by at most ``max_curvature * s_k``, with ``s_k`` the distance driven up
+to it (the shorter of the initial and the refined path), so a vehicle that stands keeps
+its heading exactly and a slow one turns little, whatever sideways nudge the risk gives.
 
 Every trajectory is optimised independently (the losses are summed, and Adam is
 elementwise), so batching and chunking do not change any result. The iterate with the
@@ -59,7 +65,9 @@ class RefineConfig:
     jerk_weight: float = 0.1  # per (m/s^3)^2 of mean squared jerk beyond max_jerk
     max_jerk: float = 4.0  # m/s^3, jerk magnitude allowed without penalty
     progress_weight: float = 1.0  # per m^2 of final progress lost along the initial direction
-    min_motion: float = 0.1  # metres: below this, pose spacing gives no direction of motion
+    min_motion: float = 0.1  # metres: below this, the initial plan gives no direction of progress
+    turn_speed: float = 1.0  # m/s: the heading term follows motion fully from this speed, less below
+    max_curvature: float = 0.2  # 1/m (5 m radius): most refinement may turn a pose per metre driven to it
     chunk_poses: int = 16384  # poses optimised at once (bounds memory; results do not depend on it)
 
     def __post_init__(self) -> None:
@@ -72,7 +80,7 @@ class RefineConfig:
             minimum = 0 if name == "steps" else 1
             if not isinstance(value, int) or value < minimum:
                 raise ValueError(f"RefineConfig.{name} must be an integer >= {minimum}, got {value!r}")
-        for name in ("lr", "max_accel", "max_jerk", "min_motion"):
+        for name in ("lr", "max_accel", "max_jerk", "min_motion", "turn_speed", "max_curvature"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"RefineConfig.{name} must be > 0, got {getattr(self, name)}")
         for item in fields(self):
@@ -199,15 +207,11 @@ def trajectory_regulariser(
     keep = ((positions - p0) ** 2).sum(dim=-1).mean(dim=-1)
     keep_heading = (1.0 - torch.cos(headings - h0)).mean(dim=-1)
 
-    # Direction of motion: central differences with the origin before pose 0.
-    origin = positions.new_zeros(*positions.shape[:-2], 1, 2)
-    padded = torch.cat([origin, positions], dim=-2)  # (..., K+1, 2)
-    central = padded[..., 2:, :] - padded[..., :-2, :]  # (..., K-1, 2) at poses 0 .. K-2
-    last = padded[..., -1:, :] - padded[..., -2:-1, :]  # backward difference at the final pose
-    motion = torch.cat([central, last], dim=-2)  # (..., K, 2)
+    motion, speed = _motion(positions, times)
     length = _norm(motion)
     along = motion[..., 0] * torch.cos(headings) + motion[..., 1] * torch.sin(headings)
-    heading = ((length - along) / length.clamp_min(c.min_motion)).mean(dim=-1)
+    share = _turn_share(speed, _motion(p0, times)[1], c)
+    heading = (share * (1.0 - along / length.clamp_min(1e-6))).mean(dim=-1)
 
     accel_disp, _ = _derivatives(positions - p0, times)
     smooth = _mean((accel_disp**2).sum(dim=-1))
@@ -231,6 +235,37 @@ def trajectory_regulariser(
         + c.jerk_weight * jerk_excess
         + c.progress_weight * progress
     )
+
+
+def _motion(positions: torch.Tensor, times: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Direction of motion ``(..., K, 2)`` and speed ``(..., K)`` m/s at every pose.
+
+    Central differences with the ego origin before pose 0, a backward one at the last pose.
+    """
+    origin = positions.new_zeros(*positions.shape[:-2], 1, 2)
+    padded = torch.cat([origin, positions], dim=-2)  # (..., K+1, 2)
+    central = padded[..., 2:, :] - padded[..., :-2, :]  # (..., K-1, 2) at poses 0 .. K-2
+    last = padded[..., -1:, :] - padded[..., -2:-1, :]  # backward difference at the final pose
+    motion = torch.cat([central, last], dim=-2)  # (..., K, 2)
+    t = torch.cat([times.new_zeros(1), times])  # (K+1,)
+    span = torch.cat([t[2:] - t[:-2], t[-1:] - t[-2:-1]])  # (K,) seconds each difference covers
+    return motion, _norm(motion) / span
+
+
+def _turn_share(speed: torch.Tensor, initial_speed: torch.Tensor, config: RefineConfig) -> torch.Tensor:
+    """``f = min(1, v / turn_speed)`` with ``v`` the slower of the current and the initial speed.
+
+    The initial speed counts too: refinement may nudge a standing plan sideways, and that
+    nudge is not a reason to turn the vehicle.
+    """
+    return (torch.minimum(speed, initial_speed) / config.turn_speed).clamp(max=1.0)
+
+
+def _driven(positions: torch.Tensor) -> torch.Tensor:
+    """``(..., K)`` path length in metres from the ego origin to every pose."""
+    origin = positions.new_zeros(*positions.shape[:-2], 1, 2)
+    steps = torch.linalg.vector_norm(torch.cat([origin, positions], dim=-2).diff(dim=-2), dim=-1)
+    return steps.cumsum(dim=-1)
 
 
 def _wrap(angles: torch.Tensor) -> torch.Tensor:
@@ -260,26 +295,32 @@ def _optimise(field, initial: torch.Tensor, valid: torch.Tensor, times: torch.Te
     differences of the displacement, in m/s^2. Adam on the positions themselves moves the
     one pose that meets a hazard against the smoothness term of its neighbours, which takes
     hundreds of steps to spread; on ``z`` a hazard at pose k bends the whole trajectory
-    before it at once. Headings are optimised directly.
+    before it at once. Headings turn from the initial ones by ``b tanh(turn / b)``, with
+    ``turn`` optimised and ``b = max_curvature * s`` (``s`` the distance driven to the pose,
+    the shorter of the initial and current path, held fixed within a step), so a standing
+    pose keeps its heading.
 
     Returns the best iterate ``(B, m, K, 3)`` (headings unwrapped) per row.
     """
     B, m, K, _ = initial.shape
     basis = _double_sum(K, initial.device) * float(times.diff(prepend=times.new_zeros(1)).mean()) ** 2
     second = initial.new_zeros(B, m, K, 2, requires_grad=True)
-    headings = initial[..., 2].clone().requires_grad_(True)
-    optimiser = torch.optim.Adam([second, headings], lr=config.lr)
+    turn = initial.new_zeros(B, m, K, requires_grad=True)
+    initial_driven = _driven(initial[..., :2])
+    optimiser = torch.optim.Adam([second, turn], lr=config.lr)
     mask = valid.to(torch.float32)
     best = initial.clone()
     best_loss = torch.full(valid.shape, math.inf, device=initial.device)
 
-    def objective() -> tuple[torch.Tensor, torch.Tensor]:  # loss (B, m), positions (B, m, K, 2)
+    def objective() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:  # loss (B, m), poses
         positions = initial[..., :2] + torch.einsum("kj,bmjc->bmkc", basis, second)
+        bound = config.max_curvature * torch.minimum(_driven(positions.detach()), initial_driven)
+        headings = initial[..., 2] + bound * torch.tanh(turn / bound.clamp_min(1e-6))
         risk = trajectory_risk(field, positions).mean(dim=-1)
         regulariser = trajectory_regulariser(positions, headings, initial, times, config)
-        return config.lambda_risk * risk + config.lambda_traj * regulariser, positions
+        return config.lambda_risk * risk + config.lambda_traj * regulariser, positions, headings
 
-    def remember(loss: torch.Tensor, positions: torch.Tensor) -> None:
+    def remember(loss: torch.Tensor, positions: torch.Tensor, headings: torch.Tensor) -> None:
         with torch.no_grad():
             better = (loss < best_loss) & valid
             current = torch.cat([positions, headings[..., None]], dim=-1)
@@ -287,11 +328,11 @@ def _optimise(field, initial: torch.Tensor, valid: torch.Tensor, times: torch.Te
             best_loss.copy_(torch.where(better, loss, best_loss))
 
     for step in range(config.steps):
-        loss, positions = objective()
-        remember(loss.detach(), positions.detach())
+        loss, positions, headings = objective()
+        remember(loss.detach(), positions.detach(), headings.detach())
         # autograd.grad, not backward: nothing accumulates in the field's own tensors.
-        grad_z, grad_h = torch.autograd.grad((loss * mask).sum(), [second, headings])
-        second.grad, headings.grad = grad_z, grad_h
+        grad_z, grad_h = torch.autograd.grad((loss * mask).sum(), [second, turn])
+        second.grad, turn.grad = grad_z, grad_h
         for group in optimiser.param_groups:
             group["lr"] = config.lr * 0.5 * (1.0 + math.cos(math.pi * step / config.steps))
         optimiser.step()

@@ -222,3 +222,23 @@ def test_bad_inputs_name_the_argument():
         RefineConfig(steps=-1)
     with pytest.raises(ValueError, match="RefineConfig.keep_weight must be >= 0"):
         RefineConfig(keep_weight=-0.1)
+
+
+def test_refinement_does_not_rotate_a_standing_vehicle():
+    # A near-standstill plan (creeping 0.1 m per 0.5 s) beside a parked car: refinement may
+    # shift it, but headings turn only as far as the motion supports.
+    creep = straight(speed=0.2)
+    field = blob_field([(1.5, 1.2)])
+    result = refine_trajectories(creep[None], field, RefineConfig(rho=0.0))
+    assert bool(result.refined[0])
+    out = result.trajectories[0]
+    assert float(out[:, 1].abs().max()) > 0.3  # nudged sideways, away from the car ...
+    turned = out[:, 2].abs()
+    driven = 0.1 * torch.arange(1, 9)  # metres the initial plan drives up to each pose
+    assert bool((turned <= RefineConfig().max_curvature * driven + 1e-5).all())  # ... not turned
+    assert float(turned.max()) < 0.2
+    standing = torch.zeros(8, 3)
+    standing[:, 2] = 0.4  # parked at an angle, not moving at all
+    kept = refine_trajectories(standing[None], field, RefineConfig(rho=0.0)).trajectories[0]
+    moved = torch.linalg.vector_norm(kept[:, :2], dim=-1)
+    assert bool(((kept[:, 2] - 0.4).abs()[moved < 1e-3] < 1e-6).all())

@@ -23,7 +23,6 @@ model); heavy imports happen inside the functions so ``read-vla --help`` stays f
 from __future__ import annotations
 
 import shutil
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -480,6 +479,9 @@ def _write_plots(report, folder: Path, refine) -> list[Path]:
 
 def _commit_folder(work: Path, out: Path) -> None:
     """Move the finished ``work`` folder to ``out``, replacing an old ``out`` only at the end."""
+    from read_vla.files import honour_umask
+
+    honour_umask(work)
     old = None
     if out.exists():
         old = out.with_name(f".{out.name}.old-{int(time.time())}")
@@ -494,6 +496,7 @@ def run_evaluate(args) -> None:
 
     from read_vla.eval import scenes_from_dataset
     from read_vla.eval.report import PlannerRun, score_planners
+    from read_vla.files import temporary_dir
 
     out = Path(args.out)
     _check_out_folder(out, args.overwrite)
@@ -549,7 +552,7 @@ def run_evaluate(args) -> None:
         raise CLIError(str(error).splitlines()[0]) from None
 
     out.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    work = temporary_dir(f".{out.name}.", out.parent)
     try:
         metadata = {
             "data": str(args.data),

@@ -10,6 +10,7 @@ import pytest
 
 from read_vla.cli import main
 from read_vla.data.builders import build_synthetic
+from read_vla.files import current_umask
 from read_vla.model import ReadVLAForPlanning
 from read_vla.testing import make_tiny_base
 from tests.model.conftest import tiny_config
@@ -72,6 +73,9 @@ def test_baselines_with_rule_based_refinement(scene_data, tmp_path, capsys):
         assert pair["pdms_before"] == results["planners"][name]["pdms"]
         assert pair["pdms_after"] == results["planners"][f"{name}+refine"]["pdms"]
     plots = out / "plots"
+    mask = current_umask()  # outputs get the modes the umask asks for, not private temp-file modes
+    assert (out / "scores.csv").stat().st_mode & 0o777 == 0o666 & ~mask
+    assert (plots / "subscores.png").stat().st_mode & 0o777 == 0o666 & ~mask
     assert (plots / "subscores.png").stat().st_size > 0
     assert (plots / "terminal_risk_survival.png").stat().st_size > 0
     assert len(list((plots / "worst").glob("01_*.png"))) == 1

@@ -19,12 +19,13 @@ from __future__ import annotations
 import csv
 import math
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from read_vla.files import temporary_path
 
 from .evaluate import EvalScene, OpenLoopScorer, write_eval_results
 
@@ -166,9 +167,9 @@ class ScoreReport:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         columns = self.csv_columns()
-        handle, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        tmp = temporary_path(f".{path.name}.", path.parent)
         try:
-            with os.fdopen(handle, "w", newline="") as file:
+            with open(tmp, "w", newline="") as file:
                 writer = csv.writer(file)
                 writer.writerow(columns)
                 for planner, values in self.per_scene.items():
@@ -181,8 +182,7 @@ class ScoreReport:
                         writer.writerow(row)
             os.replace(tmp, path)
         finally:
-            if os.path.exists(tmp):
-                os.remove(tmp)
+            tmp.unlink(missing_ok=True)
         return path
 
     # ------------------------------------------------------------------ table

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from read_vla.conventions import NUM_POSES
+from read_vla.files import temporary_path
 
 JSON_SUFFIXES = (".json",)
 
@@ -144,13 +144,12 @@ def write_trajectory_file(
             raise ValueError(f"token {token!r}: poses contain NaN or Inf")
         data[str(token)] = array.tolist()
     path.parent.mkdir(parents=True, exist_ok=True)
-    handle, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    tmp = temporary_path(f".{path.name}.", path.parent)
     try:
-        with os.fdopen(handle, "w") as file:
+        with open(tmp, "w") as file:
             json.dump(data, file)
             file.write("\n")
         os.replace(tmp, path)
     finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+        tmp.unlink(missing_ok=True)
     return path

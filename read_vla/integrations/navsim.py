@@ -32,7 +32,6 @@ from __future__ import annotations
 import io
 import os
 import pickle
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from read_vla.conventions import COMMANDS, NUM_POSES, POSE_DT
+from read_vla.files import temporary_path
 
 TRAJECTORY_CLASS = ("navsim.common.dataclasses", "Trajectory")
 SAMPLING_CLASS = ("nuplan.planning.simulation.trajectory.trajectory_sampling", "TrajectorySampling")
@@ -321,14 +321,13 @@ def write_submission(
     buffer = io.BytesIO()
     _SubmissionPickler(buffer, protocol=4).dump(data)
     path.parent.mkdir(parents=True, exist_ok=True)
-    handle, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    tmp = temporary_path(f".{path.name}.", path.parent)
     try:
-        with os.fdopen(handle, "wb") as file:
+        with open(tmp, "wb") as file:
             file.write(buffer.getvalue())
         os.replace(tmp, path)
     finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+        tmp.unlink(missing_ok=True)
     return path
 
 

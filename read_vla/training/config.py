@@ -217,7 +217,7 @@ class CheckpointConfig:
 
 @dataclass
 class EvalConfig:
-    """Open-loop evaluation against cheap baselines."""
+    """Evaluation against cheap baselines: open-loop metrics and NAVSIM's PDM score."""
 
     every_steps: int = 0  # optimizer steps between validation runs (0: none during training)
     num_scenes: int | None = 64  # validation scenes per periodic run (null: the whole split)
@@ -228,9 +228,16 @@ class EvalConfig:
     input_checks: bool = True  # final evaluation: image/command sensitivity and field quality too
     input_check_scenes: int | None = None  # scenes of those checks (null: the test scenes)
     field_border: int = 4  # field quality: cells this far from the grid's edge count as interior
+    pdm: bool = True  # also score NAVSIM's PDM score and its sub-scores (read_vla.eval.pdm)
+    pdm_version: str = "v1"  # v1: PDMS; v2: EPDMS
+    pdm_num_proc: int = 1  # processes of the PDM scorer
 
     def __post_init__(self) -> None:
         _require(self.every_steps >= 0, "eval.every_steps", f"must be >= 0, got {self.every_steps}")
+        _require(
+            self.pdm_version in ("v1", "v2"), "eval.pdm_version", f"must be v1 or v2, got {self.pdm_version!r}"
+        )
+        _require(self.pdm_num_proc >= 1, "eval.pdm_num_proc", f"must be >= 1, got {self.pdm_num_proc}")
         _require(
             self.input_check_scenes is None or self.input_check_scenes >= 2,
             "eval.input_check_scenes",

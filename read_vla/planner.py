@@ -10,16 +10,22 @@ Sec. 3.4 on the learned field::
     plan.field.query(...)  # the scene's continuous risk field
 
 One forward pass of the backbone serves a whole batch; nothing is generated as text.
+
+The chosen trajectory is made physical before it is returned (``settle_trajectory``): a
+plan that slows down stops instead of creeping backwards, and a pose that barely moves
+keeps the heading of the pose before it (a heading follows motion only when there is
+motion). ``Plan.extra["predicted"]`` keeps the model's own poses.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import torch
 
-from read_vla.conventions import normalize_command
+from read_vla.conventions import POSE_DT, normalize_command
 from read_vla.field import GaussianRiskField
 from read_vla.model import ReadVLAForPlanning
 
@@ -38,9 +44,11 @@ class Plan:
         risk: ``(K,)`` the field at pose ``k`` of ``trajectory``, slice ``k``.
         refined: whether refinement ran on the trajectory (asked for, and its mean risk
             was above the threshold ``rho``).
-        initial_trajectory: ``(K, 3)`` the best-scored proposal before refinement.
+        initial_trajectory: ``(K, 3)`` the best-scored proposal before refinement (settled).
         times: ``(K,)`` seconds of the poses.
         command, velocity, acceleration, instruction: the inputs, as understood.
+        extra: ``predicted`` ``(K, 3)`` the best proposal exactly as the model gave it, and
+            ``settled`` whether ``settle_trajectory`` changed it.
     """
 
     trajectory: torch.Tensor
@@ -82,6 +90,66 @@ class Plan:
         }
 
 
+STANDSTILL_SPEED = 0.5  # m/s: slower steps give no direction of motion (pose noise, a stopping car)
+
+
+def settle_trajectory(
+    trajectory: torch.Tensor,
+    standstill_speed: float = STANDSTILL_SPEED,
+    allow_reverse: bool = False,
+    dt: float = POSE_DT,
+) -> torch.Tensor:
+    """``(..., K, 3)`` poses made physical: no backward creep, no turning on the spot.
+
+    Walking from the ego origin (heading 0), a step that goes backwards along the heading
+    of the pose it starts from is replaced by standing still (unless ``allow_reverse``), and
+    a step slower than ``standstill_speed`` keeps the previous heading. Steps faster than
+    that, forwards, are returned as they are.
+    """
+    poses = trajectory.detach().clone()
+    flat = poses.reshape(-1, poses.shape[-2], 3)
+    for row in flat:
+        x, y, heading = 0.0, 0.0, 0.0
+        for k in range(row.shape[0]):
+            dx, dy = float(row[k, 0]) - x, float(row[k, 1]) - y
+            along = dx * math.cos(heading) + dy * math.sin(heading)
+            if along < 0.0 and not allow_reverse:
+                row[k, 0], row[k, 1] = x, y  # stop rather than drive backwards
+                dx = dy = 0.0
+            if math.hypot(dx, dy) < standstill_speed * dt:
+                row[k, 2] = heading  # no motion, no new direction
+            x, y, heading = float(row[k, 0]), float(row[k, 1]), float(row[k, 2])
+    return poses
+
+
+def check_device(device) -> torch.device:
+    """``device`` as a ``torch.device`` that exists on this machine.
+
+    Raises:
+        ValueError: for a malformed name, or an accelerator this machine does not have.
+    """
+    try:
+        device = torch.device(device)
+    except (RuntimeError, TypeError) as error:
+        raise ValueError(
+            f"device {device!r} is not a torch device ({error}); use cpu, cuda or cuda:N"
+        ) from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(
+                f"device {str(device)!r}: this machine has no usable CUDA GPU (torch.cuda.is_available() is "
+                "False); use --device cpu"
+            )
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ValueError(
+                f"device {str(device)!r}: this machine has {torch.cuda.device_count()} CUDA GPU(s); "
+                "use cuda:0 .. cuda:N-1"
+            )
+    if device.type == "mps" and not torch.backends.mps.is_available():
+        raise ValueError(f"device {str(device)!r}: MPS is not available on this machine; use --device cpu")
+    return device
+
+
 def _pair(value, name: str) -> tuple[float, float]:
     """A scalar (forward component) or an ``(x, y)`` pair as two finite floats."""
     tensor = torch.as_tensor(value, dtype=torch.float64).flatten()
@@ -102,6 +170,8 @@ class Planner:
         refine_config: ``read_vla.refine.RefineConfig`` for ``refine=True``; default its defaults.
         min_pixels, max_pixels: image budget of the collator; ``None`` keeps the processor's
             own, as training does unless told otherwise.
+        standstill_speed: m/s below which a step keeps the previous heading (``settle_trajectory``).
+        allow_reverse: keep backward steps instead of stopping (a planner trained to reverse).
     """
 
     def __init__(
@@ -111,6 +181,8 @@ class Planner:
         refine_config=None,
         min_pixels: int | None = None,
         max_pixels: int | None = None,
+        standstill_speed: float = STANDSTILL_SPEED,
+        allow_reverse: bool = False,
     ) -> None:
         from read_vla.data.collator import ReadVLACollator
 
@@ -122,6 +194,10 @@ class Planner:
         self.model = model.eval()
         self.processor = processor
         self.refine_config = refine_config
+        if not (math.isfinite(standstill_speed) and standstill_speed >= 0):
+            raise ValueError(f"standstill_speed must be a finite speed >= 0 in m/s, got {standstill_speed!r}")
+        self.standstill_speed = float(standstill_speed)
+        self.allow_reverse = bool(allow_reverse)
         config = model.config
         # Left padding puts the last trajectory query at the end of every row.
         self.collator = ReadVLACollator(
@@ -151,11 +227,13 @@ class Planner:
 
         Args:
             directory: the checkpoint directory.
-            device: where to run (e.g. ``"cuda"``); default CPU.
+            device: where to run (e.g. ``"cuda"``); default CPU. A device this machine does
+                not have is a ``ValueError``, before anything is loaded.
             base_model_name_or_path: where the base model of an adapter checkpoint lives.
             trust_remote_code: passed to transformers; Qwen3-VL never needs it.
             refine_config, min_pixels, max_pixels: as for ``Planner``.
         """
+        device = None if device is None else check_device(device)
         model = ReadVLAForPlanning.from_pretrained(
             directory, base_model_name_or_path=base_model_name_or_path, trust_remote_code=trust_remote_code
         )
@@ -243,14 +321,15 @@ class Planner:
         with torch.no_grad():
             output = self.model(**batch)
         field_all = self.model.risk_field(output)
-        chosen = output.trajectory.float()  # (B, K, 3)
+        predicted = output.trajectory.float()  # (B, K, 3)
+        chosen = self._settle(predicted)
         refined = torch.zeros(n, dtype=torch.bool, device=device)
         final = chosen
         if refine:
             from read_vla.refine import RefineConfig, refine_trajectories
 
             result = refine_trajectories(chosen, field_all, self.refine_config or RefineConfig())
-            final = result.trajectories.to(chosen)
+            final = self._settle(result.trajectories.to(chosen))
             refined = result.refined.to(device)
         with torch.no_grad():
             risk = field_all.query_trajectory(final)  # (B, K)
@@ -273,6 +352,13 @@ class Planner:
                     velocity=row["velocity"],
                     acceleration=row["acceleration"],
                     instruction=row["instruction"],
+                    extra={
+                        "predicted": predicted[b].cpu(),
+                        "settled": not torch.equal(predicted[b], chosen[b]),
+                    },
                 )
             )
         return plans
+
+    def _settle(self, trajectories: torch.Tensor) -> torch.Tensor:
+        return settle_trajectory(trajectories, self.standstill_speed, self.allow_reverse).to(trajectories)

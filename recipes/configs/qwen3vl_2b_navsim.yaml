@@ -2,6 +2,13 @@
 # NAVSIM with the front camera image, the navigation command as text, Nr = 80 risk
 # latents and M = 6 trajectory queries, for 20 epochs on eight GPUs.
 #
+# Data (README, "NAVSIM"): navtrain with 2% of its logs held out for validation, navtest as
+# the test split, joined into data.path (train / validation / test splits):
+#   python data_prep/build_navsim.py --split trainval --tokens $NAVSIM_DEVKIT_ROOT/navsim/planning/script/config/common/train_test_split/scene_filter/navtrain.yaml \
+#       --val-fraction 0.02 --num-proc 16 --out outputs/data/navsim_navtrain
+#   python data_prep/build_navsim.py --split test --tokens .../scene_filter/navtest.yaml --num-proc 16 --out outputs/data/navsim_navtest
+#   python data_prep/build_navsim.py --merge outputs/data/navsim_navtrain outputs/data/navsim_navtest --out outputs/data/navsim
+#
 #   accelerate launch --config_file recipes/accelerate/multi_gpu.yaml recipes/train_vla.py \
 #       --config recipes/configs/qwen3vl_2b_navsim.yaml --set data.path=/data/navsim_scenes
 #
@@ -16,14 +23,14 @@
 preset: qwen3vl_2b_navsim
 seed: 0
 data:
-  path: outputs/data/navsim             # a folder written by data_prep/build_navsim.py
+  path: outputs/data/navsim             # build_navsim.py --merge of navtrain (train, validation) and navtest (test)
   build_synthetic: false
   train_split: train
   eval_split: validation
   test_split: test
   num_workers: 8                       # image decoding and rasterising per GPU
   min_pixels: 65536                    # 64 image tokens at least
-  max_pixels: 147456                   # 512 x 288: 144 image tokens for the front camera
+  max_pixels: 147456                   # 512 x 288 (build_navsim's --image-size): 144 image tokens for the front camera
 model:
   base: Qwen/Qwen3-VL-2B-Instruct
   build_tiny_base: false

@@ -303,29 +303,34 @@ class NuPlanMap:
             if downstream in self.lane_index:
                 self.elements[connector].successors.append(self.lane_index[downstream])
                 self.elements[self.lane_index[downstream]].predecessors.append(connector)
-        self.num_reversed = sum(self._orient(element) for element in self.elements)
+        self.num_reversed = self._orient()
 
-    def _orient(self, element: LaneElement) -> bool:
-        """Reverse a centreline stored against the direction of travel; True when it was.
+    def _orient(self) -> int:
+        """Reverse centrelines stored against the direction of travel; returns how many were.
 
-        The direction is read from the lane graph: the end of a centreline lies at its
-        successors' polygons, its start at its predecessors' (nuPlan's baseline paths already
-        run this way; this guards against a map that does not).
+        The direction is read from the lane graph: a centreline ends at its successors'
+        polygons and starts at its predecessors' (nuPlan's baseline paths already run this
+        way; this guards against a map that does not). Vectorised over every graph edge.
         """
-        start, end = element.centerline[0], element.centerline[-1]
-        score = 0.0
-        for index in element.successors:
-            score += _distance(self.elements[index].polygon, start) - _distance(
-                self.elements[index].polygon, end
-            )
-        for index in element.predecessors:
-            score += _distance(self.elements[index].polygon, end) - _distance(
-                self.elements[index].polygon, start
-            )
-        if score < -_FLIP_EVIDENCE:
-            element.centerline = element.centerline[::-1].copy()
-            return True
-        return False
+        import shapely
+
+        links = [(i, j, 1.0) for i, e in enumerate(self.elements) for j in e.successors]
+        links += [(i, j, -1.0) for i, e in enumerate(self.elements) for j in e.predecessors]
+        if not links:
+            return 0
+        polygons = np.array(
+            [shapely.Polygon(e.polygon) if len(e.polygon) >= 3 else shapely.Polygon() for e in self.elements]
+        )
+        owner, neighbour, sign = (np.array(column) for column in zip(*links))
+        starts = shapely.points(np.array([self.elements[i].centerline[0] for i in owner]))
+        ends = shapely.points(np.array([self.elements[i].centerline[-1] for i in owner]))
+        gap = shapely.distance(polygons[neighbour], starts) - shapely.distance(polygons[neighbour], ends)
+        gap = np.where(np.isfinite(gap), gap, 0.0)  # an empty polygon says nothing
+        score = np.bincount(owner, weights=sign * gap, minlength=len(self.elements))
+        flipped = np.flatnonzero(score < -_FLIP_EVIDENCE)
+        for index in flipped:
+            self.elements[index].centerline = self.elements[index].centerline[::-1].copy()
+        return len(flipped)
 
     # ------------------------------------------------------------------ queries
     @staticmethod
@@ -380,15 +385,6 @@ def _speed(value) -> float:
     except (TypeError, ValueError):
         return 0.0
     return value if math.isfinite(value) and value > 0 else 0.0
-
-
-def _distance(polygon: np.ndarray, point: np.ndarray) -> float:
-    """Distance from ``point`` to the vertices-and-edges of an open ring (0 inside is not needed)."""
-    a = polygon
-    b = np.roll(polygon, -1, axis=0)
-    ab = b - a
-    t = np.clip(((point - a) * ab).sum(axis=1) / np.maximum((ab * ab).sum(axis=1), 1e-12), 0.0, 1.0)
-    return float(np.min(np.linalg.norm(a + t[:, None] * ab - point, axis=1)))
 
 
 _MAPS: dict[tuple[str, str], NuPlanMap] = {}

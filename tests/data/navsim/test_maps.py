@@ -51,6 +51,18 @@ def test_centrelines_run_in_the_direction_of_travel(nuplan_map):
         assert np.linalg.norm(connector.centerline[-1] - downstream.centerline[0]) < 0.5
 
 
+def test_a_centreline_stored_backwards_is_turned_around():
+    _require_sample()
+    nuplan_map = NuPlanMap(SAMPLE / "maps", LOCATION)  # its own copy: this test edits it
+    lane = nuplan_map.elements[nuplan_map.lane_index[APPROACH_LANE]]
+    connector = nuplan_map.elements[nuplan_map.connector_index[LEFT_TURN]]
+    right = [lane.centerline.copy(), connector.centerline.copy()]
+    lane.centerline, connector.centerline = lane.centerline[::-1], connector.centerline[::-1]
+    assert nuplan_map._orient() == 2
+    np.testing.assert_array_equal(lane.centerline, right[0])
+    np.testing.assert_array_equal(connector.centerline, right[1])
+
+
 def test_red_lights_are_the_red_connectors_polygons(nuplan_map):
     red, green = LEFT_TURN, 30010  # both leave lane 20013 and share its stop polygon
     frame = _frame_on(

@@ -158,3 +158,29 @@ def test_front_camera_is_resized(built, expected):
         np.mean(expected["frames"][next(iter(expected["frames"]))]["cameras"]["CAM_F0"]["image_mean_rgb"]),
         abs=6,
     )
+
+
+def test_every_navsim_class_maps_to_an_agent_type(sample):
+    from read_vla.data.navsim import NavsimDataError
+    from read_vla.data.navsim.agents import NAVSIM_AGENT_TYPES, scene_agents
+    from read_vla.data.schema import DYNAMIC_AGENT_TYPES
+
+    from .conftest import read_frames
+
+    frames = read_frames(sample)
+    classes = list(NAVSIM_AGENT_TYPES)
+    for frame in frames[5:14]:
+        anns = frame["anns"]
+        count = len(anns["gt_boxes"])
+        anns["gt_names"] = np.array([classes[(i + 3) % len(classes)] for i in range(count)])
+        anns["gt_velocity_3d"] = np.tile([3.0, 4.0, 0.0], (count, 1))
+    agents = scene_agents(frames, 5)
+    for kind, velocity in zip(agents["type"], agents["velocity"]):
+        moving = kind in DYNAMIC_AGENT_TYPES
+        assert kind in NAVSIM_AGENT_TYPES.values()
+        assert np.linalg.norm(velocity) == (
+            pytest.approx(5.0, abs=0.05) if moving else 0.0
+        )  # static objects: 0
+    frames[6]["anns"]["gt_names"][0] = "unicycle"
+    with pytest.raises(NavsimDataError, match="unknown object class.*'unicycle'"):
+        scene_agents(frames, 5, file="log.pkl")

@@ -88,7 +88,7 @@ def idm_proposals(
     paths = [pdm_map.centerline] + [pdm_map.centerline.offset(d) for d in idm.lateral_offsets]
     limit = starting_speed_limit(pdm_map, vehicle)
     fractions = np.asarray(idm.speed_limit_fractions)
-    target = fractions * (limit if limit is not None else idm.fallback_target_velocity)
+    target = np.maximum(fractions * (limit if limit is not None else idm.fallback_target_velocity), 1e-6)
     F = len(fractions)
     dt = C.INTERVAL
     all_poses = []
@@ -143,9 +143,8 @@ def idm_proposals(
                 + speed * (speed - lead[:, 1]) / (2 * np.sqrt(idm.accel_max * idm.decel_max))
             )
             s_alpha = np.maximum(lead[:, 0] - progress - lead[:, 2], idm.min_gap_to_lead_agent)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                accel = idm.accel_max * (1 - (speed / target) ** 10 - (s_star / s_alpha) ** 2)
-            accel = np.clip(np.nan_to_num(accel, nan=-idm.decel_max), -idm.decel_max, idm.accel_max)
+            accel = idm.accel_max * (1 - (speed / target) ** 10 - (s_star / s_alpha) ** 2)
+            accel = np.clip(accel, -idm.decel_max, idm.accel_max)
             progress = progress + dt * speed
             speed = speed + dt * accel
             poses[:, t] = path.interpolate(progress)

@@ -169,17 +169,26 @@ def _lateral_lqr(
 ) -> np.ndarray:
     """Steering rate ``(n,)`` minimising the lateral state error H steps ahead (batch_lqr.py)."""
     n, H = velocity.shape
-    # The step matrix [[1, v dt, 0], [0, 1, v dt / L], [0, 0, 1]] is applied as scalar
-    # recurrences: ``error`` is the zero-input state after H steps (A x0 + g), ``b`` is B.
-    e0, e1, e2 = lateral[:, 0].copy(), lateral[:, 1].copy(), lateral[:, 2].copy()
-    b0, b1, b2 = np.zeros(n), np.zeros(n), np.zeros(n)
-    for k in range(H):
-        vdt = velocity[:, k] * dt
-        e0, e1 = e0 + vdt * e1, e1 + vdt / wheel_base * e2 - vdt * curvature[:, k]
-        b0, b1 = b0 + vdt * b1, b1 + vdt / wheel_base * b2
-        b2 = b2 + dt
-    error = np.stack([e0, e1, e2], axis=-1)
-    B = np.stack([b0, b1, b2], axis=-1)
+    # The step matrix [[1, v dt, 0], [0, 1, v dt / L], [0, 0, 1]] has closed-form products:
+    # ``error`` is the zero-input lateral state after H steps (A x0 + g), ``B`` the input column.
+    vdt = velocity * dt  # (n, H)
+    before = np.concatenate([np.zeros((n, 1)), np.cumsum(vdt, axis=1)[:, :-1]], axis=1)  # sum_{j<k}
+    turned = np.concatenate([np.zeros((n, 1)), np.cumsum(vdt * curvature, axis=1)[:, :-1]], axis=1)
+    e0, e1, e2 = lateral[:, 0], lateral[:, 1], lateral[:, 2]
+    heading_k = e1[:, None] + e2[:, None] / wheel_base * before - turned  # e1 before step k
+    error = np.stack(
+        [
+            e0 + (vdt * heading_k).sum(axis=1),
+            e1 + e2 / wheel_base * vdt.sum(axis=1) - (vdt * curvature).sum(axis=1),
+            e2,
+        ],
+        axis=-1,
+    )
+    steps = dt * np.arange(H)  # b2 before step k
+    b1_k = np.concatenate([np.zeros((n, 1)), np.cumsum(vdt * steps / wheel_base, axis=1)[:, :-1]], axis=1)
+    B = np.stack(
+        [(vdt * b1_k).sum(axis=1), (vdt * steps / wheel_base).sum(axis=1), np.full(n, H * dt)], axis=-1
+    )
     error[:, 1:] = np.arctan2(np.sin(error[:, 1:]), np.cos(error[:, 1:]))
     q = np.asarray(tracker.q_lateral)
     bq = B * q  # (n, 3): B^T Q with diagonal Q

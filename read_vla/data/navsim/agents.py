@@ -21,8 +21,8 @@ from __future__ import annotations
 import numpy as np
 
 from read_vla.conventions import NUM_POSES
-from read_vla.data.records import wrap_angle
 from read_vla.data.schema import AGENT_TYPES, DYNAMIC_AGENT_TYPES, NUM_AGENT_SLICES
+from read_vla.geometry import wrap_angle
 
 from .pickles import NavsimDataError
 from .scenes import global_ego_pose, to_ego_frame, to_global_points

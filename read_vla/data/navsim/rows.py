@@ -144,15 +144,12 @@ def scene_map(map_: NuPlanMap, frame: dict, options: RowOptions, grid: FieldGrid
     intersections = []
     for index in map_.near_polygons("intersections", x, y, radius):
         intersections.extend(_ego_polygons(map_.drivable_parts("intersections", index), origin))
-    red_lights = []
+    red_lights = []  # every red connector of the frame, near or not: a scorer checks whichever the ego enters
     for light in frame.get("traffic_lights") or ():
         connector, is_red = light
         polygon = map_.connector_polygon(int(connector))
-        if not bool(is_red) or polygon is None or len(polygon) < 3:
-            continue
-        if not _overlaps_square(polygon, x, y, radius):
-            continue
-        red_lights.append(to_ego_points(origin, polygon).astype(np.float32))
+        if bool(is_red) and polygon is not None and len(polygon) >= 3:
+            red_lights.append(to_ego_points(origin, polygon).astype(np.float32))
     centres = grid.cell_centers(dtype=torch.float64).numpy().reshape(-1, 2)  # the rasteriser's cell centres
     non_drivable = ~map_.drivable_mask(to_global_points(origin, centres))
     line = route_centerline(map_, origin, route, behind=options.route_behind, ahead=options.route_ahead)
@@ -166,14 +163,16 @@ def scene_map(map_: NuPlanMap, frame: dict, options: RowOptions, grid: FieldGrid
     }
 
 
-def _overlaps_square(polygon: np.ndarray, x: float, y: float, radius: float) -> bool:
-    import shapely
-
-    return bool(
-        shapely.intersects(
-            shapely.Polygon(polygon), shapely.box(x - radius, y - radius, x + radius, y + radius)
-        )
-    )
+def _scene_map_checked(map_, frame, options, grid, log_file, token) -> dict:
+    try:
+        return scene_map(map_, frame, options, grid)
+    except (KeyError, TypeError, ValueError) as error:  # a malformed roadblock_ids or traffic_lights entry
+        raise NavsimDataError(
+            log_file,
+            f"bad route or traffic-light fields ({type(error).__name__}: {error})",
+            token=token,
+            kind="frame",
+        ) from None
 
 
 def complete_row(row: dict) -> dict:
@@ -263,7 +262,7 @@ def scene_row(
         "ego_acceleration": dynamic[2:4].astype(np.float32),
         "trajectory": to_ego_frame(origin, future).astype(np.float32),
         "agents": scene_agents(frames, current, log_file),
-        **scene_map(map_, frame, options, grid),
+        **_scene_map_checked(map_, frame, options, grid, log_file, token),
         "ego_history": (
             to_ego_frame(origin, history) if history is not None else np.zeros((NUM_HISTORY, 3))
         ).astype(np.float32),

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from read_vla.conventions import NUM_POSES
-from read_vla.data.records import wrap_angle
+from read_vla.geometry import wrap_angle
 
 from .pickles import NavsimDataError
 

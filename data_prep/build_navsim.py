@@ -60,22 +60,32 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument(
         "--data-root",
         default=env_data,
-        help=f"OPENSCENE_DATA_ROOT: holds navsim_logs/ and sensor_blobs/ (default: $OPENSCENE_DATA_ROOT = {env_data})",
+        metavar="ROOT",
+        help=f"OPENSCENE_DATA_ROOT: holds navsim_logs/ and sensor_blobs/ (default: $OPENSCENE_DATA_ROOT = {env_data or 'unset'})",
     )
-    parser.add_argument("--split", help="log split, e.g. trainval, test, mini (required unless --merge)")
+    parser.add_argument(
+        "--split", metavar="SPLIT", help="log split, e.g. trainval, test, mini (required unless --merge)"
+    )
     parser.add_argument(
         "--maps-root",
         default=env_maps,
-        help=f"NUPLAN_MAPS_ROOT: the nuPlan maps (default: $NUPLAN_MAPS_ROOT = {env_maps})",
+        metavar="MAPS",
+        help=f"NUPLAN_MAPS_ROOT: the nuPlan maps (default: $NUPLAN_MAPS_ROOT = {env_maps or 'unset'})",
     )
-    parser.add_argument("--out", required=True, help="output dataset folder")
+    parser.add_argument("--out", required=True, metavar="DIR", help="output dataset folder")
     parser.add_argument(
-        "--num-history", type=int, help="history frames incl. the current one (default: 4, or the YAML's)"
+        "--num-history",
+        type=int,
+        metavar="N",
+        help="history frames incl. the current one (default: 4, or the YAML's)",
     )
-    parser.add_argument("--num-future", type=int, help="future frames, >= 8 (default: 8, or the YAML's)")
+    parser.add_argument(
+        "--num-future", type=int, metavar="N", help="future frames, >= 8 (default: 8, or the YAML's)"
+    )
     parser.add_argument(
         "--frame-interval",
         type=_frame_interval,
+        metavar="N",
         help="frames between scene starts; none = non-overlapping (default: 1, or the YAML's)",
     )
     parser.add_argument(
@@ -86,11 +96,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     parser.add_argument(
         "--tokens",
+        metavar="FILE",
         help="token list (text, one per line, or JSON) or NAVSIM scene-filter YAML (default: none, all scenes)",
     )
-    parser.add_argument("--num-proc", type=int, default=1, help="worker processes, over logs (default: 1)")
     parser.add_argument(
-        "--shard", help="I/N: build logs I, I+N, ... into OUT/shard-I-of-N (default: all logs)"
+        "--num-proc", type=int, default=1, metavar="N", help="worker processes, over logs (default: 1)"
+    )
+    parser.add_argument(
+        "--shard", metavar="I/N", help="I/N: build logs I, I+N, ... into OUT/shard-I-of-N (default: all logs)"
     )
     parser.add_argument(
         "--skip-invalid",

@@ -307,27 +307,38 @@ def field_pass(dataset, source, runs: dict, refine, batch_size: int, progress: b
                 model_plans.append(chunk.trajectories)
                 proposals.append(chunk.proposals)
                 model_seconds += chunk.seconds
+            chunk_plans = {}
             for name, run in runs.items():
                 plans = chunk.trajectories if run.trajectories is None else run.trajectories[indices]
+                chunk_plans[name] = plans
                 risk = _risk(chunk.field, plans)
                 terminal[name][indices], mean[name][indices] = risk[:, -1], risk.mean(axis=1)
-                if refine is None:
-                    continue
+            if refine is not None:
+                # Every planner's trajectory of a scene is one candidate of one batched
+                # refinement (B, P, K, 3): each is optimised on its own, as one at a time would.
+                # float64 in: trajectories left alone come back bit for bit.
+                stacked = np.stack([chunk_plans[name] for name in runs], axis=1)
                 started = time.perf_counter()
                 result = refine_trajectories(
-                    # float64 in: trajectories left alone come back bit for bit
-                    torch.as_tensor(plans, dtype=torch.float64, device=chunk.field.weight.device),
+                    torch.as_tensor(stacked, dtype=torch.float64, device=chunk.field.weight.device),
                     chunk.field,
                     refine,
                 )
-                refine_seconds[name] += time.perf_counter() - started
-                after = result.trajectories.detach().double().cpu().numpy()
-                if refined_traj[name] is None:
-                    refined_traj[name] = np.zeros((N, *after.shape[1:]))
-                refined_traj[name][indices] = after
-                refined_flags[name][indices] = result.refined.cpu().numpy()
-                risk = _risk(chunk.field, after)
-                refined_terminal[name][indices], refined_mean[name][indices] = risk[:, -1], risk.mean(axis=1)
+                seconds = time.perf_counter() - started
+                after_all = result.trajectories.detach().double().cpu().numpy()  # (B, P, K, 3)
+                flags = result.refined.cpu().numpy()  # (B, P)
+                for p, name in enumerate(runs):
+                    refine_seconds[name] += seconds / len(runs)  # shared equally
+                    after = after_all[:, p]
+                    if refined_traj[name] is None:
+                        refined_traj[name] = np.zeros((N, *after.shape[1:]))
+                    refined_traj[name][indices] = after
+                    refined_flags[name][indices] = flags[:, p]
+                    risk = _risk(chunk.field, after)
+                    refined_terminal[name][indices], refined_mean[name][indices] = (
+                        risk[:, -1],
+                        risk.mean(axis=1),
+                    )
             bar.update(len(indices))
     if model_plans and "model" in runs:
         runs["model"].trajectories = np.concatenate(model_plans).astype(np.float64)

@@ -10,8 +10,9 @@ rendering is not timed), then on the same rows and in the same run times
 2. ``score_dataset`` (NAVSIM's PDM score: PDM-Closed, LQR + bicycle simulation of the plan,
    the human filter, every sub-score) on the same plans, per version,
 
-and prints scenes per second per process for each, the ratio of the PDM score's rate to the
-open-loop scorer's, and the mean score and sub-scores of the expert (a sanity row: the
+and prints scenes per second per process for each (from the process's CPU time, so a busy
+machine does not distort it, and from the wall clock), the ratio of the PDM score's rate to
+the open-loop scorer's, and the mean score and sub-scores of the expert (a sanity row: the
 logged expert should score high) and of constant velocity.
 """
 
@@ -62,14 +63,15 @@ def main() -> None:
     open_loop_rate = len(plans) * len(scenes) / (time.perf_counter() - start)
     print(f"\nopen-loop scorer (baseline): {open_loop_rate:,.0f} scenes/s on one process")
 
-    print("\n| scorer | planner | scenes/s per process | vs open loop | score | sub-scores |")
-    print("| --- | --- | ---: | ---: | ---: | --- |")
+    print("\n| scorer | planner | scenes/s per process (CPU) | wall | vs open loop | score | sub-scores |")
+    print("| --- | --- | ---: | ---: | ---: | ---: | --- |")
     for version in args.versions.split(","):
         for name, trajectories in plans.items():
-            start = time.perf_counter()
+            cpu, wall = time.process_time(), time.perf_counter()
             table = score_dataset(trajectories, rows, version=version, num_proc=args.num_proc, progress=False)
-            seconds = time.perf_counter() - start
-            rate = len(rows) / seconds / max(1, args.num_proc)
+            wall_rate = len(rows) / (time.perf_counter() - wall) / max(1, args.num_proc)
+            # With workers the parent's CPU time misses theirs: fall back to the wall clock.
+            rate = len(rows) / (time.process_time() - cpu) if args.num_proc == 1 else wall_rate
             means = table.means()
             subs = ", ".join(
                 f"{k} {v:.3f}"
@@ -85,7 +87,7 @@ def main() -> None:
             )
             label = "PDMS" if version == "v1" else "EPDMS"
             print(
-                f"| {label} ({version}) | {name} | {rate:.1f} | {rate / open_loop_rate:.4f} | "
+                f"| {label} ({version}) | {name} | {rate:.1f} | {wall_rate:.1f} | {rate / open_loop_rate:.4f} | "
                 f"{means['score']:.3f} | {subs} |"
             )
 

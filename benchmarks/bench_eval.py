@@ -57,11 +57,15 @@ def main() -> None:
     plans.update(baseline_trajectories(["constant_velocity"], scenes))
 
     open_loop = OpenLoopScorer()
-    start = time.perf_counter()
+    cpu, wall = time.process_time(), time.perf_counter()
     for trajectories in plans.values():
         open_loop(trajectories, scenes)
-    open_loop_rate = len(plans) * len(scenes) / (time.perf_counter() - start)
-    print(f"\nopen-loop scorer (baseline): {open_loop_rate:,.0f} scenes/s on one process")
+    count = len(plans) * len(scenes)
+    open_loop_rate = count / (time.process_time() - cpu)
+    print(
+        f"\nopen-loop scorer (baseline): {open_loop_rate:,.0f} scenes/s per process (CPU time), "
+        f"{count / (time.perf_counter() - wall):,.0f} wall"
+    )
 
     print("\n| scorer | planner | scenes/s per process (CPU) | wall | vs open loop | score | sub-scores |")
     print("| --- | --- | ---: | ---: | ---: | ---: | --- |")

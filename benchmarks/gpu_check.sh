@@ -15,7 +15,8 @@
 #                     recipe's own AdamW do not need) and its hjson and pydantic. Versions are the
 #                     ones installed in this environment, the combination the tests ran.
 #   .gpu/qwen3_vl_2b_shape.json   Qwen3-VL-2B's config (no weights), from SHAPE_FILE.
-#   Under 64 MiB in all, so the folder can travel with the working tree.
+#   About 60 MiB, 53 of them pyarrow (datasets wants >= 24); where the GPU image's own pyarrow
+#   is new enough, WITHOUT=pyarrow leaves it out (WITHOUT: space-separated names to skip).
 #
 # run: installs .gpu/wheels (if present) into WORK_DIR/site with pip --no-index (nothing is
 # downloaded), puts it and the repository on PYTHONPATH (read_vla is not installed there),
@@ -61,6 +62,7 @@ prepare() {
         annotated-types typing-inspection typing-extensions deepspeed; do
         v="$("$python" -c "import importlib.metadata as m; print(m.version('$name'))" 2>/dev/null)" ||
             die "$name is not installed here; pip install -e \".[deepspeed]\" first"
+        if [[ " ${WITHOUT:-} " == *" $name "* ]]; then continue; fi
         if [ "$name" = deepspeed ]; then deepspeed="deepspeed==$v"; else downloads+=("$name==$v"); fi
     done
     local exclude
@@ -81,9 +83,11 @@ prepare() {
         --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 \
         --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \
         "${downloads[@]}" || die "pip download failed (is PyPI reachable?)"
-    echo "building $deepspeed without compiled ops (DS_BUILD_OPS=0)"
-    DS_BUILD_OPS=0 "$python" -m pip wheel --quiet --no-deps --no-build-isolation \
-        --wheel-dir "$tmp/wheels" "$deepspeed" || die "building the $deepspeed wheel failed"
+    if [ -n "${deepspeed:-}" ]; then
+        echo "building $deepspeed without compiled ops (DS_BUILD_OPS=0)"
+        DS_BUILD_OPS=0 "$python" -m pip wheel --quiet --no-deps --no-build-isolation \
+            --wheel-dir "$tmp/wheels" "$deepspeed" || die "building the $deepspeed wheel failed"
+    fi
     cp "$shape" "$tmp/qwen3_vl_2b_shape.json"
     rm -rf "$REPO/.gpu"
     mv "$tmp" "$REPO/.gpu"

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -102,3 +104,49 @@ def test_missing_shape_file_is_one_clear_error(bench_gpu, tmp_path, capsys):
         bench_gpu.main(["--shape", "2b", "--device", "cpu", "--shape-file", str(tmp_path / "none.json")]) == 2
     )
     assert "no Qwen3-VL-2B shape file" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------- gpu_check.sh
+GPU_CHECK = BENCHMARKS / "gpu_check.sh"
+
+
+def _gpu_check(*args, env=None):
+    return subprocess.run(
+        ["bash", str(GPU_CHECK), *args],
+        capture_output=True,
+        text=True,
+        env={**os.environ, **(env or {})},
+        timeout=60,
+    )
+
+
+def test_gpu_check_without_a_mode_prints_its_usage():
+    done = _gpu_check()
+    assert done.returncode == 2
+    assert "gpu_check.sh prepare" in done.stdout and "gpu_check.sh run RESULTS_DIR" in done.stdout
+
+
+def test_gpu_check_never_overwrites_a_results_folder(tmp_path):
+    (tmp_path / "summary.txt").write_text("earlier run\n")
+    done = _gpu_check("run", str(tmp_path), env={"WORK_DIR": str(tmp_path / "work")})
+    assert done.returncode == 2 and "already holds a summary" in done.stderr
+    assert (tmp_path / "summary.txt").read_text() == "earlier run\n"
+    assert not (tmp_path / "work").exists()
+
+
+def test_gpu_check_rejects_an_unknown_part(tmp_path):
+    done = _gpu_check("run", str(tmp_path / "results"), env={"ONLY": "everything"})
+    assert done.returncode == 2 and "ONLY must be bench or runs" in done.stderr
+
+
+def test_gpu_check_reports_the_exception_that_stopped_a_run(tmp_path):
+    log = tmp_path / "run.log"
+    log.write_text(
+        "[rank0]: Traceback (most recent call last):\n"
+        "[rank0]: ValueError: When using DeepSpeed, pass a dataloader\n"
+        "torch.distributed.elastic.multiprocessing.errors.ChildFailedError:\n"
+        "recipes/train_vla.py FAILED\n"
+    )
+    script = f'source <(sed -n "/^why()/,/^}}/p" {GPU_CHECK}); why {log}'
+    done = subprocess.run(["bash", "-c", script], capture_output=True, text=True, timeout=30)
+    assert done.stdout.strip() == "ValueError: When using DeepSpeed, pass a dataloader"

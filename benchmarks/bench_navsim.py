@@ -1,6 +1,6 @@
 """NAVSIM builder speed: scenes per second on one core, including the front-image resize.
 
-    python benchmarks/bench_navsim.py [--sample ../shared/navsim_sample] [--rounds 5] [--baseline-scenes 6] [--builder-logs 8]
+    python benchmarks/bench_navsim.py [--sample tests/data/navsim/sample] [--rounds 5] [--baseline-scenes 6] [--builder-logs 8]
 
 Builds every scene of the sample log (4 history, 8 future frames, interval 1) in this
 process on one thread and prints, side by side:
@@ -38,7 +38,9 @@ LOG_NAME = "2021.07.21.09.37.03_veh-49_00471_00652"
 def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
-        "--sample", default=str(REPO.parent / "shared" / "navsim_sample"), help="the NAVSIM sample folder"
+        "--sample",
+        default=str(REPO / "tests" / "data" / "navsim" / "sample"),
+        help="the NAVSIM sample folder",
     )
     parser.add_argument("--rounds", type=int, default=5, help="passes over the log's scenes per measurement")
     parser.add_argument(

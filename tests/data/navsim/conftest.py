@@ -1,4 +1,11 @@
-"""The NAVSIM sample (real on-disk formats plus the official code's values), copied per test."""
+"""The NAVSIM sample (real on-disk formats plus the official code's values), copied per test.
+
+``sample/`` beside this file is the project's copy of the NAVSIM sample, trimmed to what the
+builder reads: the log pickle, its front-camera JPEGs, the Las Vegas GPKG map with the
+version file, ``expected.json`` (values computed by the official navsim and nuplan-devkit
+code) and its README (the format notes). ``READ_VLA_NAVSIM_SAMPLE`` points the tests at
+another copy, e.g. the full one with all eight cameras and the lidar.
+"""
 
 from __future__ import annotations
 
@@ -15,7 +22,7 @@ pytest.importorskip("pyogrio")
 pytest.importorskip("pyproj")
 
 REPO = Path(__file__).resolve().parents[3]
-SAMPLE = Path(os.environ.get("READ_VLA_NAVSIM_SAMPLE", REPO.parent / "shared" / "navsim_sample"))
+SAMPLE = Path(os.environ.get("READ_VLA_NAVSIM_SAMPLE", Path(__file__).resolve().parent / "sample"))
 LOG = "2021.07.21.09.37.03_veh-49_00471_00652"
 SECOND_LOG = "2021.07.22.10.00.00_veh-49_00001_00030"  # sorts after LOG
 LOCATION = "us-nv-las-vegas-strip"

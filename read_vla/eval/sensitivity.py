@@ -84,15 +84,21 @@ def image_sensitivity(
     Returns:
         ``{"num_scenes", "ade_own_image", "fde_own_image", "ade_shuffled_image",
         "fde_shuffled_image", "ade_ratio"}``; ``ade_ratio`` = shuffled / own (1 = the image
-        does not matter).
+        does not matter). The shuffled entries are NaN when the scenes hold fewer than two
+        distinct images.
     """
     experts = np.asarray(experts, dtype=np.float64)
     N = len(experts)
     indices = list(range(N))
-    shuffled = shuffled_image_indices(N, groups, seed)
     own = np.asarray(plan_with_images(indices, indices))
-    other = np.asarray(plan_with_images(indices, shuffled.tolist()))
     ade_own, fde_own = _errors(own, experts)
+    try:
+        shuffled = shuffled_image_indices(N, groups, seed)
+    except ValueError:
+        nan = float("nan")
+        return {"num_scenes": N, "ade_own_image": ade_own, "fde_own_image": fde_own,
+                "ade_shuffled_image": nan, "fde_shuffled_image": nan, "ade_ratio": nan}
+    other = np.asarray(plan_with_images(indices, shuffled.tolist()))
     ade_other, fde_other = _errors(other, experts)
     return {
         "num_scenes": N,

@@ -302,7 +302,12 @@ def test_synthetic_build_has_disjoint_reproducible_splits(tmp_path):
     from read_vla.data.schema import decode_row
     from read_vla.data.statistics import compute_statistics
 
-    report = build_synthetic(tmp_path / "a", 10, seed=3, val_fraction=0.2, test_fraction=0.2, progress=False)
+    from read_vla.data.synthetic import SyntheticConfig
+
+    single = SyntheticConfig(counterfactual_prob=0.0)  # one row per scene; groups are tested below
+    report = build_synthetic(
+        tmp_path / "a", 10, seed=3, val_fraction=0.2, test_fraction=0.2, config=single, progress=False
+    )
     assert report.split_sizes == {"train": 6, "validation": 2, "test": 2}
     splits, stats = load_scenes(tmp_path / "a")
     tokens = {name: list(ds["token"]) for name, ds in splits.items()}
@@ -319,10 +324,31 @@ def test_synthetic_build_has_disjoint_reproducible_splits(tmp_path):
     )
     assert stats == expected
     build_synthetic(
-        tmp_path / "b", 10, seed=3, val_fraction=0.2, test_fraction=0.2, num_proc=2, progress=False
+        tmp_path / "b", 10, seed=3, val_fraction=0.2, test_fraction=0.2, config=single, num_proc=2, progress=False
     )
     again, _ = load_scenes(tmp_path / "b")
     assert again["test"].to_dict() == splits["test"].to_dict()  # same seed, same bytes, any num_proc
+
+
+def test_synthetic_counterfactual_groups_stay_in_one_split(tmp_path):
+    from read_vla.data.builders import build_synthetic
+    from read_vla.data.synthetic import SyntheticConfig
+
+    junctions = SyntheticConfig(layout_weights=(0, 0, 0.5, 0.5), counterfactual_prob=1.0)
+    report = build_synthetic(
+        tmp_path / "g", 12, seed=1, val_fraction=0.25, test_fraction=0.25, config=junctions, progress=False
+    )
+    splits, _ = load_scenes(tmp_path / "g")
+    build = json.loads((tmp_path / "g" / "build.json").read_text())
+    assert build["scene_split_sizes"] == {"train": 6, "validation": 3, "test": 3}
+    assert report.split_sizes == {name: len(ds) for name, ds in splits.items()}
+    assert sum(report.split_sizes.values()) > 12 and sum(build["counterfactual_groups"].values()) >= 1
+    where = {}
+    for name, dataset in splits.items():
+        for group in dataset["group_id"]:
+            if group:
+                assert where.setdefault(group, name) == name  # never split across train and test
+    assert where
 
 
 def test_build_synthetic_script(tmp_path, capsys):

@@ -208,3 +208,57 @@ def test_image_size_follows_the_camera():
     assert image.size == (64, 32)
     pixels = np.asarray(image)
     assert pixels.std() > 5.0  # sky, road and objects, not one flat colour
+
+
+def _first_group(config: SyntheticConfig, seeds=range(40)):
+    from read_vla.data.synthetic import make_scene_group
+
+    for seed in seeds:
+        rows = make_scene_group(seed, config)
+        if len(rows) > 1:
+            return seed, rows
+    raise AssertionError("no counterfactual group in the seeds tried")
+
+
+def test_counterfactual_group_shares_the_scene_and_differs_in_command_and_expert():
+    config = SyntheticConfig(layout_weights=(0, 0, 0.5, 0.5), counterfactual_prob=1.0)
+    seed, rows = _first_group(config)
+    first = rows[0]
+    assert make_scene(seed, config)["token"] == first["token"] == f"synthetic-{seed}"
+    assert {row["group_id"] for row in rows} == {f"synthetic-{seed}"}
+    assert len({row["token"] for row in rows}) == len(rows)
+    assert len({row["command"] for row in rows}) == len(rows)  # one branch each, never "unknown"
+    for row in rows:
+        validate_row(row)
+        assert _png(row["image"]) == _png(first["image"])
+        for name in ("ego_velocity", "ego_acceleration", "ego_history", "non_drivable"):
+            np.testing.assert_array_equal(row[name], first[name])
+        np.testing.assert_array_equal(row["agents"]["boxes"], first["agents"]["boxes"])
+    ends = np.stack([row["trajectory"][-1] for row in rows])
+    assert np.linalg.norm(ends[1:, :2] - ends[0, :2], axis=1).min() > 0.1  # their own experts
+    for row in rows:  # each expert goes its command's way (or waits, at a red light)
+        heading = row["trajectory"][-1, 2]
+        if row["command"] == "turn left":
+            assert heading >= -1e-3
+        elif row["command"] == "turn right":
+            assert heading <= 1e-3
+
+
+def test_counterfactual_groups_are_off_when_asked():
+    from read_vla.data.synthetic import make_scene_group
+
+    config = SyntheticConfig(layout_weights=(0, 0, 0.5, 0.5), counterfactual_prob=0.0)
+    assert all(len(make_scene_group(seed, config)) == 1 for seed in range(12))
+    assert make_scene(0, config)["group_id"] == ""
+
+
+def test_near_junction_scenes_turn_within_the_horizon():
+    near = SyntheticConfig(layout_weights=(0, 0, 0.5, 0.5), near_junction_prob=1.0, counterfactual_prob=0.0)
+    far = SyntheticConfig(layout_weights=(0, 0, 0.5, 0.5), near_junction_prob=0.0, counterfactual_prob=0.0)
+
+    def turning_share(config):
+        rows = [make_scene(seed, config) for seed in range(30)]
+        turns = [r for r in rows if r["command"] in ("turn left", "turn right")]
+        return np.mean([abs(r["trajectory"][-1, 2]) > 0.3 for r in turns])
+
+    assert turning_share(near) > turning_share(far) + 0.2

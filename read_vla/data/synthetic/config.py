@@ -37,6 +37,9 @@ class SyntheticConfig:
     # Counterfactual samples: the same scene (image, ego state, traffic) once per branch
     # reachable from the ego's lane, each with its command and its own expert, sharing a group id.
     counterfactual_prob: float = 0.5  # share of intersection scenes emitted as a counterfactual group
+    # A branch joins the group only when its expert ends this far (m) from every other member's:
+    # branches not taken within the horizon (far from the junction, waiting at a red light) look alike.
+    counterfactual_separation: float = 1.0
     crosswalk_prob: float = 0.5  # zebra crossings at an intersection's mouths
     open_road_speed: tuple[float, float] = (11.0, 16.7)  # speed limits of straight and curved roads, m/s
     urban_speed: tuple[float, float] = (8.3, 13.9)  # speed limits at intersections, m/s
@@ -111,6 +114,10 @@ class SyntheticConfig:
             raise ValueError(
                 "SyntheticConfig.lead_prob + blocker_prob + crossing_pedestrian_prob must be <= 1 (a scene has "
                 f"at most one of these situations), got {situations:g}"
+            )
+        if not self.counterfactual_separation > 0:
+            raise ValueError(
+                f"SyntheticConfig.counterfactual_separation must be positive, got {self.counterfactual_separation}"
             )
         if self.command_distance <= 0 or self.command_lateral_threshold <= 0:
             raise ValueError(

@@ -227,18 +227,23 @@ def sample_world(rng: np.random.Generator, config: SyntheticConfig) -> World:
     agents, hazard = _prune(agents, hazard, route, s, road_map)
     world = World(road_map, driver, agents, s, v, a, red_light, crosswalks, hazard)
     if road_map.alternatives:
-        world.branches = _branches(world, stops, arrivals, times)
+        world.branches = _branches(world, stops, arrivals, times, config.counterfactual_separation)
     return world
 
 
-def _branches(world: World, stops: list[float], arrivals, times: np.ndarray):
+def _final_position(route: Path, s: np.ndarray) -> np.ndarray:
+    return route.at(s[-1:])[0][0]
+
+
+def _branches(world: World, stops: list[float], arrivals, times: np.ndarray, separation: float):
     """The expert on every other branch reachable from the ego's lane, with the same agents.
 
     Everything the expert follows on the shared approach lane (a stop line, a crossing on the
     approach, a lead vehicle until it has left the approach) constrains every branch; a left
     branch also yields to oncoming traffic arriving soon. A branch whose expert would touch an
     agent, or would have to brake harder than the chosen branch, is left out: the agents and
-    the image belong to the scene and cannot change per branch.
+    the image belong to the scene and cannot change per branch. So is a branch whose expert
+    ends within ``separation`` metres of another member's: not taken within the horizon.
     """
     road_map, driver = world.road_map, world.driver
     s_in = road_map.junction_span[0]
@@ -252,6 +257,7 @@ def _branches(world: World, stops: list[float], arrivals, times: np.ndarray):
             obstacle.rear = np.where(obstacle.rear > s_in + 5.0, math.inf, obstacle.rear)
             shared.append(obstacle)
     kept = []
+    ends = [_final_position(road_map.route, world.s)]
     for choice, alternative in road_map.alternatives.items():
         obstacles = list(shared)
         if choice == "left" and not world.red_light and any(t < 7.0 for _, t in arrivals):
@@ -265,6 +271,10 @@ def _branches(world: World, stops: list[float], arrivals, times: np.ndarray):
             boxes = np.stack([agent.boxes(times) for agent in world.agents])
             if boxes_overlap(boxes, _ego_boxes(alternative.route, s)[None], margin=0.1).any():
                 continue
+        end = _final_position(alternative.route, s)
+        if min(float(np.hypot(*(end - other))) for other in ends) < separation:
+            continue
+        ends.append(end)
         a = a.copy()
         a[0] = world.a[0]  # the measured acceleration is the scene's, whichever branch follows
         kept.append((alternative, s, v, a))

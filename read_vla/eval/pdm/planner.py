@@ -103,8 +103,8 @@ def idm_proposals(
     for path in paths:
         progress = np.full(F, float(path.project(np.zeros(2))))
         speed = np.full(F, float(start[C.VX]))
-        poses = np.zeros((F, num_steps + 1, 3))
-        poses[:, 0] = path.interpolate(progress)
+        travelled = np.zeros((F, num_steps + 1))  # IDM progress per step; poses follow at the end
+        travelled[:, 0] = progress
         corridor = _corridor(path, progress[0], abs(target.max()) * idm.trajectory_steps * dt, vehicle.width)
         shapely.prepare(corridor)
         # Objects in the corridor at every step, with their progress along the path.
@@ -125,7 +125,8 @@ def idm_proposals(
                 objects = (list(polygons[index, t]) if A else []) + zones
                 object_progress = np.concatenate([agent_progress[index, t] if A else [], zone_progress])
                 if objects:
-                    footprints = polygons_from_corners(box_corners(ego_box(poses[:, t - 1], vehicle)))  # (F,)
+                    previous = path.interpolate(travelled[:, t - 1])  # (F, 3)
+                    footprints = polygons_from_corners(box_corners(ego_box(previous, vehicle)))  # (F,)
                     distance = shapely.distance(footprints[:, None], np.array(objects, dtype=object)[None])
                     distance = np.where(object_progress[None] > progress[:, None], distance, np.inf)
                     nearest = np.argmin(distance, axis=1)
@@ -134,7 +135,7 @@ def idm_proposals(
                         lead[f] = (progress[f] + distance[f, j], 0.0, 0.0)
                         if j < len(index) and observation.dynamic[index[j]]:
                             a = index[j]
-                            relative = wrap_angle(observation.boxes[a, 0, 2] - poses[f, t - 1, 2])
+                            relative = wrap_angle(observation.boxes[a, 0, 2] - previous[f, 2])
                             lead[f, 1] = agent_speed[a] * np.cos(relative)
             # batch_idm_policy.py ``propagate``.
             s_star = (
@@ -147,8 +148,8 @@ def idm_proposals(
             accel = np.clip(accel, -idm.decel_max, idm.accel_max)
             progress = progress + dt * speed
             speed = speed + dt * accel
-            poses[:, t] = path.interpolate(progress)
-        all_poses.append(poses)
+            travelled[:, t] = progress
+        all_poses.append(path.interpolate(travelled))
     return np.concatenate(all_poses, axis=0)
 
 

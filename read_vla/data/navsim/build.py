@@ -89,7 +89,7 @@ def _init_worker(settings: dict) -> None:
     _WORKER.clear()
     _WORKER.update(settings)
     _WORKER["row_options"] = RowOptions(**settings["row_options"])
-    _WORKER["scene_filter"] = SceneFilter(**settings["scene_filter"])
+    _WORKER["scene_filter"] = SceneFilter(**settings["scene_filter"])  # token list back to a frozenset
 
 
 def _write_json(path: Path, data) -> None:

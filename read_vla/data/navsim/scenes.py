@@ -62,6 +62,10 @@ class SceneFilter:
     tokens: frozenset[str] | None = field(default=None, repr=False)  # only these scene tokens
 
     def __post_init__(self) -> None:
+        if self.tokens is not None and not isinstance(self.tokens, frozenset):
+            object.__setattr__(self, "tokens", frozenset(self.tokens))  # O(1) membership per frame
+        if self.log_names is not None and not isinstance(self.log_names, tuple):
+            object.__setattr__(self, "log_names", tuple(self.log_names))
         if not isinstance(self.num_history_frames, int) or self.num_history_frames < 1:
             raise ValueError(f"num_history_frames must be an integer >= 1, got {self.num_history_frames!r}")
         if not isinstance(self.num_future_frames, int) or self.num_future_frames < NUM_POSES:

@@ -294,19 +294,33 @@ def _unwrap(headings: np.ndarray) -> np.ndarray:
     return headings - 2 * np.pi * adjust
 
 
-def comfort_features(states: np.ndarray, vehicle: C.Vehicle = C.PACIFICA) -> dict[str, np.ndarray]:
-    """Savitzky-Golay estimates ``(N, T)`` as pdm_comfort_metrics.py computes them."""
-    centre = _center_acceleration(states, vehicle)
+def comfort_features(
+    states: np.ndarray, vehicle: C.Vehicle = C.PACIFICA, rule: str = "v2"
+) -> dict[str, np.ndarray]:
+    """Savitzky-Golay estimates ``(N, T)`` as pdm_comfort_metrics.py computes them.
+
+    ``rule="v2"`` (v2.2 line, also history and extended comfort): accelerations at the box
+    centre smoothed over 8 states, jerks over 15. ``rule="v1"`` (v1.1 tag): rear-axle
+    accelerations smoothed over the whole horizon, jerks differentiated over it.
+    """
+    T = states.shape[-2]
     magnitude = np.hypot(states[..., C.AX], states[..., C.AY])
-    lon = _smoothed(centre[..., 0], 8)
     mag = _smoothed(magnitude, 8)
+    if rule == "v1":
+        lon_raw, lat_raw = states[..., C.AX], states[..., C.AY]
+        lon, lat = _smoothed(lon_raw, T), _smoothed(lat_raw, T)
+        lon_for_jerk, jerk_window = _smoothed(lon_raw, 8), T
+    else:
+        centre = _center_acceleration(states, vehicle)
+        lon, lat = _smoothed(centre[..., 0], 8), _smoothed(centre[..., 1], 8)
+        lon_for_jerk, jerk_window = lon, 15
     headings = _unwrap(states[..., C.HEADING])
     return {
         "lon_acceleration": lon,
-        "lat_acceleration": _smoothed(centre[..., 1], 8),
+        "lat_acceleration": lat,
         "acceleration": mag,
-        "jerk": np.round(_derivative(mag, 15, 2, 1), 8),
-        "lon_jerk": np.round(_derivative(lon, 15, 2, 1), 8),
+        "jerk": np.round(_derivative(mag, jerk_window, 2, 1), 8),
+        "lon_jerk": np.round(_derivative(lon_for_jerk, jerk_window, 2, 1), 8),
         # _extract_ego_yaw_rate passes no window: the derivative's default of 5 applies.
         "yaw_rate": np.round(_derivative(headings, 5, 2, 1), 8),
         "yaw_accel": np.round(_derivative(headings, 5, 3, 2), 8),
@@ -320,9 +334,9 @@ def _within(values: np.ndarray, low: float | None, high: float | None) -> np.nda
     return ((values > low) & (values < high)).all(axis=-1)
 
 
-def is_comfortable(states: np.ndarray, vehicle: C.Vehicle = C.PACIFICA) -> np.ndarray:
+def is_comfortable(states: np.ndarray, vehicle: C.Vehicle = C.PACIFICA, rule: str = "v2") -> np.ndarray:
     """``(N,)`` float: 1 when every comfort bound holds at every step (``ego_is_comfortable``)."""
-    f = comfort_features(states, vehicle)
+    f = comfort_features(states, vehicle, rule)
     ok = (
         _within(f["lon_acceleration"], C.MIN_LON_ACCEL, C.MAX_LON_ACCEL)
         & _within(f["lat_acceleration"], -C.MAX_ABS_LAT_ACCEL, C.MAX_ABS_LAT_ACCEL)

@@ -135,7 +135,7 @@ def evaluate_states(
     }
     raw = M.raw_progress(geometry, pdm_map)
     if version == "v1":
-        out["comfort"] = M.is_comfortable(states)
+        out["comfort"] = M.is_comfortable(states, rule="v1")
     else:
         out["driving_direction_compliance"] = M.driving_direction_compliance(geometry, cfg)
         out["traffic_light_compliance"] = M.traffic_light_compliance(geometry, pdm_map)

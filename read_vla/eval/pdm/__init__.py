@@ -21,8 +21,8 @@ Deviations from the official scorer (navsim v2.2 line; v1 rules from the v1.1 ta
   t = 0 velocity, or the slice-to-slice velocity for tracks appearing later; box sizes are
   those of the first slice seen.
 - v1's TTC looks up to 4.9 s: beyond 4 s a track present at 4 s moves on at its last velocity
-  (NAVSIM's v1 cache logged 5 s). Tracks overlapping the ego at t = 0 are dropped in both
-  versions (v2's log replay rule).
+  (NAVSIM's v1 cache logged 5 s). Tracks overlapping the ego at t = 0 are dropped in v2
+  (its log-replay rule) and kept in v1, as NAVSIM does.
 - History comfort: the schema keeps only the ego's poses at -1.5, -1, -0.5 s; the 14 history
   states are interpolated from them and carry the current velocity and acceleration (NAVSIM
   uses the logged ones) with zero yaw rate (as NAVSIM's history ego states).

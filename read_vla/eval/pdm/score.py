@@ -207,7 +207,11 @@ class PreparedScene:
         self.map = build_map(self.row)
         self.start = initial_state(self.row["ego_velocity"], self.row["ego_acceleration"])
         steps = C.NUM_STEPS + (10 if self.version == "v1" else 0)
-        self.observation = logged_observation(self.row, steps) if self.map is not None else None
+        self.observation = (
+            logged_observation(self.row, steps, remove_colliding=self.version == "v2")
+            if self.map is not None
+            else None
+        )
         self.history = _history_states(self.row) if self.version == "v2" else None
         self._reference: np.ndarray | None = None
         self._human: dict[str, float] | None = None

@@ -55,17 +55,32 @@ def _add_infer(sub) -> None:
     p.add_argument(
         "--command",
         dest="navigation_command",
+        action="append",
         required=True,
-        help="turn left, go straight, turn right or unknown",
+        help="turn left, go straight, turn right or unknown; repeat it to plan the same scene for several "
+        "commands (one batch) and draw their plans over one picture",
     )
     p.add_argument("--speed", required=True, help="ego forward speed in m/s")
     p.add_argument("--accel", default="0", help="ego forward acceleration in m/s^2 (default 0)")
     p.add_argument("--instruction", default=None, help="extra free-text instruction for the prompt")
     p.add_argument("--refine", action="store_true", help="refine the plan on the learned field if risky")
-    p.add_argument("--plot", default=None, help="also draw field slices with the proposals (PNG/PDF/SVG)")
+    p.add_argument(
+        "--plot",
+        default=None,
+        help="also draw the plans on the risk field (PNG/PDF/SVG): time-averaged and per-slice field on a "
+        "fixed 0..1 scale with contours, framed on the plans, the whole grid as an inset",
+    )
+    p.add_argument(
+        "--plot-view",
+        choices=("auto", "grid"),
+        default="auto",
+        help="auto: frame the plot on the plans and the field around them; grid: the whole 80 x 64 m grid",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace --plot if it exists")
     p.add_argument("--json", action="store_true", help="print the plan as JSON instead of a table")
-    p.add_argument("--device", default="cpu", help="torch device to run on (default cpu)")
+    p.add_argument(
+        "--device", default="cpu", help="torch device to run on: cpu, cuda or cuda:N (default cpu)"
+    )
     p.add_argument("--base", default=None, help="where the base model of an adapter checkpoint lives")
 
 
@@ -101,10 +116,15 @@ def _check_infer_args(args):
             handle.verify()
     except Exception as error:  # PIL raises many types for unreadable files
         raise CLIError(f"--image {image}: not a readable image ({type(error).__name__})") from None
-    try:
-        command = normalize_command(args.navigation_command)
-    except ValueError as error:
-        raise CLIError(f"--command: {error}") from None
+    commands = []
+    for given in args.navigation_command:
+        try:
+            command = normalize_command(given)
+        except ValueError as error:
+            raise CLIError(f"--command: {error}") from None
+        if command in commands:
+            raise CLIError(f"--command {given!r}: {command!r} is given twice")
+        commands.append(command)
     speed = _number(args.speed, "--speed", 0.0, MAX_SPEED, "m/s")
     accel = _number(args.accel, "--accel", -MAX_ACCELERATION, MAX_ACCELERATION, "m/s^2")
     plot = None
@@ -114,7 +134,7 @@ def _check_infer_args(args):
             raise CLIError(f"--plot {plot}: use a {', '.join(PLOT_SUFFIXES)} file name")
         if plot.exists() and not args.overwrite:
             raise CLIError(f"--plot {plot} exists; pass --overwrite to replace it")
-    return model, image, command, speed, accel, plot
+    return model, image, commands, speed, accel, plot
 
 
 def _plan_table(plan) -> str:
@@ -134,19 +154,25 @@ def _plan_table(plan) -> str:
 def _run_infer(args) -> None:
     import json
 
-    model, image, command, speed, accel, plot = _check_infer_args(args)
+    model, image, commands, speed, accel, plot = _check_infer_args(args)
     from read_vla.planner import Planner
 
     try:
         planner = Planner.from_pretrained(model, device=args.device, base_model_name_or_path=args.base)
-        plan = planner.plan(image, command, speed, accel, instruction=args.instruction, refine=args.refine)
+        n = len(commands)
+        plans = planner.plan_batch(
+            [image] * n, commands, [speed] * n, [accel] * n, [args.instruction] * n, refine=args.refine
+        )
     except (FileNotFoundError, ValueError) as error:
         raise CLIError(str(error).splitlines()[0]) from None
-    print(json.dumps(plan.to_dict()) if args.json else _plan_table(plan))
+    if args.json:  # one command: the plan itself; several: {"plans": [...]} in the order given
+        print(json.dumps(plans[0].to_dict() if n == 1 else {"plans": [p.to_dict() for p in plans]}))
+    else:
+        print("\n\n".join(_plan_table(p) for p in plans))
     if plot is not None:
         from read_vla.viz.plan import plot_plan
 
-        plot_plan(plan, plot, overwrite=args.overwrite)
+        plot_plan(plans if n > 1 else plans[0], plot, view=args.plot_view, overwrite=args.overwrite)
         print(f"wrote {plot}", file=sys.stderr if args.json else sys.stdout)
 
 
@@ -238,10 +264,13 @@ COMMANDS = {
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from read_vla import __version__
+
     parser = argparse.ArgumentParser(
         prog="read-vla",
         description="read_vla: plan with a learned risk field; draw fields, plans and datasets.",
     )
+    parser.add_argument("--version", action="version", version=f"read-vla {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add, _ in COMMANDS.values():
         add(sub)

@@ -52,6 +52,34 @@ def test_infer_json_and_plot(files, capsys, tmp_path):
     assert _infer(files, *args, "--plot", str(plot), "--overwrite") == 0
 
 
+def test_infer_plans_several_commands_over_one_picture(files, capsys, tmp_path):
+    plot = tmp_path / "commands.png"
+    args = ("--command", "left", "--command", "straight", "--command", "right", "--speed", "6")
+    assert _infer(files, *args, "--json", "--plot", str(plot)) == 0
+    plans = json.loads(capsys.readouterr().out)["plans"]
+    assert [p["command"] for p in plans] == ["turn left", "go straight", "turn right"]
+    assert plot.stat().st_size > 0
+    assert _infer(files, *args) == 0
+    tables = capsys.readouterr().out.strip().split("\n\n")
+    assert [t.split(" at ")[0] for t in tables] == ["turn left", "go straight", "turn right"]
+    assert _infer(files, "--command", "left", "--command", "turn left", "--speed", "6") == 2
+    assert "'turn left' is given twice" in capsys.readouterr().err
+
+
+def test_version_and_a_missing_gpu(files, capsys):
+    import torch
+
+    from read_vla import __version__
+
+    with pytest.raises(SystemExit) as info:
+        main(["--version"])
+    assert info.value.code == 0 and capsys.readouterr().out.strip() == f"read-vla {__version__}"
+    if not torch.cuda.is_available():
+        assert _infer(files, "--command", "left", "--speed", "3", "--device", "cuda") == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "no usable CUDA GPU" in err[0] and "--device cpu" in err[0]
+
+
 @pytest.mark.parametrize(
     "arguments, message",
     [

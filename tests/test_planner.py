@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -124,11 +125,67 @@ def test_plot_plan_draws_the_field_slices_with_every_trajectory(planner, tmp_pat
     assert [ax.get_title() for ax in panels] == [
         f"t = {t:.1f} s (slice {k})" for k, t in ((1, 1), (3, 2), (5, 3), (7, 4))
     ]
-    # Every panel: M proposals, the chosen path and its starred pose.
-    assert all(len(ax.lines) >= plan.proposals.shape[0] + 2 for ax in panels)
+    main = next(ax for ax in fig.axes if ax.get_title() == "time-averaged field")
+    # The large panel: M proposals, the chosen path and the ego; each slice: the path, its star, the ego.
+    assert len(main.lines) >= plan.proposals.shape[0] + 2
+    assert all(len(ax.lines) >= 3 for ax in panels)
     x_left, x_right = panels[0].get_xlim()
     assert x_left > x_right  # +y (left) is drawn on the left of the page
+    # Every pose in view, even beyond this small test grid.
+    low, high = sorted(main.get_ylim())
+    assert low <= float(plan.proposals[..., 0].min()) and float(plan.proposals[..., 0].max()) <= high
+    whole = plot_plan(plan, view="grid")
+    assert sorted(whole.axes[0].get_ylim()) == [plan.field.grid.x_min, plan.field.grid.x_max]
     out = plot_plan(plan, tmp_path / "plan.png")
     assert out.stat().st_size > 0
     with pytest.raises(FileExistsError, match="pass overwrite=True"):
         plot_plan(plan, tmp_path / "plan.png")
+
+
+def _plan_on(field, command="go straight"):
+    times = field.grid.slice_times()
+    trajectory = torch.stack([8.0 * times, torch.zeros_like(times), torch.zeros_like(times)], dim=-1)
+    return Plan(
+        trajectory=trajectory,
+        proposals=trajectory[None],
+        scores=torch.ones(1),
+        best_index=0,
+        field=field,
+        risk=field.query_trajectory(trajectory[None])[0],
+        refined=False,
+        initial_trajectory=trajectory,
+        times=times,
+        command=command,
+        velocity=(8.0, 0.0),
+        acceleration=(0.0, 0.0),
+    )
+
+
+def test_plot_plan_shows_what_a_field_marks_and_a_flat_one_looks_flat():
+    from read_vla.field.rule_based import rule_based_field
+    from read_vla.viz.field import demo_scene
+
+    scene = demo_scene()
+    grid = scene["grid"]
+    real = rule_based_field(grid, scene["boxes"], scene["valid"], scene["velocities"], scene["non_drivable"])
+    shape = (1, grid.num_slices, grid.height, grid.width)
+    generator = torch.Generator().manual_seed(0)
+    flat = GaussianRiskField(
+        grid, 0.02 + 0.01 * torch.rand(shape, generator=generator), torch.ones(shape), torch.full(shape, 1.5)
+    )
+    pictures = {}
+    for name, field in (("real", real), ("flat", flat)):
+        fig = plot_plan(_plan_on(field))
+        main = next(ax for ax in fig.axes if ax.get_title() == "time-averaged field")
+        image = main.images[0]
+        assert image.get_clim() == pytest.approx((0.0, 1.0), abs=1e-5)  # the target, never the max
+        pictures[name] = (np.asarray(image.get_array()), len(main.collections))
+        low, high = sorted(main.get_ylim())  # framed on the 28 m plan, not the 80 m grid
+        assert low < 0.0 and 32.0 <= high <= 45.0
+    (real_values, real_contours), (flat_values, flat_contours) = pictures["real"], pictures["flat"]
+    assert real_contours > 0 and flat_contours == 0  # contours only where the field marks something
+    assert real_values.max() > 0.9 and flat_values.max() < 0.1
+    # Several plans (one per command) over one picture.
+    fig = plot_plan([_plan_on(real), _plan_on(real, "turn left")])
+    labels = fig.axes[0].get_legend_handles_labels()[1]
+    assert labels == ["go straight (chosen)", "turn left (chosen)"]

@@ -47,6 +47,7 @@ import statistics as stats
 import sys
 import tempfile
 import time
+import traceback
 from pathlib import Path
 
 import torch
@@ -388,9 +389,11 @@ def measure_planning(
                 )
             ),
         }
-        times = interleaved(measures, repeats)
-        memory = device.peak_gib(measures["plan"])
-    model.train()
+        try:
+            times = interleaved(measures, repeats)
+            memory = device.peak_gib(measures["plan"])
+        finally:
+            model.train()
     seconds = medians(times)
     return {
         "batch": batch_size,
@@ -610,6 +613,8 @@ def report(result: dict) -> str:
                 ratio=f"{field['dense_over_sample_grid']:.1f}x sample_grid (max rel. error {field['max_relative_error']:.1e})",
             )
         )
+    for name, message in result.get("errors", {}).items():
+        lines.append(f"FAILED {name}: {message}")
     lines.append("")
     scope = (
         ""
@@ -707,34 +712,50 @@ def main(argv=None) -> int:
             image_tokens=int((plan_one["mm_token_type_ids"] == 1).sum()),
         )
         optimizer, _ = make_optimizer(model, optim_config)
-        result["train"] = []
+        result.update(train=[], planning=[], field=None, full=None, errors={})
+
+        def attempt(name: str, fn, *fn_args):
+            """Run one section; a failure is recorded (and printed) and the next section still runs."""
+            print(f"{name} ...", flush=True)
+            try:
+                return fn(*fn_args)
+            except Exception as error:  # one section's failure must not lose the others' figures
+                traceback.print_exc()
+                result["errors"][name] = f"{type(error).__name__}: {error}"[:500]
+                if device.cuda:
+                    torch.cuda.empty_cache()
+                return None
+
         for checkpointing in (False, True):
-            print(f"training, gradient checkpointing {'on' if checkpointing else 'off'} ...", flush=True)
-            result["train"].append(measure_training(model, plan_one, optimizer, device, args, checkpointing))
+            label = f"training, gradient checkpointing {'on' if checkpointing else 'off'}"
+            run = attempt(label, measure_training, model, plan_one, optimizer, device, args, checkpointing)
+            if run is not None:
+                result["train"].append(run)
         optimizer.zero_grad(set_to_none=True)
         del optimizer
-        result["planning"] = []
         for batch_size in sorted({1, args.plan_batch}):
-            print(f"planning at batch {batch_size} ...", flush=True)
-            result["planning"].append(
-                measure_planning(
-                    model, plan_one, text_one, device, batch_size, args.repeats, args.decode_tokens
-                )
+            plan = attempt(
+                f"planning at batch {batch_size}",
+                measure_planning,
+                *(model, plan_one, text_one, device, batch_size, args.repeats, args.decode_tokens),
             )
-        print(f"field at batch {field_batch} ...", flush=True)
-        result["field"] = measure_field(model.config, device, field_batch, args.repeats)
+            if plan is not None:
+                result["planning"].append(plan)
+        field = attempt(
+            f"field at batch {field_batch}", measure_field, model.config, device, field_batch, args.repeats
+        )
+        result["field"] = field
         del model, backbone
         gc.collect()
         if device.cuda:
             torch.cuda.empty_cache()
         if not args.skip_full:
-            print("full fine-tuning step ...", flush=True)
-            backbone, processor, base, remap = build_backbone(
-                shape, args.shape_file, Path(tmp) / "full", device, args.attn
-            )
-            result["full"] = measure_full(
-                backbone, processor, base, settings, optim_config, plan_one, device, args
-            )
+
+            def full_step():
+                parts = build_backbone(shape, args.shape_file, Path(tmp) / "full", device, args.attn)
+                return measure_full(*parts[:3], settings, optim_config, plan_one, device, args)
+
+            result["full"] = attempt("full fine-tuning step", full_step)
     result["targets"] = verdicts(result)
     print()
     print(report(result))
@@ -744,6 +765,12 @@ def main(argv=None) -> int:
         partial.write_text(json.dumps(result, indent=2) + "\n")
         partial.replace(args.json)
         print(f"\nwrote {args.json}")
+    if result["errors"]:
+        print(
+            f"bench_gpu: {len(result['errors'])} section(s) failed: {', '.join(result['errors'])}",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 

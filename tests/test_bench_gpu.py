@@ -29,13 +29,24 @@ def _finite_positive(value) -> bool:
     return isinstance(value, (int, float)) and math.isfinite(value) and value > 0
 
 
-def test_tiny_run_prints_the_table_and_writes_every_figure(bench_gpu, tmp_path, capsys):
-    out = tmp_path / "bench_gpu.json"
+@pytest.fixture(scope="module")
+def tiny_run(bench_gpu, tmp_path_factory):
+    """``(result, printed table, json path)`` of one tiny CPU run (shared by the tests below)."""
+    import contextlib
+    import io
+
+    out = tmp_path_factory.mktemp("bench_gpu") / "bench_gpu.json"
     argv = ["--shape", "tiny", "--device", "cpu", "--batch", "1", "--plan-batch", "2", "--field-batch", "1"]
     argv += ["--repeats", "1", "--decode-tokens", "3", "--json", str(out)]
-    assert bench_gpu.main(argv) == 0
-    printed = capsys.readouterr().out
-    result = json.loads(out.read_text())
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert bench_gpu.main(argv) == 0
+    return json.loads(out.read_text()), printed.getvalue(), out
+
+
+def test_tiny_run_prints_the_table_and_writes_every_figure(tiny_run):
+    result, printed, out = tiny_run
+    assert result["errors"] == {}
 
     assert result["shape"] == "tiny" and result["device_type"] == "cpu"
     assert result["parameters"]["total"] > result["parameters"]["trainable"] > 0
@@ -88,6 +99,20 @@ def test_tiny_run_prints_the_table_and_writes_every_figure(bench_gpu, tmp_path, 
     assert sum("READ samples/s" in row for row in rows) == 2
     assert "targets (they apply to the 2B shape on a GPU):" in printed
     assert f"wrote {out}" in printed
+
+
+def test_a_failed_section_is_reported_and_the_others_kept(bench_gpu, tiny_run):
+    result = json.loads(json.dumps(tiny_run[0]))
+    result["train"] = result["train"][1:]  # the run without checkpointing failed
+    result["full"] = None
+    result["errors"] = {"full fine-tuning step": "OutOfMemoryError: CUDA out of memory"}
+    result["targets"] = bench_gpu.verdicts(result)
+    assert len(result["targets"]) == 4  # judged on the checkpointed run that remains
+    text = bench_gpu.report(result)
+    assert "FAILED full fine-tuning step: OutOfMemoryError: CUDA out of memory" in text
+    assert "GC off" not in text and "GC on" in text and "full fine-tuning step (llm" not in text
+    result["planning"] = []
+    assert len(bench_gpu.verdicts(result)) == 2
 
 
 def test_existing_json_is_never_overwritten_unasked(bench_gpu, tmp_path):

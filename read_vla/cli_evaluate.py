@@ -134,8 +134,8 @@ def _load_split(data, split: str):
 
     try:
         dataset, _ = load_scenes(data, split)
-    except KeyError as error:
-        raise CLIError(str(error).strip("'\"")) from None
+    except KeyError as error:  # the message names the splits there are
+        raise CLIError(str(error.args[0]) if error.args else str(error)) from None
     except (FileNotFoundError, NotADirectoryError, ValueError) as error:
         raise CLIError(str(error).splitlines()[0]) from None
     if len(dataset) == 0:

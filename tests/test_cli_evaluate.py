@@ -9,28 +9,7 @@ import numpy as np
 import pytest
 
 from read_vla.cli import main
-from read_vla.data.builders import build_synthetic
 from read_vla.files import current_umask
-from read_vla.model import ReadVLAForPlanning
-from read_vla.testing import make_tiny_base
-from tests.model.conftest import tiny_config
-
-
-@pytest.fixture(scope="session")
-def scene_data(tmp_path_factory):
-    """A synthetic dataset with a test split of 3 scenes."""
-    root = tmp_path_factory.mktemp("scenes") / "data"
-    report = build_synthetic(root, 10, val_fraction=0.2, test_fraction=0.3, progress=False)
-    assert report.split_sizes["test"] >= 3
-    return root
-
-
-@pytest.fixture(scope="session")
-def tiny_planner(tmp_path_factory):
-    root = tmp_path_factory.mktemp("planner")
-    model = ReadVLAForPlanning.from_base(make_tiny_base(root / "base"), tiny_config())
-    model.save_pretrained(root / "planner")
-    return root / "planner"
 
 
 def _evaluate(data, out, *extra):

@@ -12,11 +12,10 @@ from read_vla.cli import main
 from read_vla.data.io import load_scenes
 from read_vla.eval.trajectory_files import read_trajectory_file
 from read_vla.integrations.navsim import read_submission, write_submission
-from tests.test_cli_evaluate import scene_data, tiny_planner  # noqa: F401  (fixtures)
 
 
 @pytest.fixture(scope="module")
-def planned(scene_data):  # noqa: F811
+def planned(scene_data):
     """Constant-velocity plans of the first 3 test scenes, keyed by token."""
     test, _ = load_scenes(scene_data, "test")
     rows = test.select(range(3)).select_columns(["token", "ego_velocity"])
@@ -43,7 +42,7 @@ def _refine(data, trajectories, out, *extra):
     )
 
 
-def test_json_round_trip_on_the_rule_based_field(scene_data, planned, tmp_path, capsys):  # noqa: F811
+def test_json_round_trip_on_the_rule_based_field(scene_data, planned, tmp_path, capsys):
     source = tmp_path / "plans.json"
     source.write_text(json.dumps({token: poses.tolist() for token, poses in planned.items()}))
     out = tmp_path / "refined.json"
@@ -65,7 +64,7 @@ def test_json_round_trip_on_the_rule_based_field(scene_data, planned, tmp_path, 
     assert "exists; pass --overwrite" in capsys.readouterr().err
 
 
-def test_navsim_submission_keeps_its_layout(scene_data, planned, tiny_planner, tmp_path, capsys):  # noqa: F811
+def test_navsim_submission_keeps_its_layout(scene_data, planned, tiny_planner, tmp_path, capsys):
     source = write_submission(tmp_path / "submission.pkl", planned, team_name="team", two_stage=True)
     out = tmp_path / "refined.pkl"
     assert _refine(scene_data, source, out, "--field-model", str(tiny_planner), "--rho", "0.0") == 0
@@ -92,7 +91,7 @@ def test_navsim_submission_keeps_its_layout(scene_data, planned, tiny_planner, t
         ("{}", "holds no trajectories"),
     ],
 )
-def test_bad_files_fail_with_one_line(scene_data, tmp_path, capsys, content, message):  # noqa: F811
+def test_bad_files_fail_with_one_line(scene_data, tmp_path, capsys, content, message):
     source = tmp_path / "plans.json"
     source.write_text(content)
     assert _refine(scene_data, source, tmp_path / "out.json", "--rule-based-field") == 2
@@ -101,7 +100,7 @@ def test_bad_files_fail_with_one_line(scene_data, tmp_path, capsys, content, mes
     assert not (tmp_path / "out.json").exists()
 
 
-def test_unknown_file_types_fail_with_one_line(scene_data, tmp_path, capsys):  # noqa: F811
+def test_unknown_file_types_fail_with_one_line(scene_data, tmp_path, capsys):
     (tmp_path / "plans.txt").write_text("")
     assert _refine(scene_data, tmp_path / "plans.txt", tmp_path / "o.json", "--rule-based-field") == 2
     assert "unknown trajectory file type '.txt'; use .json" in capsys.readouterr().err

@@ -74,3 +74,18 @@ def test_cli_draws_rows_of_a_built_dataset(tmp_path, capsys):
         main(["visualize-data", "--out", str(out), "--data", str(tmp_path / "missing"), "--overwrite"]) == 2
     )
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_bev_legend_names_every_mark():
+    from read_vla.viz.data import legend_handles
+
+    labels = [handle.get_label() for handle in legend_handles()]
+    for mark in (
+        "drivable area",
+        "non-drivable cells",
+        "route",
+        "vehicle at t = 0",
+        "ego",
+        "expert trajectory",
+    ):
+        assert any(label.startswith(mark) for label in labels), mark

@@ -3,7 +3,8 @@
 The BEV panel (x forward up the page, y left to the left) shows the drivable area, the
 non-drivable raster, lanes (on-route lanes highlighted), intersections and red-light stop
 zones, the agents' boxes at t = 0 with their future centres, the route, the expert's
-trajectory and the ego's box, so a person can check that picture and geometry agree.
+trajectory and the ego's box, so a person can check that picture and geometry agree. A
+legend under the sheet names every mark.
 """
 
 from __future__ import annotations
@@ -13,7 +14,8 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
-from matplotlib.patches import Polygon
+from matplotlib.lines import Line2D
+from matplotlib.patches import Patch, Polygon
 
 from read_vla.data.schema import decode_row
 from read_vla.field.grid import FieldGrid
@@ -169,6 +171,39 @@ def _draw_bev(ax, row: Mapping, grid: FieldGrid) -> None:
     ax.set_ylabel("x forward (m)", fontsize=6)
 
 
+def legend_handles() -> list:
+    """One handle per kind of mark the BEV panel draws, in drawing order."""
+    return [
+        Patch(facecolor="#eeeeee", edgecolor="#9e9e9e", label="drivable area"),
+        Patch(facecolor="#d7ccc8", edgecolor="none", label="outside the drivable area"),
+        Patch(facecolor=(0.35, 0.2, 0.1, 0.28), edgecolor="none", label="non-drivable cells (field target)"),
+        Patch(facecolor="none", edgecolor="#795548", linestyle=":", label="field grid (80 x 64 m)"),
+        Patch(facecolor="none", edgecolor="#616161", linestyle="--", label="intersection"),
+        Line2D([], [], color="#43a047", lw=0.9, label="lane on the route"),
+        Line2D([], [], color="#9e9e9e", lw=0.5, ls="--", label="other lane (arrows: direction)"),
+        Patch(facecolor="#e53935", alpha=0.6, label="red-light stop zone"),
+        Line2D([], [], color="#1565c0", lw=1.2, alpha=0.6, label="route"),
+        *(
+            Patch(facecolor=colour, alpha=0.85, label=f"{kind} at t = 0")
+            for kind, colour in TYPE_COLOURS.items()
+        ),
+        Patch(facecolor=STATIC_COLOUR, alpha=0.85, label="static object at t = 0"),
+        Line2D(
+            [],
+            [],
+            color="#757575",
+            lw=0.8,
+            marker=".",
+            ms=4,
+            ls="--",
+            label="agent's future path and 4 s box",
+        ),
+        Patch(facecolor="#212121", label="ego (NAVSIM box)"),
+        Line2D([], [], color="#d81b60", lw=1.4, marker="o", ms=3, label="expert trajectory (0.5 .. 4 s)"),
+        Line2D([], [], color="#d81b60", lw=0.8, marker="x", ms=3, alpha=0.6, label="ego history"),
+    ]
+
+
 def contact_sheet(rows: Sequence[Mapping], out_path, overwrite: bool = False, grid: FieldGrid | None = None):
     """Draw each row as its front image beside its BEV geometry, one scene per line, into a PNG.
 
@@ -189,7 +224,7 @@ def contact_sheet(rows: Sequence[Mapping], out_path, overwrite: bool = False, gr
     if not rows:
         raise ValueError("contact_sheet needs at least one scene row")
     grid = grid or FieldGrid()
-    fig = Figure(figsize=(9.0, 3.0 * len(rows)), dpi=110)
+    fig = Figure(figsize=(9.0, 3.0 * len(rows) + 1.1), dpi=110)
     FigureCanvasAgg(fig)
     widths = [2.0, 1.0]
     axes = fig.subplots(len(rows), 2, squeeze=False, gridspec_kw={"width_ratios": widths})
@@ -210,5 +245,15 @@ def contact_sheet(rows: Sequence[Mapping], out_path, overwrite: bool = False, gr
             f"{k}: {row['agents']['type'].count(k)}" for k in sorted(set(row["agents"]["type"]))
         )
         bev_ax.set_title(kinds or "no agents", fontsize=6)
-    fig.tight_layout()
+    legend_height = 1.1 / (3.0 * len(rows) + 1.1)  # of the figure: the legend's strip at the bottom
+    fig.tight_layout(rect=(0.0, legend_height, 1.0, 1.0))
+    fig.legend(
+        handles=legend_handles(),
+        loc="lower center",
+        ncol=4,
+        fontsize=6,
+        frameon=False,
+        title="bird's-eye view (x forward up, y left to the left)",
+        title_fontsize=7,
+    )
     return save_figure(fig, out_path, overwrite=overwrite)

@@ -140,11 +140,12 @@ def _build_log_rows(log_path: Path) -> dict:
             map_ = get_map(settings["maps_root"], location)
     except NavsimDataError as error:
         return _log_failed(summary, error, settings, parts)
-    rows = []
-    for current in chosen:
-        try:
-            rows.append(
-                scene_row(
+    temporary = parts / f"{name}.arrow.tmp"
+    writer = None  # rows stream into the part as they are built: a long log never sits in memory
+    try:
+        for current in chosen:
+            try:
+                row = scene_row(
                     frames,
                     current,
                     log_file=log_path,
@@ -152,21 +153,28 @@ def _build_log_rows(log_path: Path) -> dict:
                     map_=map_,
                     options=settings["row_options"],
                 )
-            )
-        except NavsimDataError as error:
-            if not settings["skip_invalid"]:
-                return {**summary, "error": error.to_dict()}
-            summary["rejects"].append(error.to_dict())
-    if rows:
-        temporary = parts / f"{name}.arrow.tmp"
-        writer = ArrowWriter(features=scene_features(), path=str(temporary))
-        for row in rows:
+            except NavsimDataError as error:
+                if not settings["skip_invalid"]:
+                    if writer is not None:
+                        writer.close()
+                        writer = None
+                    temporary.unlink(missing_ok=True)
+                    return {**summary, "error": error.to_dict()}
+                summary["rejects"].append(error.to_dict())
+                continue
+            if writer is None:
+                writer = ArrowWriter(features=scene_features(), path=str(temporary))
             writer.write(encode_row(row))
-        writer.finalize()
-        writer.close()
+            summary["tokens"].append(row["token"])
+        if writer is not None:
+            writer.finalize()
+    finally:
+        if writer is not None:
+            writer.close()
+    if summary["tokens"]:
         os.replace(temporary, parts / f"{name}.arrow")
-    summary["scenes"] = len(rows)
-    summary["tokens"] = [row["token"] for row in rows]
+    temporary.unlink(missing_ok=True)
+    summary["scenes"] = len(summary["tokens"])
     _write_json(parts / f"{name}.json", summary)
     return summary
 

@@ -21,7 +21,7 @@ def test_contact_sheet_draws_one_line_per_scene(rows, tmp_path):
     two = contact_sheet(rows, tmp_path / "two.png")
     small, large = Image.open(one), Image.open(two)
     assert large.size[0] == pytest.approx(small.size[0], rel=0.1)
-    assert large.size[1] > 1.7 * small.size[1]
+    assert large.size[1] - small.size[1] > 250  # one more 3-inch line of 110 dpi (the legend is shared)
     pixels = np.asarray(large.convert("RGB"))
     assert pixels.std() > 20.0  # images and plots, not a blank page
     assert not list(tmp_path.glob(".*.tmp"))  # written through a temporary file

@@ -1,4 +1,4 @@
-"""Project-wide conventions shared by every room (``DESIGN.md``): commands, poses, placeholder tokens.
+"""Project-wide conventions shared by every package: commands, poses, placeholder tokens.
 
 This module imports nothing of the project so that ``data`` and ``model`` can both use it.
 """

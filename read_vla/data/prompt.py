@@ -1,4 +1,4 @@
-"""The chat prompt of every READ VLA sample (``DESIGN.md``, "The VLA").
+"""The chat prompt of every READ VLA sample (the layout below; ``read_vla/conventions.py`` for the tokens).
 
 One function builds the messages for training rows and for the planner alike, so the
 model sees exactly the same text at inference as in training::

@@ -1,7 +1,7 @@
 """The scene schema: one row per scene, the single source of truth for every builder and loader.
 
 A scene dataset is a Hugging Face ``datasets`` dataset whose rows follow
-:func:`scene_features`. Conventions are ``DESIGN.md``'s: NAVSIM's ego frame (origin at the
+:func:`scene_features`. Conventions (``read_vla/conventions.py``): NAVSIM's ego frame (origin at the
 rear axle, x forward, y left, heading counter-clockwise in radians), poses at
 ``t_k = 0.5 * (k + 1)`` s, the default 80 x 64 m :class:`~read_vla.field.grid.FieldGrid`.
 

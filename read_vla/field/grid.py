@@ -1,6 +1,6 @@
 """The BEV grid every field, mask and loss lives on.
 
-Conventions (``DESIGN.md``): NAVSIM's ego frame, x forward, y left. The grid covers
+Conventions (``read_vla/conventions.py``): NAVSIM's ego frame, x forward, y left. The grid covers
 ``x in [x_min, x_max)`` and ``y in [y_min, y_max)`` with square cells of ``resolution``
 metres. Rows ``i`` run along x (``height`` of them), columns ``j`` along y (``width``).
 Cell ``(i, j)`` has centre ``(x_min + (i + 0.5) * res, y_min + (j + 0.5) * res)``.

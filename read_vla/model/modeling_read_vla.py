@@ -407,7 +407,7 @@ class ReadVLAForPlanning(PreTrainedModel):
         )
         if residual_scale is None:
             residual_scale = self.trajectory_head.residual_scale
-        # Field math in float32 whatever autocast says (DESIGN.md dtype convention).
+        # Field math in float32 whatever autocast says (dtype convention: read_vla/model/precision.py).
         with torch.autocast(device_type=proposals.device.type, enabled=False):
             targets = FieldTargets(
                 trajectory=trajectory,

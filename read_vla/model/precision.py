@@ -1,6 +1,6 @@
 """Float32 math in the heads and float32 trainable weights, whatever the training engine casts.
 
-The project's dtype convention (DESIGN.md): the field decoder, the trajectory head and every
+The project's dtype convention (defined here): the field decoder, the trajectory head and every
 loss compute in float32; the frozen backbone may be stored in bf16. Three engines store
 weights in other dtypes than the model was built with:
 

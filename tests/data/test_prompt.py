@@ -1,4 +1,4 @@
-"""The prompt text is the same for training rows and the planner, and reads as DESIGN.md shows."""
+"""The prompt text is the same for training rows and the planner, and reads as read_vla/data/prompt.py shows."""
 
 from __future__ import annotations
 

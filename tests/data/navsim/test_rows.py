@@ -184,3 +184,25 @@ def test_every_navsim_class_maps_to_an_agent_type(sample):
     frames[6]["anns"]["gt_names"][0] = "unicycle"
     with pytest.raises(NavsimDataError, match="unknown object class.*'unicycle'"):
         scene_agents(frames, 5, file="log.pkl")
+
+
+def test_pdm_port_scores_the_logged_trajectory_as_navsim_does(built, expected):
+    """End to end: our rows fed to the PDM score port give the official EPDMS of the human trajectory."""
+    from read_vla.eval import score_scene
+
+    by_time = {row["timestamp"]: row for row in built.values()}
+    for token, want in expected["frames"].items():
+        row = built[token]
+        previous = min(by_time, key=lambda t: abs(t - (row["timestamp"] - 500_000)))
+        scores = score_scene(
+            row["trajectory"],
+            row,
+            version="v2",
+            previous=(by_time[previous]["trajectory"], by_time[previous]),
+        )
+        official = want["pdm"]["non_reactive_LogReplayTrafficAgents"]
+        assert scores["ego_progress"] == pytest.approx(official["ego_progress"], abs=2e-3), token
+        assert scores["score"] == pytest.approx(official["score"], abs=2e-3), token
+        for name in ("no_at_fault_collisions", "drivable_area_compliance", "driving_direction_compliance",
+                     "traffic_light_compliance", "lane_keeping"):  # fmt: skip
+            assert scores[name] == official[name], (token, name)

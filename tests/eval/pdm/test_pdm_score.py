@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from read_vla.eval import PDMScorer, evaluate, scene_from_row, score_dataset, score_scene
+from read_vla.eval import OpenLoopScorer, PDMScorer, evaluate, scene_from_row, score_dataset, score_scene
 from read_vla.eval.pdm import simulate_plans
 from read_vla.eval.pdm.simulation import initial_state
 
@@ -164,3 +164,33 @@ def test_scene_without_a_map_is_not_judged_and_bad_plans_are_refused():
         score_scene(np.zeros((6, 3)), road_row())
     with pytest.raises(ValueError, match="version"):
         score_scene(straight_plan(10.0), road_row(), version="v3")
+
+
+def test_ttc_looks_ahead_and_v2_stops_at_three_point_one_seconds():
+    # A parked car whose rear is at 47.75 m: the plan's front bumper reaches 44 m at 4 s, so
+    # only the 0.9 s look-ahead of the last second meets it; v2 checks steps up to 3.1 s only.
+    row = road_row(agents=[{"box": (50.0, 0.0, 0.0, 4.5, 1.9)}])
+    plan = straight_plan(10.0)
+    v1 = score_scene(plan, row, "v1", human_penalty_filter=False)
+    v2 = score_scene(plan, row, "v2", human_penalty_filter=False)
+    assert v1["no_at_fault_collisions"] == 1.0 and v1["time_to_collision_within_bound"] == 0.0
+    assert v2["no_at_fault_collisions"] == 1.0 and v2["time_to_collision_within_bound"] == 1.0
+    # Closer, the car is in reach of the look-ahead within 3.1 s too.
+    row = road_row(agents=[{"box": (40.0, 0.0, 0.0, 4.5, 1.9)}])
+    assert score_scene(plan, row, "v2", human_penalty_filter=False)["time_to_collision_within_bound"] == 0.0
+
+
+def test_lateral_collision_is_at_fault_only_across_lanes():
+    # A car alongside in the left lane (its rear behind the ego's front bumper) drifts into the ego's lane.
+    def drifting(speed_y):
+        return road_row(agents=[{"box": (1.0, 3.5, 0.0, 4.5, 1.9), "velocity": (10.0, speed_y)}])
+
+    plan = straight_plan(10.0)
+    # The boxes do meet: by 4 s the car's right side is 0.6 m inside the ego's lane.
+    scene = scene_from_row(drifting(-0.5))
+    assert OpenLoopScorer()(plan[None], [scene])["collision"][0] == 1.0
+    hit = score_scene(plan, drifting(-0.5), "v1", human_penalty_filter=False)
+    assert hit["no_at_fault_collisions"] == 1.0  # the ego keeps its lane: the other car is at fault
+    straddling = straight_plan(10.0, y=np.full(8, 1.5))  # the ego rides on the lane line
+    hit = score_scene(straddling, drifting(-0.5), "v1", human_penalty_filter=False)
+    assert hit["no_at_fault_collisions"] == 0.0

@@ -24,8 +24,12 @@ Deviations from the official scorer (navsim v2.2 line; v1 rules from the v1.1 ta
   (NAVSIM's v1 cache logged 5 s). Tracks overlapping the ego at t = 0 are dropped in v2
   (its log-replay rule) and kept in v1, as NAVSIM does.
 - History comfort: the schema keeps only the ego's poses at -1.5, -1, -0.5 s; the 14 history
-  states are interpolated from them and carry the current velocity and acceleration (NAVSIM
-  uses the logged ones) with zero yaw rate (as NAVSIM's history ego states).
+  states (-1.5 .. -0.2 s, joined to the simulation as if 0.1 s apart, as NAVSIM does) are
+  interpolated from them and carry the current velocity and acceleration (NAVSIM uses the
+  logged ones) with zero yaw rate (as NAVSIM's history ego states). NAVSIM gets 15 states
+  when the logged history spans a little over 1.5 s (timestamp jitter); we always take 14.
+- v1 follows the v1.1 tag: comfort with rear-axle accelerations and whole-horizon windows,
+  EP masked by NC * DAC, no DDC or TLC in the product (DDC had weight 0).
 - Scenes without drivable-area polygons are not judged: every value is NaN.
 - The human-penalty filter applies to v1 as well when asked (NAVSIM v1 had none): pass
   ``human_penalty_filter=False`` for NAVSIM v1's numbers.

@@ -102,9 +102,8 @@ def load_camera_image(sensor_root: Path, frame: dict, options: RowOptions, file=
                 image.load()  # decode every pixel: truncated files fail here, not in training
                 return {"bytes": data, "path": None}
             image.draft("RGB", options.image_size)  # JPEG: decode at the smallest scale >= the target
-            resized = image.convert("RGB").resize(
-                options.image_size, Image.Resampling.BILINEAR, reducing_gap=2.0
-            )
+            rgb = image if image.mode == "RGB" else image.convert("RGB")
+            resized = rgb.resize(options.image_size, Image.Resampling.BILINEAR, reducing_gap=2.0)
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as error:
         raise NavsimDataError(
             path, f"camera image cannot be read ({error})", token=token, kind="camera"

@@ -22,7 +22,7 @@ _EXPORTS = {
     "RowOptions": "read_vla.data.navsim.rows",
     "scene_row": "read_vla.data.navsim.rows",
     "build_navsim": "read_vla.data.navsim.build",
-    "merge_datasets": "read_vla.data.navsim.build",
+    "merge_datasets": "read_vla.data.navsim.merge",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -87,7 +87,9 @@ def points_in_boxes(points: np.ndarray, boxes: np.ndarray, eps: float = 1e-5) ->
     c, s = np.cos(boxes[:, None, 2]), np.sin(boxes[:, None, 2])
     along = dx * c + dy * s
     across = -dx * s + dy * c
-    return (np.abs(along) <= boxes[:, None, 3] * 0.5 + eps) & (np.abs(across) <= boxes[:, None, 4] * 0.5 + eps)
+    return (np.abs(along) <= boxes[:, None, 3] * 0.5 + eps) & (
+        np.abs(across) <= boxes[:, None, 4] * 0.5 + eps
+    )
 
 
 def points_in_polygon(points: np.ndarray, polygon: np.ndarray, boundary: bool = True) -> np.ndarray:

@@ -49,6 +49,14 @@ MAP_LAYERS = (
     "intersections",
     "carpark_areas",
 )
+# Layers a map may lack (then it has none of those objects; connector polygons are then drawn
+# from their centrelines).
+OPTIONAL_LAYERS = (
+    "gen_lane_connectors_scaled_width_polygons",
+    "lane_group_connectors",
+    "intersections",
+    "carpark_areas",
+)
 DRIVABLE_LAYERS = ("lane_groups_polygons", "intersections", "carpark_areas")
 DEFAULT_LANE_WIDTH = 3.5  # metres: polygon of a lane connector the map gives none for
 _SEAM = 0.05  # metres: centreline vertices closer than this at a joint are one vertex
@@ -210,7 +218,18 @@ class NuPlanMap:
             return np.column_stack([x, y])
 
         self.layers: dict[str, _Layer] = {}
+        present = {str(name) for name, _ in pyogrio.list_layers(self.path)}
+        missing = [name for name in MAP_LAYERS if name not in present and name not in OPTIONAL_LAYERS]
+        if missing:
+            raise NavsimDataError(
+                self.path,
+                f"map lacks layer(s) {', '.join(missing)}; is it a nuPlan map? download it again",
+                kind="map",
+            )
         for name in MAP_LAYERS:
+            if name not in present:  # an optional layer: no such objects here
+                self.layers[name] = _Layer(np.zeros(0, np.int64), np.array([], dtype=object), {})
+                continue
             try:
                 info, fids, wkb, values = pyogrio.raw.read(self.path, layer=name, return_fids=True)
             except Exception as error:

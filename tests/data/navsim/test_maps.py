@@ -133,3 +133,32 @@ def test_unknown_map_location_names_the_maps_root(tmp_path):
         NuPlanMap(SAMPLE / "maps", "us-xx-nowhere")
     with pytest.raises(NavsimDataError, match="map version file is missing"):
         NuPlanMap(tmp_path, LOCATION)
+
+
+def _maps_without(tmp_path, layer: str):
+    """A copy of the sample's maps root whose GPKG lacks ``layer`` (dropped with sqlite, as GDAL sees it)."""
+    import shutil
+    import sqlite3
+
+    root = tmp_path / "maps"
+    shutil.copytree(SAMPLE / "maps", root)
+    gpkg = next(root.rglob("map.gpkg"))
+    gpkg.chmod(0o644)
+    with sqlite3.connect(gpkg) as db:
+        for (name,) in db.execute(
+            "select name from sqlite_master where type = 'trigger' and name like ?", (f"%{layer}%",)
+        ):
+            db.execute(f'drop trigger "{name}"')
+        db.execute(f'drop table if exists "rtree_{layer}_geom"')
+        db.execute(f'drop table "{layer}"')
+        for table in ("gpkg_contents", "gpkg_geometry_columns", "gpkg_extensions"):
+            db.execute(f"delete from {table} where table_name = ?", (layer,))
+    return root
+
+
+def test_a_map_without_car_parks_loads_and_one_without_lanes_is_refused(tmp_path):
+    _require_sample()
+    no_car_parks = NuPlanMap(_maps_without(tmp_path / "a", "carpark_areas"), LOCATION)
+    assert len(no_car_parks.layers["carpark_areas"].fids) == 0 and no_car_parks.elements
+    with pytest.raises(NavsimDataError, match=r"map\.gpkg: map lacks layer\(s\) lanes_polygons"):
+        NuPlanMap(_maps_without(tmp_path / "b", "lanes_polygons"), LOCATION)

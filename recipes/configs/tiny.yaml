@@ -1,18 +1,23 @@
 # tiny: the default demo, `accelerate launch recipes/train_vla.py` with no arguments.
 # On a fresh machine with no GPU and no network it writes a tiny random Qwen3-VL
-# (outputs/tiny_base, ~0.3 M parameters) and 2000 synthetic scenes
-# (outputs/data/synthetic_tiny), trains for 800 steps (about 4 epochs), evaluates on the
-# 200 held-out test scenes against the constant-velocity and constant-acceleration
-# baselines, and exports outputs/tiny/model for `read-vla infer`. About 5 minutes on
-# 2 CPU cores.
+# (outputs/tiny_base, ~0.3 M parameters) and 2000 sampled synthetic scenes, intersection-heavy
+# and with counterfactual groups (outputs/data/synthetic_tiny_v2, about 2700 rows), trains for
+# 1000 steps (about 4 epochs), evaluates on the held-out test rows against the
+# constant-velocity and constant-acceleration baselines, checks whether the model reads its
+# image and command and what its field marks (eval_results.json: sensitivity, field,
+# command following), and exports outputs/tiny/model for `read-vla infer`.
 preset: tiny
 seed: 0
 data:
-  path: outputs/data/synthetic_tiny
+  path: outputs/data/synthetic_tiny_v2
   build_synthetic: true
-  num_scenes: 2000          # 1600 train / 200 validation / 200 test
+  num_scenes: 2000          # sampled scenes: 1600 train / 200 validation / 200 test, more rows with groups
   val_fraction: 0.1
   test_fraction: 0.1
+  synthetic:                # a world where the command and the image decide the plan within 4 s
+    layout_weights: [0.1, 0.1, 0.4, 0.4]   # straight, curve, T junction, four-way
+    near_junction_prob: 0.6                # intersection scenes at the junction's mouth
+    counterfactual_prob: 0.8               # intersection scenes once per reachable branch
 model:
   base: outputs/tiny_base
   build_tiny_base: true
@@ -27,21 +32,25 @@ model:
     llm_training: full      # a random backbone has nothing for LoRA to adapt: train it all
     train_vision: true      # likewise the random vision tower (it must learn to see lead cars)
 optim:
-  lr: 1.0e-3                # small random model: a large rate for every group
+  lr: 1.0e-3                # small random model: a large rate for the backbone
+  # Adam moves a weight by about lr per step: at 1e-3 the field decoder needed most of the
+  # run to lift its output from the near-empty start (weight 0.02) to the constraints' level,
+  # and had no steps left to make the field depend on the scene.
+  lr_heads: 5.0e-3
   max_grad_norm: 1.0
 schedule:
   name: cosine
   warmup_ratio: 0.05
 train:
-  max_steps: 800
+  max_steps: 1000
   epochs: null
   per_device_batch_size: 8  # one process on 2 cores: 8 scenes a step, ~0.3 s each
   gradient_accumulation_steps: 1
   log_every_steps: 50
 checkpoint:
-  every_steps: 400
+  every_steps: 500
   keep_last: 2
 eval:
-  every_steps: 200
+  every_steps: 500
   num_scenes: 64
   batch_size: 16

@@ -103,12 +103,14 @@ def test_missing_statistics_say_how_to_create_them(built, tmp_path):
 def test_other_schema_version_fails_saying_what_differs(built, tmp_path):
     import shutil
 
+    from read_vla.data.schema import SCHEMA_VERSION
+
     copy = tmp_path / "old"
     shutil.copytree(built, copy)
     data = json.loads((copy / "statistics.json").read_text())
     data["schema_version"] = "0.9"
     (copy / "statistics.json").write_text(json.dumps(data))
-    with pytest.raises(ValueError, match="schema version '0.9' found, '1.0' expected"):
+    with pytest.raises(ValueError, match=f"schema version '0.9' found, '{SCHEMA_VERSION}' expected"):
         load_scenes(copy)
 
 

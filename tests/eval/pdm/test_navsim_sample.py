@@ -46,6 +46,11 @@ def built(tmp_path_factory):
 
 def test_human_trajectory_scores_as_navsim_scores_it(built):
     rows, expected = built
+    # The three checked frames and the frames 0.5 s before them (for EC).
+    stamps = dict(zip(rows["token"], rows["timestamp"]))
+    wanted = [stamps[token] for token in expected["frames"]]
+    keep = [i for i, t in enumerate(rows["timestamp"]) if any(0 <= w - t <= 550_000 for w in wanted)]
+    rows = rows.select(keep)
     plans = np.stack([np.asarray(row["trajectory"]) for row in rows])
     table = score_dataset(plans, rows, "v2", progress=False)
     index = {token: i for i, token in enumerate(table.tokens)}

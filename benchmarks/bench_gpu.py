@@ -109,9 +109,10 @@ class Device:
             fn()
             self.sync()
             return torch.cuda.max_memory_allocated(self.torch) / 2**30
-        clear = Path("/proc/self/clear_refs")
-        if clear.exists():
-            clear.write_text("5")  # reset VmHWM to the current RSS (Linux)
+        try:
+            Path("/proc/self/clear_refs").write_text("5")  # reset VmHWM to the current RSS (Linux)
+        except OSError:
+            pass  # elsewhere: the process's peak so far
         fn()
         for line in Path("/proc/self/status").read_text().splitlines():
             if line.startswith("VmHWM:"):
@@ -128,6 +129,22 @@ class Device:
 
 def is_out_of_memory(error: BaseException) -> bool:
     return isinstance(error, torch.cuda.OutOfMemoryError) or "out of memory" in str(error).lower()
+
+
+def largest_fitting(batch_size: int, label: str, attempt, optimizer):
+    """``(batch, attempt(batch))`` for the largest of ``batch_size``, half of it, ... that fits in memory."""
+    while True:
+        try:
+            return batch_size, attempt(batch_size)
+        except (RuntimeError, torch.cuda.OutOfMemoryError) as error:
+            if not is_out_of_memory(error) or batch_size == 1:
+                raise
+        # Outside the except block: the traceback, and the activations its frames hold, are gone.
+        optimizer.zero_grad(set_to_none=True)
+        gc.collect()
+        torch.cuda.empty_cache()
+        print(f"  {label}: batch {batch_size} does not fit; halving", flush=True)
+        batch_size //= 2
 
 
 def medians(times: dict[str, list[float]]) -> dict[str, float]:
@@ -284,25 +301,17 @@ def measure_training(model, one_scene: dict, optimizer, device: Device, args, ch
         model.gradient_checkpointing_enable()
     else:
         unwrap(model.backbone).activation_checkpointing_disable()
-    batch_size = args.batch
-    while True:
+
+    def attempt(batch_size: int):
         batch = to_device(with_targets(repeat_batch(one_scene, batch_size), model.config), device.torch)
-        try:
-            steps = make_steps(model, batch, optimizer, device, args.max_grad_norm)
-            steps["field part"] = field_part(model, batch, device)
-            times = interleaved(steps, args.repeats)  # one warm-up round, then timed rounds
-            memory = {name: device.peak_gib(fn) for name, fn in steps.items()}
-            break
-        except (RuntimeError, torch.cuda.OutOfMemoryError) as error:
-            if not is_out_of_memory(error) or batch_size == 1:
-                raise
-            optimizer.zero_grad(set_to_none=True)
-            del batch
-            gc.collect()
-            torch.cuda.empty_cache()
-            print(f"  batch {batch_size} does not fit (gradient checkpointing {checkpointing}); halving")
-            batch_size //= 2
-    tokens = prompt_tokens(batch)
+        steps = make_steps(model, batch, optimizer, device, args.max_grad_norm)
+        steps["field part"] = field_part(model, batch, device)
+        times = interleaved(steps, args.repeats)  # one warm-up round, then timed rounds
+        memory = {name: device.peak_gib(fn) for name, fn in steps.items()}
+        return prompt_tokens(batch), times, memory
+
+    label = f"gradient checkpointing {'on' if checkpointing else 'off'}"
+    batch_size, (tokens, times, memory) = largest_fitting(args.batch, label, attempt, optimizer)
     seconds = medians(times)
     variants = {
         name: {
@@ -335,31 +344,22 @@ def measure_full(backbone, processor, base, settings, optim_config, one_scene, d
     model = build_planner(backbone, processor, base, {**settings, "llm_training": "full"}).to(device.torch)
     model.gradient_checkpointing_enable()
     optimizer, _ = make_optimizer(model, optim_config)
-    batch_size = args.batch
-    while True:
+
+    def attempt(batch_size: int):
         batch = to_device(with_targets(repeat_batch(one_scene, batch_size), model.config), device.torch)
-        try:
-            step = make_steps(model, batch, optimizer, device, args.max_grad_norm)["READ"]
-            step()  # allocates the optimizer state
-            times = interleaved({"full": step}, max(1, args.repeats // 2))
-            memory = device.peak_gib(step)
-            break
-        except (RuntimeError, torch.cuda.OutOfMemoryError) as error:
-            if not is_out_of_memory(error) or batch_size == 1:
-                raise
-            optimizer.zero_grad(set_to_none=True)
-            del batch
-            gc.collect()
-            torch.cuda.empty_cache()
-            print(f"  full fine-tuning: batch {batch_size} does not fit; halving")
-            batch_size //= 2
+        step = make_steps(model, batch, optimizer, device, args.max_grad_norm)["READ"]
+        step()  # allocates the optimizer state
+        times = interleaved({"full": step}, max(1, args.repeats // 2))
+        return prompt_tokens(batch), times, device.peak_gib(step)
+
+    batch_size, (tokens, times, memory) = largest_fitting(args.batch, "full fine-tuning", attempt, optimizer)
     seconds = stats.median(times["full"])
     counts = model.trainable_parameter_counts()
     return {
         "gradient_checkpointing": True,
         "batch": batch_size,
         "step_s": seconds,
-        "tokens_per_s": prompt_tokens(batch) / seconds,
+        "tokens_per_s": tokens / seconds,
         "samples_per_s": batch_size / seconds,
         "peak_memory_gib": memory,
         "trainable_parameters": counts["total"],

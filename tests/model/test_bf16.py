@@ -72,7 +72,7 @@ def test_lora_bf16_autocast_step_trains_every_part_in_float32(tiny_base):
         assert any(part in n for n in names), part
 
 
-def test_full_mode_keeps_float32_master_weights_of_a_bf16_backbone(tiny_base):
+def test_full_mode_keeps_float32_master_weights_of_a_bf16_backbone(tiny_base, tmp_path):
     model = _planner(tiny_base, llm_training="full", train_merger=False)
     trainable = _trainable(model)
     language = [n for n in trainable if ".language_model." in n]
@@ -90,6 +90,18 @@ def test_full_mode_keeps_float32_master_weights_of_a_bf16_backbone(tiny_base):
         out = _step(model, batch, autocast=autocast)
         assert torch.isfinite(out.loss)
     assert all(p.grad is not None for p in trainable.values())
+
+    # The export keeps the trained float32 language model and the frozen bf16 vision tower;
+    # loaded for inference the backbone takes the configured bf16, for training float32 again.
+    model.save_pretrained(tmp_path / "planner")
+    assert _file_dtypes(tmp_path / "planner" / "backbone" / "model.safetensors") == {
+        torch.float32,
+        torch.bfloat16,
+    }
+    frozen = ReadVLAForPlanning.from_pretrained(tmp_path / "planner")
+    assert {p.dtype for n, p in frozen.named_parameters() if ".language_model." in n} == {torch.bfloat16}
+    again = ReadVLAForPlanning.from_pretrained(tmp_path / "planner", is_trainable=True)
+    assert {p.dtype for n, p in again.named_parameters() if ".language_model." in n} == {torch.float32}
 
 
 def test_planner_stored_whole_in_bf16_still_computes_the_field_in_float32(tiny_base):

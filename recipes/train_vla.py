@@ -486,6 +486,20 @@ def export_model(model, accelerator, folder: Path, rebuild) -> None:
 
 
 # ---------------------------------------------------------------------------- main
+def check_launch_device() -> None:
+    """A launch that asks for a GPU (an Accelerate config with ``gpu_ids``) where CUDA is missing
+    stops with one line instead of training on the CPU unasked."""
+    wants_gpu = os.environ.get("ACCELERATE_USE_CPU", "").lower() == "false" and os.environ.get(
+        "CUDA_VISIBLE_DEVICES", ""
+    ) not in ("", "-1")
+    if wants_gpu and not torch.cuda.is_available():
+        raise ConfigError(
+            f"the launch asks for GPU(s) (CUDA_VISIBLE_DEVICES={os.environ['CUDA_VISIBLE_DEVICES']}, from the "
+            "Accelerate config's gpu_ids) but this machine has no usable CUDA GPU (torch.cuda.is_available() "
+            "is False); launch with --config_file recipes/accelerate/cpu.yaml to train on the CPU"
+        )
+
+
 def _is_main_process() -> bool:
     """Before the Accelerator exists: whether this is the first process (launchers set RANK)."""
     return os.environ.get("RANK", "0") == "0" and os.environ.get("LOCAL_RANK", "0") == "0"
@@ -496,6 +510,7 @@ def main(argv: list[str] | None = None) -> int:
 
     args = parse_args(argv)
     try:
+        check_launch_device()
         config = resolve_config(args)
         fit_evaluation_to_splits(config, log=print if _is_main_process() else lambda _: None)
         preflight(config, args.resume)

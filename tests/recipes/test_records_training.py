@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 from PIL import Image
 
 from read_vla.training.config import load_config
@@ -79,13 +80,29 @@ def test_default_records_build_trains_and_plans(tmp_path):
     assert oct(plot.stat().st_mode & 0o777) != oct(0o600)  # the umask, not a temporary file's mode
 
 
-def test_the_recipe_evaluates_on_the_splits_that_exist(tmp_path):
+def load_recipe():
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("train_vla", REPO / "recipes" / "train_vla.py")
     recipe = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(recipe)
-    fit_evaluation_to_splits = recipe.fit_evaluation_to_splits
+    return recipe
+
+
+def test_a_gpu_launch_without_a_gpu_is_one_line(monkeypatch, capsys):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a GPU")
+    monkeypatch.setenv("ACCELERATE_USE_CPU", "False")
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0")  # what single_gpu.yaml's gpu_ids sets
+    assert load_recipe().main(["--config", str(DEBUG)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no usable CUDA GPU" in err[0] and "cpu.yaml" in err[0]
+
+
+def test_the_recipe_evaluates_on_the_splits_that_exist(tmp_path):
+    fit_evaluation_to_splits = load_recipe().fit_evaluation_to_splits
 
     def dataset(*splits: str) -> Path:
         folder = tmp_path / "-".join(splits)

@@ -60,6 +60,7 @@ from read_vla.data.schema import (
 )
 from read_vla.field.grid import FieldGrid
 from read_vla.field.targets import rasterize_polygons
+from read_vla.geometry import wrap_angle  # noqa: F401 (re-exported: the heading convention)
 
 SPLITS = ("train", "validation", "test")
 REQUIRED_FIELDS = ("image", "command", "ego_velocity", "ego_acceleration", "trajectory")
@@ -301,11 +302,6 @@ def _string(record: Mapping, field: str, default: str) -> str:
     if not isinstance(value, str):
         raise RecordError(f"expected a string, got {type(value).__name__}", field)
     return value
-
-
-def wrap_angle(angle: np.ndarray) -> np.ndarray:
-    """Angles wrapped to (-pi, pi], the ego frame's heading convention."""
-    return np.pi - np.mod(np.pi - angle, 2 * np.pi)
 
 
 def _polygons(record: Mapping, field: str, min_points: int) -> list[np.ndarray]:

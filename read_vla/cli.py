@@ -74,7 +74,7 @@ def _add_infer(sub) -> None:
         "--plot-view",
         choices=("auto", "grid"),
         default="auto",
-        help="auto: frame the plot on the plans and the field around them; grid: the whole 80 x 64 m grid",
+        help="auto (default): frame the plot on the plans and the field around them; grid: the whole field grid",
     )
     p.add_argument("--overwrite", action="store_true", help="replace --plot if it exists")
     p.add_argument("--json", action="store_true", help="print the plan as JSON instead of a table")

@@ -141,10 +141,11 @@ launch() { # launch CONFIG LOG [extra args...]: one accelerate launch of the deb
         "$@" >"$log" 2>&1
 }
 
-why() { # the exception that ended a run (the launcher's own ChildFailedError says nothing)
+why() { # what stopped a run: the program's own one-line error, else its last exception
     local line
-    line=$(grep -E "^(\[rank[0-9]+\]: )?[A-Za-z_.]*(Error|Exception)(: |$)|error:|not run" "$1" |
-        grep -v ChildFailedError | tail -n 1)
+    line=$(grep -E "^(\[rank[0-9]+\]: )?[a-z_]+: error: |not run" "$1" | tail -n 1)
+    [ -n "$line" ] || line=$(grep -E "^(\[rank[0-9]+\]: )?[A-Za-z_.]*(Error|Exception)(: |$)" "$1" |
+        grep -v -E "ChildFailedError|CalledProcessError" | tail -n 1)
     [ -n "$line" ] || line=$(tail -n 1 "$1")
     echo "${line#\[rank0\]: }" | cut -c1-240
 }

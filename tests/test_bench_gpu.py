@@ -164,14 +164,27 @@ def test_gpu_check_rejects_an_unknown_part(tmp_path):
     assert done.returncode == 2 and "ONLY must be bench or runs" in done.stderr
 
 
-def test_gpu_check_reports_the_exception_that_stopped_a_run(tmp_path):
-    log = tmp_path / "run.log"
-    log.write_text(
-        "[rank0]: Traceback (most recent call last):\n"
-        "[rank0]: ValueError: When using DeepSpeed, pass a dataloader\n"
-        "torch.distributed.elastic.multiprocessing.errors.ChildFailedError:\n"
-        "recipes/train_vla.py FAILED\n"
-    )
-    script = f'source <(sed -n "/^why()/,/^}}/p" {GPU_CHECK}); why {log}'
+@pytest.mark.parametrize(
+    "log, reason",
+    [
+        (
+            "[rank0]: Traceback (most recent call last):\n"
+            "[rank0]: ValueError: When using DeepSpeed, pass a dataloader\n"
+            "torch.distributed.elastic.multiprocessing.errors.ChildFailedError:\n"
+            "recipes/train_vla.py FAILED\n",
+            "ValueError: When using DeepSpeed, pass a dataloader",
+        ),
+        (
+            "train_vla: error: no usable CUDA GPU\n"
+            "RuntimeError: train_vla: error: no usable CUDA GPU\n"
+            "subprocess.CalledProcessError: Command '[...]' returned non-zero exit status 2.\n",
+            "train_vla: error: no usable CUDA GPU",
+        ),
+    ],
+)
+def test_gpu_check_reports_what_stopped_a_run(tmp_path, log, reason):
+    path = tmp_path / "run.log"
+    path.write_text(log)
+    script = f'source <(sed -n "/^why()/,/^}}/p" {GPU_CHECK}); why {path}'
     done = subprocess.run(["bash", "-c", script], capture_output=True, text=True, timeout=30)
-    assert done.stdout.strip() == "ValueError: When using DeepSpeed, pass a dataloader"
+    assert done.stdout.strip() == reason

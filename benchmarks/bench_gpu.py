@@ -295,12 +295,10 @@ def field_part(model, batch: dict, device: Device):
 
 def measure_training(model, one_scene: dict, optimizer, device: Device, args, checkpointing: bool) -> dict:
     """Train-step figures at the largest batch up to ``args.batch`` that fits."""
-    from read_vla.model.backbone import unwrap
-
     if checkpointing:
         model.gradient_checkpointing_enable()
     else:
-        unwrap(model.backbone).activation_checkpointing_disable()
+        model.gradient_checkpointing_disable()
 
     def attempt(batch_size: int):
         batch = to_device(with_targets(repeat_batch(one_scene, batch_size), model.config), device.torch)

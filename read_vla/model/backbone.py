@@ -144,10 +144,35 @@ def apply_training_mode(backbone, config: ReadVLAConfig):
     full = config.llm_training == "full"
     upcast_trainable(inner.language_model if full else None, inner.visual)
     if config.gradient_checkpointing:
-        unwrap(backbone).activation_checkpointing_enable(
-            activation_checkpointing_kwargs={"use_reentrant": False}
+        enable_activation_checkpointing(
+            unwrap(backbone), activation_checkpointing_kwargs={"use_reentrant": False}
         )
     return backbone
+
+
+def enable_activation_checkpointing(model: nn.Module, activation_checkpointing_kwargs=None, **kwargs) -> None:
+    """Recompute ``model``'s activations in backward, on every transformers 5.x.
+
+    transformers renamed ``gradient_checkpointing_enable(gradient_checkpointing_kwargs=...)`` to
+    ``activation_checkpointing_enable(activation_checkpointing_kwargs=...)`` within 5.x (5.17
+    has only the old name, 5.27 warns on it).
+    """
+    if hasattr(model, "activation_checkpointing_enable"):
+        model.activation_checkpointing_enable(
+            activation_checkpointing_kwargs=activation_checkpointing_kwargs, **kwargs
+        )
+    else:
+        model.gradient_checkpointing_enable(
+            gradient_checkpointing_kwargs=activation_checkpointing_kwargs, **kwargs
+        )
+
+
+def disable_activation_checkpointing(model: nn.Module) -> None:
+    """Stop recomputing activations (either transformers 5.x name, as above)."""
+    if hasattr(model, "activation_checkpointing_disable"):
+        model.activation_checkpointing_disable()
+    else:
+        model.gradient_checkpointing_disable()
 
 
 def vision_parameter_names(backbone, config: ReadVLAConfig) -> list[str]:

@@ -296,13 +296,13 @@ class ReadVLAForPlanning(PreTrainedModel):
         kwargs.setdefault(
             "activation_checkpointing_kwargs", activation_checkpointing_kwargs or {"use_reentrant": False}
         )
-        backbone_lib.unwrap(self.backbone).activation_checkpointing_enable(**kwargs)
+        backbone_lib.enable_activation_checkpointing(backbone_lib.unwrap(self.backbone), **kwargs)
 
     def gradient_checkpointing_enable(self, gradient_checkpointing_kwargs=None, **kwargs) -> None:
         self.activation_checkpointing_enable(gradient_checkpointing_kwargs, **kwargs)
 
     def gradient_checkpointing_disable(self) -> None:
-        backbone_lib.unwrap(self.backbone).gradient_checkpointing_disable()
+        backbone_lib.disable_activation_checkpointing(backbone_lib.unwrap(self.backbone))
 
     def _placeholder_states(
         self, hidden: torch.Tensor, input_ids: torch.Tensor, ids: torch.Tensor, kind: str

@@ -10,7 +10,8 @@
 #   .gpu/wheels/      wheels for the GPU machine's Python (PY_VERSION, default 3.12, x86-64
 #                     manylinux) of what a bare PyTorch + transformers + peft + accelerate image
 #                     lacks: datasets and its dill, multiprocess and pyarrow; qwen-vl-utils
-#                     (imported without its video extras); DeepSpeed (built here from its source
+#                     (imported without its video extras); peft as tested here (the image's may
+#                     be older than the project's floor); DeepSpeed (built here from its source
 #                     release with DS_BUILD_OPS=0: no compiled ops, which ZeRO-2/3 with the
 #                     recipe's own AdamW do not need) and its hjson and pydantic. Versions are the
 #                     ones installed in this environment, the combination the tests ran.
@@ -58,7 +59,7 @@ prepare() {
     [ -f "$shape" ] || die "no Qwen3-VL-2B shape file at $shape; set SHAPE_FILE"
     local python="${PYTHON:-python3}"
     local downloads=() name v deepspeed
-    for name in datasets dill multiprocess pyarrow qwen-vl-utils hjson pydantic pydantic-core \
+    for name in datasets dill multiprocess pyarrow qwen-vl-utils peft hjson pydantic pydantic-core \
         annotated-types typing-inspection typing-extensions deepspeed; do
         v="$("$python" -c "import importlib.metadata as m; print(m.version('$name'))" 2>/dev/null)" ||
             die "$name is not installed here; pip install -e \".[deepspeed]\" first"

@@ -160,6 +160,10 @@ run_config() {
     local started=$SECONDS
     launch "$config" "$first"
     rc=$?
+    if grep -q "^not run" "$first"; then
+        record "$config" not-run "no time left (DEADLINE=$DEADLINE s)"
+        return
+    fi
     if [ $rc -ne 0 ]; then
         record "$config" failed "first run exit $rc: $(why "$first")"
         return
@@ -243,13 +247,20 @@ EOF
     if [ "$only" != runs ]; then
         local shape="${SHAPE_FILE:-$REPO/.gpu/qwen3_vl_2b_shape.json}"
         [ -f "$shape" ] || shape="$REPO/../shared/qwen3_vl_2b_shape.json"
-        local limit
+        local limit rc
         limit=$(budget "$BENCH_TIMEOUT")
-        # shellcheck disable=SC2086  # BENCH_ARGS is a list of words
-        timeout --kill-after=10 "$limit" "$PY" "$REPO/benchmarks/bench_gpu.py" --shape-file "$shape" \
-            --json "$RESULTS/bench_gpu.json" ${BENCH_ARGS:-} 2>&1 | tee "$RESULTS/bench_gpu.txt"
-        local rc=${PIPESTATUS[0]}
-        if [ "$rc" -eq 0 ]; then
+        if [ "$limit" -eq 0 ]; then
+            echo "not run: no time left (DEADLINE=$DEADLINE)" >"$RESULTS/bench_gpu.txt"
+            rc=124
+        else
+            # shellcheck disable=SC2086  # BENCH_ARGS is a list of words
+            timeout --kill-after=10 "$limit" "$PY" "$REPO/benchmarks/bench_gpu.py" --shape-file "$shape" \
+                --json "$RESULTS/bench_gpu.json" ${BENCH_ARGS:-} 2>&1 | tee "$RESULTS/bench_gpu.txt"
+            rc=${PIPESTATUS[0]}
+        fi
+        if [ "$limit" -eq 0 ]; then
+            record bench_gpu not-run "no time left (DEADLINE=$DEADLINE s)"
+        elif [ "$rc" -eq 0 ]; then
             record bench_gpu passed "$(grep -c '^  meets' "$RESULTS/bench_gpu.txt") of $(grep -cE '^  (meets|MISSES)' "$RESULTS/bench_gpu.txt") targets met"
         else
             record bench_gpu failed "exit $rc (124: over its ${limit} s): $(why "$RESULTS/bench_gpu.txt")"
@@ -265,7 +276,7 @@ EOF
     echo
     echo "summary ($((SECONDS - START)) s; results in $RESULTS):"
     cat "$RESULTS/summary.txt"
-    ! grep -qE '^\S+\s+(failed|skipped)' "$RESULTS/summary.txt"
+    ! grep -qE '^\S+\s+(failed|skipped|not-run)' "$RESULTS/summary.txt"
 }
 
 case "${1:-}" in

@@ -400,6 +400,7 @@ def _draw_worst(report, dataset, source, primary: str, refine, count: int, folde
     import numpy as np
     import torch
 
+    from read_vla.eval.metrics import ego_boxes
     from read_vla.refine import refine_trajectories
     from read_vla.viz.scores import plot_scene_review
 
@@ -441,10 +442,15 @@ def _draw_worst(report, dataset, source, primary: str, refine, count: int, folde
             title += f"\nrefined: {_score_text(report, after_run.name, n)}"
         safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in token)[:60]
         path = folder / f"{place + 1:02d}_{safe}.png"
+        footprints = {
+            label: ego_boxes(torch.as_tensor(trajectory, dtype=torch.float64)).numpy()
+            for label, trajectory in trajectories.items()
+        }
         plot_scene_review(
             chunk.field[place],
             trajectories,
             proposals=None if chunk.proposals is None else chunk.proposals[place],
+            ego_boxes=footprints,
             agents=boxes if boxes.shape[1] else None,
             agent_valid=valid if boxes.shape[1] else None,
             agent_velocities=velocities if boxes.shape[1] else None,

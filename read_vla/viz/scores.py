@@ -16,8 +16,9 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 
 import numpy as np
+from matplotlib.patches import Polygon
 
-from read_vla.viz.field import _new_figure, plot_field, save_figure
+from read_vla.viz.field import _box_corners, _new_figure, _trajectory_items, plot_field, save_figure
 
 PALETTE = ("#1565c0", "#ef6c00", "#2e7d32", "#6a1b9a", "#c62828", "#00838f", "#9e9d24", "#4e342e")
 PROPOSAL_COLOUR = "#b0bec5"
@@ -168,6 +169,7 @@ def plot_scene_review(
     trajectories: Mapping[str, np.ndarray],
     *,
     proposals=None,
+    ego_boxes: Mapping[str, np.ndarray] | None = None,
     agents=None,
     agent_valid=None,
     agent_velocities=None,
@@ -184,6 +186,8 @@ def plot_scene_review(
         field: a batch-of-one field (``GaussianRiskField``) or values ``(T, H, W)`` with a grid.
         trajectories: label -> ``(K, 3)`` (e.g. ``model``, ``model+refine``, ``expert``).
         proposals: optional ``(M, K, 3)`` candidates, drawn thin and grey.
+        ego_boxes: optional label -> ``(K, 5)`` ego footprints ``(x, y, heading, length, width)``
+            of that trajectory, drawn dashed at each panel's pose (headings matter to the score).
         agents, agent_valid, agent_velocities, non_drivable, view: as for ``plot_field``.
         slices: slices to draw; default four spread over the horizon.
         title: figure title (e.g. the scene token and its scores).
@@ -204,8 +208,24 @@ def plot_scene_review(
         view=view,
         title=title,
     )
+    panels = [ax for ax in fig.axes if ax.get_title().startswith("t = ")]
+    if ego_boxes:
+        colours = {label: colour for label, _, colour, _ in _trajectory_items(trajectories)}
+        for ax, k in zip(panels, slices):
+            for label, boxes in ego_boxes.items():
+                box = np.asarray(boxes, dtype=np.float64)[k]
+                ax.add_patch(
+                    Polygon(
+                        _box_corners(box),
+                        closed=True,
+                        fill=False,
+                        edgecolor=colours.get(label, "white"),
+                        linewidth=1.1,
+                        linestyle="--",
+                        zorder=4,
+                    )
+                )
     if proposals is not None:
-        panels = [ax for ax in fig.axes if ax.get_title().startswith("t = ")]
         for ax in panels:
             for m, proposal in enumerate(np.asarray(proposals, dtype=np.float32)):
                 ax.plot(

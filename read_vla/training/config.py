@@ -235,7 +235,9 @@ class EvalConfig:
     def __post_init__(self) -> None:
         _require(self.every_steps >= 0, "eval.every_steps", f"must be >= 0, got {self.every_steps}")
         _require(
-            self.pdm_version in ("v1", "v2"), "eval.pdm_version", f"must be v1 or v2, got {self.pdm_version!r}"
+            self.pdm_version in ("v1", "v2"),
+            "eval.pdm_version",
+            f"must be v1 or v2, got {self.pdm_version!r}",
         )
         _require(self.pdm_num_proc >= 1, "eval.pdm_num_proc", f"must be >= 1, got {self.pdm_num_proc}")
         _require(

@@ -142,6 +142,9 @@ def test_debug_preset_trains_and_writes_a_loadable_checkpoint(straight):
     for entry in results["planners"].values():
         assert entry["num_scenes"] == results["num_scenes"] > 0
         assert {"ade", "fde", "collision_rate", "offroad_rate"} <= set(entry)
+        # NAVSIM's PDM score and its sub-scores for the model and every baseline (eval.pdm).
+        assert {"pdms", "no_at_fault_collisions", "drivable_area_compliance", "ego_progress"} <= set(entry)
+        assert 0.0 <= entry["pdms"] <= 1.0
     assert list((out / "logs").rglob("events.out.tfevents.*")), "TensorBoard scalars are written"
 
 

@@ -574,6 +574,11 @@ def main(argv: list[str] | None = None) -> int:
     optimizer, groups = make_optimizer(model, config.optim)
     steps_total = total_steps(config, len(train_set), global_batch_size(config, accelerator))
     scheduler = make_scheduler(optimizer, config.schedule, steps_total)
+    if accelerator.state.deepspeed_plugin is not None:
+        # DeepSpeed reads its micro-batch from a prepared DataLoader; ours are built per epoch.
+        accelerator.state.deepspeed_plugin.deepspeed_config["train_micro_batch_size_per_gpu"] = (
+            config.train.per_device_batch_size
+        )
     model, optimizer = accelerator.prepare(model, optimizer)
 
     counts = accelerator.unwrap_model(model).trainable_parameter_counts()
@@ -687,7 +692,7 @@ def main(argv: list[str] | None = None) -> int:
             )
             if config.eval.input_checks:
                 target_collator = make_collator(
-                    config, model, statistics, with_targets=True, padding_side="left"
+                    config, accelerator.unwrap_model(model), statistics, with_targets=True, padding_side="left"
                 )
                 results.update(run_input_checks(model, test_set, target_collator, accelerator, config))
                 log(format_input_checks(results))

@@ -58,7 +58,7 @@ class EvalScene:
 
 
 # Columns ``scene_from_row`` reads: select them so images are never decoded for scoring.
-SCENE_COLUMNS = (
+_OPEN_LOOP_COLUMNS = (
     "token",
     "trajectory",
     "ego_velocity",
@@ -68,16 +68,8 @@ SCENE_COLUMNS = (
     "drivable_area",
     "non_drivable",
     "group_id",
-    # What the PDM score reads besides the above (``read_vla.eval.pdm.PDM_COLUMNS``).
-    "route",
-    "lanes",
-    "intersections",
-    "red_lights",
-    "ego_history",
-    "has_history",
-    "log_name",
-    "timestamp",
 )
+SCENE_COLUMNS = _OPEN_LOOP_COLUMNS + tuple(c for c in PDM_COLUMNS if c not in _OPEN_LOOP_COLUMNS)
 
 
 def scene_from_row(row: Mapping) -> EvalScene:

@@ -194,3 +194,28 @@ def test_loss_weight_validation_and_shape_errors():
         non_drivable_loss(field.sample_grid(), torch.zeros(2, 80, 64, dtype=torch.bool))
     with pytest.raises(ValueError, match="residual_scale must be positive"):
         kinematic_residual_loss(field, straight(2), torch.zeros(2, 2), torch.zeros(8))
+
+
+def test_field_loss_passes_the_configured_r0_to_both_grid_terms():
+    # A blank field is 0 everywhere, so each masked cell costs exactly r0^2 and the expert's
+    # straight constant-speed path costs nothing: total = (lambda_n + lambda_a) r0^2.
+    weight, sx, sy = blank_field(batch=2)
+    field = GaussianRiskField(GRID, weight, sx, sy)
+    non_drivable = torch.zeros(2, GRID.height, GRID.width, dtype=torch.bool)
+    non_drivable[:, :3] = True
+    occupancy = torch.zeros(2, GRID.num_slices, GRID.height, GRID.width, dtype=torch.bool)
+    occupancy[1, 4:, 10:12, 6:9] = True
+    targets = FieldTargets(
+        trajectory=straight(batch=2, speed=4.0),
+        velocity=torch.tensor([[4.0, 0.0], [4.0, 0.0]]),
+        residual_scale=torch.ones(8),
+        non_drivable=non_drivable,
+        agent_occupancy=occupancy,
+    )
+    for r0 in (0.5, 0.8):
+        weights = FieldLossWeights(ndr=2.0, agent=3.0, r0=r0)
+        total, parts = field_loss(field, targets, weights)
+        assert parts["ndr"].item() == pytest.approx(r0**2)
+        assert parts["agent"].item() == pytest.approx(r0**2)
+        assert parts["reg"].item() == parts["gt"].item() == parts["res"].item() == 0.0
+        assert total.item() == pytest.approx(5.0 * r0**2)

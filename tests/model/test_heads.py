@@ -154,3 +154,40 @@ def test_bad_statistics_name_the_key_and_the_fix():
         check_statistics({**stats, "residual_scale": torch.zeros(8)}, 8)
     with pytest.raises(ValueError, match="'velocity_mean' contains NaN or Inf"):
         check_statistics({**stats, "velocity_mean": [float("nan"), 0.0]}, 8)
+
+
+def test_score_loss_is_cross_entropy_toward_the_closest_proposal_not_the_top_scored():
+    # The model prefers proposal 0 (logit 2), but proposal 1 is the expert's: the loss must pull
+    # the scores toward 1. With uniform scores every target gives log M, so the logits differ here.
+    expert = torch.zeros(1, 8, 3)
+    expert[..., 0] = torch.arange(1.0, 9.0)
+    far = expert.clone()
+    far[..., 1] += 3.0
+    proposals = torch.stack([far, expert.clone()], dim=1)  # (1, 2, 8, 3): proposal 1 is exact
+    scores = torch.tensor([[2.0, 0.0]], requires_grad=True)
+    _, score_loss, winner = planning_losses(proposals, scores, expert, torch.ones(8, 3))
+    assert winner.tolist() == [1]
+    torch.testing.assert_close(score_loss, torch.tensor(math.log1p(math.exp(2.0))))  # -log softmax[1]
+    (grad,) = torch.autograd.grad(score_loss, scores)
+    p0 = 1.0 / (1.0 + math.exp(-2.0))  # softmax - one_hot(winner)
+    torch.testing.assert_close(grad, torch.tensor([[p0, -p0]]))
+
+
+def test_decoder_output_channels_are_weight_then_sigma_x_then_sigma_y_per_slice():
+    # With the output layer's weights at zero the field is its bias through the documented maps:
+    # weight = sigmoid(b[t]), sigma_x = lo + span sigmoid(b[T + t]), sigma_y = lo + span sigmoid(b[2T + t]).
+    decoder = _decoder(sigma_min=0.5, sigma_max=2.5)
+    T = GRID.num_slices
+    bias = torch.cat(
+        [torch.linspace(-2.0, 1.0, T), torch.linspace(-1.0, 2.0, T), torch.linspace(1.5, -1.5, T)]
+    )
+    with torch.no_grad():
+        decoder.output.weight.zero_()
+        decoder.output.bias.copy_(bias)
+        field = decoder(torch.randn(2, 20, 12))
+    expected = torch.sigmoid(bias).view(3, T)
+    spread = 0.5 + 2.0 * expected
+    for t in range(T):
+        torch.testing.assert_close(field.weight[:, t], torch.full((2, 20, 16), float(expected[0, t])))
+        torch.testing.assert_close(field.sigma_x[:, t], torch.full((2, 20, 16), float(spread[1, t])))
+        torch.testing.assert_close(field.sigma_y[:, t], torch.full((2, 20, 16), float(spread[2, t])))

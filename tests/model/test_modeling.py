@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 
+from read_vla.field import agent_loss, non_drivable_loss
 from read_vla.model import LOSS_PARTS, ReadVLAForPlanning
 
 from .conftest import make_batch, small_config, tiny_config
@@ -249,3 +250,44 @@ def test_from_base_is_reproducible_from_the_init_seed(tiny_base):
     changed = [name for name in a if not torch.equal(a[name], c[name])]
     assert any("lora_A" in n for n in changed) and any("trainable_tokens" in n for n in changed)
     assert any(n.startswith("field_decoder.") for n in changed)
+
+
+def _spread_scores(model, seed=0):
+    """Perturb the action head so proposals and scores differ (a new head scores all alike)."""
+    generator = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for parameter in model.trajectory_head.parameters():
+            parameter.add_(0.2 * torch.randn(parameter.shape, generator=generator))
+
+
+def test_the_chosen_trajectory_is_the_top_scored_proposal_not_the_bottom(tiny_base):
+    model = ReadVLAForPlanning.from_base(tiny_base, small_config()).eval()
+    _spread_scores(model)
+    batch = make_batch(model.processor, model.config, batch_size=2, targets=False)
+    with torch.no_grad():
+        out = model(**batch)
+    top, bottom = out.scores.argmax(-1), out.scores.argmin(-1)
+    assert (top != bottom).all()  # the check below can tell best from worst
+    assert torch.equal(out.best_index, top)
+    assert torch.equal(out.trajectory, out.proposals[torch.arange(2), top])
+
+
+def test_total_loss_is_its_weighted_parts_with_the_configured_r0(tiny_base):
+    config = small_config(lambda_score=0.7, beta_field=1.3, field_risk_target=0.6, field_weight_ndr=2.0)
+    model = ReadVLAForPlanning.from_base(tiny_base, config)
+    _spread_scores(model)
+    batch = make_batch(model.processor, model.config, batch_size=2)
+    with torch.no_grad():
+        out = model(**batch)
+    parts = out.loss_dict
+    torch.testing.assert_close(out.loss, parts["trajectory"] + 0.7 * parts["score"] + 1.3 * parts["field"])
+    weights = config.field_loss_weights
+    expected_field = sum(
+        getattr(weights, name) * parts[name] for name in ("ndr", "agent", "reg", "gt", "res")
+    )
+    torch.testing.assert_close(parts["field"], expected_field)
+    # The grid terms aim at r0 = 0.6: on the decoded field they equal the public losses at 0.6.
+    values = model.risk_field(out).sample_grid()
+    torch.testing.assert_close(parts["ndr"], non_drivable_loss(values, batch["non_drivable"], r0=0.6))
+    torch.testing.assert_close(parts["agent"], agent_loss(values, batch["agent_occupancy"], r0=0.6))
+    assert not torch.isclose(parts["agent"], agent_loss(values, batch["agent_occupancy"], r0=1.0))

@@ -291,3 +291,28 @@ def test_null_is_reported_as_null_and_truncated_lines_by_their_column(image_root
     with pytest.raises(RecordError) as info:
         parse_record_line(full[:14] + "\n", 3)  # inside a string: where the string starts
     assert "Unterminated string starting at column" in info.value.reason
+
+
+def test_unwrapped_headings_in_every_pose_field_reach_the_row_wrapped(image_root):
+    # Headings one or two turns off (as integrated yaw often is) mean the same directions.
+    turns = np.array([0.0, 2 * np.pi, -2 * np.pi, 4 * np.pi, 2 * np.pi, -4 * np.pi, 2 * np.pi, 0.0])
+    small = np.linspace(-0.05, 0.2, 8)
+    trajectory = np.array(straight_trajectory())
+    trajectory[:, 2] = small + turns
+    history = np.array(
+        [[-7.5, 0.0, 0.03 + 2 * np.pi], [-5.0, 0.0, -0.02 - 2 * np.pi], [-2.5, 0.0, 3 * np.pi]]
+    )
+    boxes = np.array([[10.0 + 2.0 * t, 3.0, 0.1 + 2 * np.pi * (t % 3), 4.5, 1.9] for t in range(9)])
+    boxes[4, 2] = -3 * np.pi / 2  # = pi / 2
+    record = good_record(
+        trajectory=trajectory.tolist(),
+        ego_history=history.tolist(),
+        agents=[{"boxes": boxes.tolist(), "type": "car"}],
+    )
+    row, _ = record_to_row(record, image_root)
+    validate_row(row)
+    np.testing.assert_allclose(row["trajectory"][:, 2], small, atol=1e-5)
+    np.testing.assert_allclose(row["ego_history"][:, 2], [0.03, -0.02, np.pi], atol=1e-5)
+    expected = np.full(9, 0.1)
+    expected[4] = np.pi / 2
+    np.testing.assert_allclose(row["agents"]["boxes"][0, :, 2], expected, atol=1e-5)

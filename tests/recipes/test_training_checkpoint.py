@@ -1,5 +1,6 @@
 """Checkpoints: atomic layout, verified resume, damaged/partial detection, keep-last-K, RNG round trip."""
 
+import json
 import random
 import signal
 from pathlib import Path
@@ -239,3 +240,21 @@ def test_rotation_keeps_checkpoints_of_other_runs(tmp_path):
     names = [p.name for p in list_checkpoints(tmp_path)]
     assert names == ["step-00000001", "step-00000003", "step-00000004"]  # 1 is the earlier run's
     assert verify_checkpoint(tmp_path / "step-00000002.replaced") is None
+
+
+@pytest.mark.parametrize("core", ["trainer_state.json", "scheduler.json", "config.yaml"])
+def test_a_manifest_without_a_core_file_is_skipped_for_the_previous_checkpoint(tmp_path, core):
+    # The file and its manifest entry are both gone: every listed file still matches, yet the
+    # checkpoint cannot resume, so it must be skipped rather than crash later in load_checkpoint.
+    save(tmp_path, 1)
+    newest = save(tmp_path, 2)
+    manifest = json.loads((newest / MANIFEST).read_text())
+    del manifest["files"][core]
+    (newest / MANIFEST).write_text(json.dumps(manifest))
+    (newest / core).unlink()
+    assert verify_checkpoint(newest) == f"{MANIFEST} does not list {core}"
+    messages = []
+    assert find_resume_checkpoint(tmp_path, messages.append).name == "step-00000001"
+    assert messages == [f"skipping checkpoint {newest}: {MANIFEST} does not list {core}"]
+    with pytest.raises(CheckpointError, match=f"does not list {core}"):
+        load_checkpoint(newest)

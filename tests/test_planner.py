@@ -97,12 +97,60 @@ def test_refinement_moves_a_risky_plan_off_the_blob(checkpoint, monkeypatch):
     assert not untouched.refined and torch.equal(untouched.trajectory, untouched.initial_trajectory)
 
 
-def test_the_plans_field_supports_gradients(planner):
-    plan = planner.plan(random_image(5), "turn left", 4.0)
+CENTRE, SIGMA = (6.5, 0.5), (3.0, 2.0)  # one Gaussian on cell (6, 8) of the 1 m small grid
+
+
+def _one_gaussian(grid):
+    """A decoder stand-in: weight 1 on one cell in every slice, so R has a closed form."""
+
+    def decode(states):
+        B = states.shape[0]
+        weight = torch.zeros(B, *grid.shape)
+        weight[:, :, 6, 8] = 1.0
+        sigma_x = torch.full((B, *grid.shape), SIGMA[0])
+        return GaussianRiskField(grid, weight, sigma_x, torch.full_like(sigma_x, SIGMA[1]), 0.25, 3.0)
+
+    return decode
+
+
+def _closed_form_risk(points):
+    dx, dy = points[..., 0] - CENTRE[0], points[..., 1] - CENTRE[1]
+    peak = 1.0 / (2 * np.pi * SIGMA[0] * SIGMA[1])
+    return peak * torch.exp(-(dx**2) / (2 * SIGMA[0] ** 2) - dy**2 / (2 * SIGMA[1] ** 2))
+
+
+@pytest.fixture
+def spread_planner(checkpoint, monkeypatch):
+    """A planner whose proposals and scores differ (a new head scores every proposal alike)."""
+    spread = Planner.from_pretrained(checkpoint)
+    generator = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for parameter in spread.model.trajectory_head.parameters():
+            parameter.add_(0.2 * torch.randn(parameter.shape, generator=generator))
+    monkeypatch.setattr(spread.model.field_decoder, "forward", _one_gaussian(spread.model.config.grid))
+    return spread
+
+
+def test_the_plan_is_the_top_scored_proposal_not_the_bottom(spread_planner):
+    for seed, command in ((0, "turn left"), (1, "go straight")):
+        plan = spread_planner.plan(random_image(seed), command, 4.0)
+        assert int(plan.scores.argmax()) != int(plan.scores.argmin())  # best and worst differ
+        assert plan.best_index == int(plan.scores.argmax())
+        assert torch.equal(plan.extra["predicted"], plan.proposals[int(plan.scores.argmax())])
+
+
+def test_plan_risk_and_its_gradient_match_the_closed_form_field(spread_planner):
+    plan = spread_planner.plan(random_image(5), "turn left", 4.0)
     points = plan.trajectory[None, :, :2].clone().requires_grad_(True)
+    expected = _closed_form_risk(points.detach())[0]
+    assert expected.max() > 1e-3  # the poses pass near enough to the Gaussian to test it
+    torch.testing.assert_close(plan.risk, expected, atol=1e-5, rtol=1e-4)
     risk = plan.field.query(points, torch.arange(8)[None])
     risk.sum().backward()
-    assert points.grad is not None and torch.isfinite(points.grad).all()
+    # dR/dx = -R (x - cx) / sigma_x^2, dR/dy = -R (y - cy) / sigma_y^2
+    offset = points.detach()[0] - torch.tensor(CENTRE)
+    gradient = -expected[:, None] * offset / torch.tensor(SIGMA) ** 2
+    torch.testing.assert_close(points.grad[0], gradient, atol=1e-5, rtol=1e-3)
 
 
 def test_bad_inputs_name_the_scene_and_the_problem(planner, tmp_path):

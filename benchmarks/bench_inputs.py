@@ -116,23 +116,35 @@ def main() -> None:
     field = field_quality(own["values"], own["non_drivable"], own["agents"])
     blind = scene_blind_reference(own["non_drivable"], own["agents"])
 
-    print(f"{len(rows)} scenes of {args.data} ({args.split}), {int(turning.sum())} turning, "
-          f"{follow['num_groups']} counterfactual groups ({follow['num_members']} rows)")
+    print(
+        f"{len(rows)} scenes of {args.data} ({args.split}), {int(turning.sum())} turning, "
+        f"{follow['num_groups']} counterfactual groups ({follow['num_members']} rows)"
+    )
     print("| figure | model | baseline | ratio |")
     print("| --- | ---: | --- | ---: |")
-    print(f"| ADE, shuffled image (m) | {image['ade_shuffled_image']:.3f} | own image: "
-          f"{image['ade_own_image']:.3f} | {image['ade_ratio']:.2f}x |")
+    print(
+        f"| ADE, shuffled image (m) | {image['ade_shuffled_image']:.3f} | own image: "
+        f"{image['ade_own_image']:.3f} | {image['ade_ratio']:.2f}x |"
+    )
     if turning.any():
-        print(f"| ADE, turning scenes (m) | {ade(own['plans'], turning):.3f} | constant velocity: "
-              f"{ade(cv, turning):.3f} | {ade(own['plans'], turning) / ade(cv, turning):.2f}x |")
-        print(f"| left/right final-pose gap, turning scenes (m) | {flip['final_gap_turning']:.2f} | "
-              "command-blind: 0 | - |")
-    print(f"| command following | {follow['command_following']:.3f} | command-blind: "
-          f"{follow['command_following_chance']:.3f} | "
-          f"{follow['command_following'] / follow['command_following_chance']:.2f}x |")
+        print(
+            f"| ADE, turning scenes (m) | {ade(own['plans'], turning):.3f} | constant velocity: "
+            f"{ade(cv, turning):.3f} | {ade(own['plans'], turning) / ade(cv, turning):.2f}x |"
+        )
+        print(
+            f"| left/right final-pose gap, turning scenes (m) | {flip['final_gap_turning']:.2f} | "
+            "command-blind: 0 | - |"
+        )
+    print(
+        f"| command following | {follow['command_following']:.3f} | command-blind: "
+        f"{follow['command_following_chance']:.3f} | "
+        f"{follow['command_following'] / follow['command_following_chance']:.2f}x |"
+    )
     for name in ("auroc_non_drivable", "auroc_agent"):
-        print(f"| field {name} | {field[name]:.3f} | scene-blind: {blind[name]:.3f} | "
-              f"{field[name] / blind[name]:.2f}x |")
+        print(
+            f"| field {name} | {field[name]:.3f} | scene-blind: {blind[name]:.3f} | "
+            f"{field[name] / blind[name]:.2f}x |"
+        )
     print(f"| field across-scene spread | {field['relative_spread']:.3f} | scene-blind: 0 | - |")
     print(f"| risk-state spread | {state_spread(own['states']):.3f} | - | - |")
 

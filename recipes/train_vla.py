@@ -692,7 +692,11 @@ def main(argv: list[str] | None = None) -> int:
             )
             if config.eval.input_checks:
                 target_collator = make_collator(
-                    config, accelerator.unwrap_model(model), statistics, with_targets=True, padding_side="left"
+                    config,
+                    accelerator.unwrap_model(model),
+                    statistics,
+                    with_targets=True,
+                    padding_side="left",
                 )
                 results.update(run_input_checks(model, test_set, target_collator, accelerator, config))
                 log(format_input_checks(results))

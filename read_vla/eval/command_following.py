@@ -37,9 +37,7 @@ def group_members(groups: Sequence[str]) -> list[list[int]]:
     return [indices for indices in members.values() if len(indices) >= 2]
 
 
-def command_following_per_scene(
-    plans: np.ndarray, experts: np.ndarray, groups: Sequence[str]
-) -> np.ndarray:
+def command_following_per_scene(plans: np.ndarray, experts: np.ndarray, groups: Sequence[str]) -> np.ndarray:
     """``(N,)``: 1 where the plan ends closest to its own expert within its group, 0 where
     another member's expert is closer, NaN outside groups. Ties go against the plan.
 

@@ -34,9 +34,7 @@ def turning_mask(experts: np.ndarray, threshold: float = TURN_HEADING_THRESHOLD)
     return np.abs(experts[:, -1, 2]) > threshold
 
 
-def shuffled_image_indices(
-    num_scenes: int, groups: Sequence[str] | None = None, seed: int = 0
-) -> np.ndarray:
+def shuffled_image_indices(num_scenes: int, groups: Sequence[str] | None = None, seed: int = 0) -> np.ndarray:
     """For every scene, the index of another scene whose image it is shown (never its own image).
 
     Members of a counterfactual group share one image, so a scene is never paired with a
@@ -96,8 +94,14 @@ def image_sensitivity(
         shuffled = shuffled_image_indices(N, groups, seed)
     except ValueError:
         nan = float("nan")
-        return {"num_scenes": N, "ade_own_image": ade_own, "fde_own_image": fde_own,
-                "ade_shuffled_image": nan, "fde_shuffled_image": nan, "ade_ratio": nan}
+        return {
+            "num_scenes": N,
+            "ade_own_image": ade_own,
+            "fde_own_image": fde_own,
+            "ade_shuffled_image": nan,
+            "fde_shuffled_image": nan,
+            "ade_ratio": nan,
+        }
     other = np.asarray(plan_with_images(indices, shuffled.tolist()))
     ade_other, fde_other = _errors(other, experts)
     return {

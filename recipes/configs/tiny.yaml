@@ -29,6 +29,14 @@ model:
     head_hidden_size: 128
     head_uses_ego_state: true
     predict_residual: true  # offsets from the constant-velocity rollout
+    # The constraints are means over their own cells, so each of the few agent cells pulls
+    # ~10x harder than a non-drivable cell and ~100x harder than the sparsity prior: at the
+    # paper's weights (1, 1, 0.5) a model that cannot yet place agents fills the whole road
+    # (mean field 0.85, non-drivable AUROC 0.47). Heavier non-drivable and sparsity terms,
+    # halved overall, keep the free road low: effective ndr 5, agent 0.5, reg 5, gt 0.5, res 0.5.
+    field_weight_ndr: 10.0
+    field_weight_reg: 10.0
+    beta_field: 0.5
     llm_training: full      # a random backbone has nothing for LoRA to adapt: train it all
     train_vision: true      # likewise the random vision tower (it must learn to see lead cars)
 optim:

@@ -301,7 +301,6 @@ def test_synthetic_build_has_disjoint_reproducible_splits(tmp_path):
     from read_vla.data.builders import build_synthetic
     from read_vla.data.schema import decode_row
     from read_vla.data.statistics import compute_statistics
-
     from read_vla.data.synthetic import SyntheticConfig
 
     single = SyntheticConfig(counterfactual_prob=0.0)  # one row per scene; groups are tested below
@@ -324,7 +323,14 @@ def test_synthetic_build_has_disjoint_reproducible_splits(tmp_path):
     )
     assert stats == expected
     build_synthetic(
-        tmp_path / "b", 10, seed=3, val_fraction=0.2, test_fraction=0.2, config=single, num_proc=2, progress=False
+        tmp_path / "b",
+        10,
+        seed=3,
+        val_fraction=0.2,
+        test_fraction=0.2,
+        config=single,
+        num_proc=2,
+        progress=False,
     )
     again, _ = load_scenes(tmp_path / "b")
     assert again["test"].to_dict() == splits["test"].to_dict()  # same seed, same bytes, any num_proc

@@ -51,7 +51,8 @@ def test_a_perfect_field_scores_one_and_a_constant_one_half():
     assert quality["relative_spread"] > 0.1
     constant = field_quality(np.full((N, T, H, W), 0.4), non_drivable, agents, border=2)
     assert constant["auroc_non_drivable"] == 0.5 and constant["auroc_agent"] == 0.5
-    assert constant["relative_spread"] == pytest.approx(0.0, abs=1e-12) and constant["mean_field"] == pytest.approx(0.4)
+    assert constant["relative_spread"] == pytest.approx(0.0, abs=1e-12)
+    assert constant["mean_field"] == pytest.approx(0.4)
     inverted = field_quality(2.0 - perfect, non_drivable, agents, border=2)
     assert inverted["auroc_non_drivable"] == 0.0  # higher on the road than off it
 

@@ -12,7 +12,12 @@ from .config import SyntheticConfig
 from .roads import LAYOUTS
 from .scene import iter_scene_groups, iter_scenes, make_scene, make_scene_group
 
-__all__ = ["LAYOUTS", "CameraConfig", "PinholeCamera", "SyntheticConfig", "iter_scene_groups",
+__all__ = [
+    "LAYOUTS",
+    "CameraConfig",
+    "PinholeCamera",
+    "SyntheticConfig",
+    "iter_scene_groups",
     "iter_scenes",
     "make_scene",
     "make_scene_group",

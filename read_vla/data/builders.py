@@ -289,7 +289,7 @@ def build_synthetic(
         _commit(result, out)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    return BuildReport(out=out, split_sizes=sizes, statistics=statistics)
+    return BuildReport(out=out, split_sizes=rows, statistics=statistics)
 
 
 # ---------------------------------------------------------------------------- records

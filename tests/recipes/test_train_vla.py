@@ -145,6 +145,13 @@ def test_debug_preset_trains_and_writes_a_loadable_checkpoint(straight):
         # NAVSIM's PDM score and its sub-scores for the model and every baseline (eval.pdm).
         assert {"pdms", "no_at_fault_collisions", "drivable_area_compliance", "ego_progress"} <= set(entry)
         assert 0.0 <= entry["pdms"] <= 1.0
+        assert {"ade_straight", "fde_straight"} <= set(entry)  # errors split by turning and command
+    # Whether the model reads its inputs: image and command sensitivity, the field's quality.
+    sensitivity = results["sensitivity"]["model"]
+    assert {"ade_own_image", "ade_shuffled_image", "final_gap", "risk_state_spread"} <= set(sensitivity)
+    assert sensitivity["ade_own_image"] == pytest.approx(results["planners"]["model"]["ade"])
+    assert {"auroc_non_drivable", "auroc_agent", "relative_spread"} <= set(results["field"]["model"])
+    assert "scene_blind_reference" in results["field"]
     assert list((out / "logs").rglob("events.out.tfevents.*")), "TensorBoard scalars are written"
 
 

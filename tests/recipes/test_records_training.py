@@ -8,6 +8,7 @@ the exported planner plans with ``read-vla infer``; no step may print a tracebac
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -17,7 +18,7 @@ import pytest
 from PIL import Image
 
 from read_vla.training.config import load_config
-from tests.recipes.test_train_vla import DEBUG, REPO, launch
+from tests.recipes.test_train_vla import DEBUG, ONE_THREAD, REPO, launch
 
 SCRIPT = REPO / "data_prep" / "build_from_records.py"
 
@@ -47,12 +48,13 @@ def write_records(root: Path, logs: int = 5, frames: int = 3) -> Path:
     return root / "records.jsonl"
 
 
+@pytest.mark.slow
 def test_default_records_build_trains_and_plans(tmp_path):
     records = write_records(tmp_path)
     build = subprocess.run(
         [sys.executable, str(SCRIPT), "--records", str(records), "--image-root", str(tmp_path / "images"),
          "--out", str(tmp_path / "data"), "--no-progress"],
-        capture_output=True, text=True, timeout=120,
+        capture_output=True, text=True, timeout=120, env=dict(os.environ, **ONE_THREAD),
     )  # fmt: skip
     assert build.returncode == 0, build.stderr
     # 5 logs at the default 0.1 / 0.1: one log each held out, with a warning saying why.

@@ -24,6 +24,9 @@ REPO = Path(__file__).resolve().parents[2]
 RECIPE = REPO / "recipes" / "train_vla.py"
 DEBUG = REPO / "recipes" / "configs" / "debug.yaml"
 ACCELERATE = Path(sys.executable).with_name("accelerate")
+# Launched runs use one thread per process: the tests' numbers do not depend on it and a
+# shared machine stays usable (pytest -m "not slow" leaves these runs out altogether).
+ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 @pytest.fixture(scope="session")
@@ -63,8 +66,8 @@ def free_port() -> int:
 
 
 def launch(args: list[str], cwd: Path, processes: int = 1) -> subprocess.CompletedProcess:
-    """``accelerate launch`` the recipe on CPU with ``processes`` gloo processes."""
-    env = dict(os.environ)
+    """``accelerate launch`` the recipe on CPU with ``processes`` gloo processes, one thread each."""
+    env = dict(os.environ, **ONE_THREAD)
     flags = ["--num_processes", str(processes), "--num_machines", "1", "--mixed_precision", "no"]
     flags += ["--dynamo_backend", "no"]
     if processes == 1:
@@ -117,6 +120,7 @@ def interrupted(inputs, tmp_path_factory):
 
 
 # ---------------------------------------------------------------------------- tests
+@pytest.mark.slow
 def test_debug_preset_trains_and_writes_a_loadable_checkpoint(straight):
     from read_vla.model import ReadVLAForPlanning
 
@@ -155,6 +159,7 @@ def test_debug_preset_trains_and_writes_a_loadable_checkpoint(straight):
     assert list((out / "logs").rglob("events.out.tfevents.*")), "TensorBoard scalars are written"
 
 
+@pytest.mark.slow
 def test_resume_equals_an_uninterrupted_run(inputs, straight, interrupted, tmp_path):
     out, first = interrupted
     assert "stopped at step 2/4" in first.stdout
@@ -175,6 +180,7 @@ def test_resume_equals_an_uninterrupted_run(inputs, straight, interrupted, tmp_p
     )
 
 
+@pytest.mark.slow
 def test_damaged_newest_checkpoint_is_skipped(inputs, straight, interrupted, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(interrupted[0], run)
@@ -189,6 +195,7 @@ def test_damaged_newest_checkpoint_is_skipped(inputs, straight, interrupted, tmp
     assert max_difference(trained_tensors(reference), trained_tensors(resumed)) <= 1e-6
 
 
+@pytest.mark.slow
 def test_two_processes_and_accumulation_match_one_process(inputs, tmp_path):
     """Global batch 2 three ways: 1 process x 2, 2 gloo processes x 1, 1 process x 1 x 2 accumulation.
 
@@ -239,10 +246,11 @@ def test_two_processes_and_accumulation_match_one_process(inputs, tmp_path):
     assert max_difference(reference, trained_tensors(final["accumulated"])) <= 1e-5
 
 
+@pytest.mark.slow
 def test_sigterm_saves_a_checkpoint_and_exits_cleanly(inputs, tmp_path):
     out = tmp_path / "run"
     args = common_args(inputs, out, "--set", "train.max_steps=200", "--set", "checkpoint.every_steps=0")
-    env = dict(os.environ, PYTHONUNBUFFERED="1")  # see each log line as it is printed
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **ONE_THREAD)  # see each log line as it is printed
     with open(tmp_path / "stderr.txt", "w") as stderr:
         process = subprocess.Popen(
             [sys.executable, str(RECIPE), *args],

@@ -8,6 +8,7 @@ processor/                       Qwen3-VL processor whose tokenizer knows the pl
 adapter/                         peft adapter: LoRA weights and the placeholder embedding rows
 backbone_trainable.safetensors   vision weights trained beside an adapter (train_vision/merger)
 backbone/                        a full Qwen3-VL checkpoint (``full`` mode, or a merged export)
+README.md                        the model card (read_vla.model.hub)
 ```
 
 An adapter checkpoint holds ``adapter/`` and needs the base model at load time (the path in
@@ -38,6 +39,7 @@ VISION_FILE = "backbone_trainable.safetensors"
 ADAPTER_DIR = "adapter"
 BACKBONE_DIR = "backbone"
 PROCESSOR_DIR = "processor"
+CARD_FILE = "README.md"  # the model card (read_vla.model.hub)
 
 
 def _heads_state(model) -> dict[str, torch.Tensor]:
@@ -48,8 +50,11 @@ def _heads_state(model) -> dict[str, torch.Tensor]:
     return state
 
 
-def save(model, save_directory, *, overwrite: bool, merged: bool) -> None:
-    """Write ``model`` to ``save_directory`` (see the module docstring for the layout)."""
+def save(model, save_directory, *, overwrite: bool, merged: bool, card: str | None = None) -> None:
+    """Write ``model`` to ``save_directory`` (see the module docstring for the layout).
+
+    ``card``: the model card, written as ``README.md`` (``read_vla.model.hub``).
+    """
     from peft import PeftModel
 
     target = Path(save_directory)
@@ -77,6 +82,8 @@ def save(model, save_directory, *, overwrite: bool, merged: bool) -> None:
             if isinstance(backbone, PeftModel):
                 full = copy.deepcopy(backbone).merge_and_unload()
             full.save_pretrained(str(tmp / BACKBONE_DIR), safe_serialization=True)
+        if card is not None:
+            (tmp / CARD_FILE).write_text(card)
         honour_umask(tmp)  # safetensors writes 0600 files
         if target.exists():
             shutil.rmtree(target)

@@ -25,7 +25,7 @@ from transformers.utils import ModelOutput
 from read_vla.field import FieldTargets, GaussianRiskField, field_loss
 
 from . import backbone as backbone_lib
-from . import checkpoint
+from . import checkpoint, hub
 from .action_head import TrajectoryHead, planning_losses
 from .configuration_read_vla import ConfigError, ReadVLAConfig
 from .field_decoder import RiskFieldDecoder
@@ -210,17 +210,38 @@ class ReadVLAForPlanning(PreTrainedModel):
             trust_remote_code=trust_remote_code,
         )
 
-    def save_pretrained(self, save_directory, *, overwrite: bool = False, **kwargs) -> None:
-        """Write config, heads, statistics, processor and the adapter (or full backbone).
+    def save_pretrained(
+        self,
+        save_directory,
+        *,
+        overwrite: bool = False,
+        model_card: hub.ModelCardInfo | None = None,
+        **kwargs,
+    ) -> None:
+        """Write config, heads, statistics, processor, the adapter (or full backbone) and a model card.
 
         Safetensors and JSON only. The directory is written to a temporary sibling and
         renamed into place; an existing directory is an error unless ``overwrite``.
+        ``model_card``: the training preset, dataset and evaluation results the card
+        (``README.md``) reports; by default those of the training run folder around
+        ``save_directory``, if any (``read_vla.model.hub``).
         """
         if kwargs.get("safe_serialization") is False:
             raise ValueError("read_vla checkpoints are safetensors only; drop safe_serialization=False")
-        checkpoint.save(self, save_directory, overwrite=overwrite, merged=False)
+        card = hub.card_for(self, save_directory, model_card)
+        checkpoint.save(self, save_directory, overwrite=overwrite, merged=False, card=card)
 
-    def save_merged(self, save_directory, *, overwrite: bool = False) -> None:
+    def push_to_hub(self, repo_id: str, **kwargs):
+        """Upload the folder ``save_pretrained`` writes to the Hub model repo ``repo_id``.
+
+        Keywords as ``read_vla.model.hub.push_to_hub`` (commit_message, private, token,
+        revision, create_pr, model_card, mirror). Returns the upload's ``CommitInfo``.
+        """
+        return hub.push_to_hub(self, repo_id, **kwargs)
+
+    def save_merged(
+        self, save_directory, *, overwrite: bool = False, model_card: hub.ModelCardInfo | None = None
+    ) -> None:
         """Export a standalone checkpoint: LoRA and token rows merged into a full Qwen3-VL.
 
         The ``backbone/`` folder it writes is an ordinary Qwen3-VL checkpoint
@@ -228,7 +249,8 @@ class ReadVLAForPlanning(PreTrainedModel):
         without the base model. Merging works on a copy, so this model keeps its adapters
         (and needs memory for a second backbone while exporting).
         """
-        checkpoint.save(self, save_directory, overwrite=overwrite, merged=True)
+        card = hub.card_for(self, save_directory, model_card, merged=True)
+        checkpoint.save(self, save_directory, overwrite=overwrite, merged=True, card=card)
 
     # ------------------------------------------------------------------ statistics
     def set_statistics(self, statistics: dict, source: str = "statistics") -> None:

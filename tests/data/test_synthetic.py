@@ -95,17 +95,26 @@ def test_ego_state_is_consistent_with_the_expert(scenes):
     for row in scenes:
         v0, a0 = float(row["ego_velocity"][0]), float(row["ego_acceleration"][0])
         trajectory = np.asarray(row["trajectory"])
-        # First pose: constant acceleration over 0.5 s, up to the change of acceleration within it.
+        # First pose: v0 t + a0 t^2 / 2 at t = 0.5 s, up to how far the acceleration changes
+        # within those 0.5 s (under 0.08 m; a constant-velocity rollout misses by up to 0.4 m).
         travelled = np.hypot(*trajectory[0, :2])
         expected = max(v0 * 0.5 + 0.5 * a0 * 0.25, 0.0) if v0 > 0 or a0 > 0 else 0.0
-        assert abs(travelled - expected) < 0.35, row["token"]
-        # The last history pose, 0.5 s ago, lies behind the ego by what that motion covered.
+        assert abs(travelled - expected) < 0.08, row["token"]
+        # The last history pose, 0.5 s ago, lies behind the ego by the same motion run backwards
+        # (a car accelerating from rest stood still before it started): a closed form.
         history = np.asarray(row["ego_history"])
         back = np.hypot(*history[-1, :2])
-        assert abs(back - max(v0 * 0.5 - 0.5 * a0 * 0.25, 0.0)) < 0.35 or (a0 > 0 and back <= v0 * 0.5 + 1e-3)
-        # Poses move forward, never backwards, and no faster than physics allows.
-        steps = np.hypot(*np.diff(np.concatenate([np.zeros((1, 2)), trajectory[:, :2]]), axis=0).T)
-        assert (steps <= 0.5 * 20.0).all()
+        if a0 > 0 and v0 < 0.5 * a0:
+            expected_back = v0 * v0 / (2 * a0)
+        else:
+            expected_back = v0 * 0.5 - 0.5 * a0 * 0.25
+        assert abs(back - expected_back) < 0.01, row["token"]
+        # Poses never step backwards along the heading they start from, nor faster than physics allows.
+        poses = np.concatenate([np.zeros((1, 3)), trajectory])
+        steps = np.diff(poses[:, :2], axis=0)
+        along = steps[:, 0] * np.cos(poses[:-1, 2]) + steps[:, 1] * np.sin(poses[:-1, 2])
+        assert (along >= -1e-6).all(), row["token"]
+        assert (np.hypot(*steps.T) <= 0.5 * 20.0).all()
 
 
 def test_agents_move_as_their_velocity_says(scenes):

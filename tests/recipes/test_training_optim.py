@@ -85,13 +85,19 @@ def test_zero_rate_freezes_a_group():
 
 
 def test_warmup_then_cosine_closed_form():
-    total, warmup = 10, 2
-    values = [lr_multiplier(s, total, warmup, "cosine", 0.1) for s in range(total)]
-    assert values[0] == pytest.approx(0.5) and values[1] == pytest.approx(1.0)
-    for step in range(warmup, total):
-        progress = (step - warmup) / (total - warmup)
-        assert values[step] == pytest.approx(0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * progress)))
+    # 2 warmup steps, then a half cosine over the 8 remaining steps from 1 down toward 0.1:
+    # step 2 is its top, step 6 its middle (0.1 + 0.9 / 2), steps 4 and 8 at cos = +-1/sqrt(2).
+    values = [lr_multiplier(s, 10, 2, "cosine", 0.1) for s in range(10)]
+    half = 0.45 / math.sqrt(2.0)
+    expected = [0.5, 1.0, 1.0, None, 0.55 + half, None, 0.55, None, 0.55 - half, None]
+    for step, value in enumerate(expected):
+        if value is not None:
+            assert values[step] == pytest.approx(value, abs=1e-9), step
+    assert values[9] == pytest.approx(0.1342542, abs=1e-6)  # progress 7/8: 0.55 - 0.45 cos(pi / 8)
+    assert all(a > b for a, b in zip(values[2:], values[3:]))  # strictly decreasing after warmup
     assert lr_multiplier(5, 10, 0, "constant") == 1.0
+    assert lr_multiplier(1, 10, 4, "constant") == 0.5  # warmup applies to a constant schedule too
+    assert lr_multiplier(12, 10, 2, "cosine", 0.1) == pytest.approx(0.1)  # past the end: the floor
 
 
 def test_scheduler_drives_every_group():
@@ -105,7 +111,7 @@ def test_scheduler_drives_every_group():
         scheduler.step()
     assert seen[0]["heads"] == pytest.approx(2.0) and seen[0]["base"] == pytest.approx(0.5)
     assert seen[1]["heads"] == pytest.approx(4.0)
-    assert seen[5]["heads"] == pytest.approx(4.0 * 0.5 * (1 + math.cos(math.pi * 3 / 4)))
+    assert seen[5]["heads"] == pytest.approx(2.0 - math.sqrt(2.0))  # 4 (1 + cos(3 pi / 4)) / 2
 
 
 def test_stream_covers_each_epoch_once_and_splits_across_processes():

@@ -211,8 +211,18 @@ def test_float32_grid_gradients_agree_with_float64_autograd_on_dense():
         assert (approx.grad.double() - exact.grad).abs().max() <= 1e-3 * exact.grad.abs().max()
 
 
+def _lattice_sum(sigma: float, offset: float = 0.0) -> float:
+    """Sum over a 1 m lattice of the unit 2-D Gaussian, seen from ``offset`` (both axes) off a node."""
+    axis = sum(math.exp(-((n + offset) ** 2) / (2 * sigma**2)) for n in range(-60, 61))
+    return axis**2 / (2 * math.pi * sigma**2)
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
-def test_extreme_parameters_are_finite(dtype):
+def test_extreme_parameters_give_the_lattice_sum_in_value_and_gradient(dtype):
+    # A uniform field (every cell weight w, scale s) sums, away from the edges, to w times the
+    # lattice sum of one Gaussian; the gradient of the grid's total by a cell's weight is that
+    # cell's Gaussian summed over the grid, the same lattice sum (also at w = 0), and by its
+    # scale the lattice sum's derivative. 1, 0.25 and 3 are exact in bf16.
     shape = (1, 2, SMALL.height, SMALL.width)
     for w in (0.0, 1.0):
         for sigma in (0.25, 3.0):
@@ -221,10 +231,25 @@ def test_extreme_parameters_are_finite(dtype):
             field = GaussianRiskField(SMALL, weight, s, s)
             values = field.sample_grid()
             assert values.dtype == torch.float32
-            q = field.query(torch.tensor([[[3.0, 1.0], [300.0, 0.0]]]), torch.zeros(1, 2, dtype=torch.long))
-            (values.sum() + q.sum()).backward()
-            for t in (values, q, weight.grad, s.grad):
-                assert torch.isfinite(t.float()).all()
+            r = truncation_radius(sigma, 1.0)
+            inside = (slice(None), slice(None), slice(r, SMALL.height - r), slice(r, SMALL.width - r))
+            lattice = _lattice_sum(sigma)
+            torch.testing.assert_close(
+                values[inside], torch.full_like(values[inside], w * lattice), rtol=1e-4, atol=1e-6
+            )
+            # A cell corner deep inside, and a point far outside the grid (nothing there).
+            q = field.query(torch.tensor([[[20.0, 0.0], [300.0, 0.0]]]), torch.zeros(1, 2, dtype=torch.long))
+            torch.testing.assert_close(
+                q[0], torch.tensor([w * _lattice_sum(sigma, 0.5), 0.0]), rtol=1e-4, atol=1e-6
+            )
+            values.sum().backward()
+            grad_tol = dict(rtol=1e-2, atol=1e-3) if dtype == torch.bfloat16 else dict(rtol=1e-4, atol=1e-5)
+            g_w = weight.grad[inside].float()
+            torch.testing.assert_close(g_w, torch.full_like(g_w, lattice), **grad_tol)
+            h = 1e-4
+            d_lattice = (_lattice_sum(sigma + h) - _lattice_sum(sigma - h)) / (2 * h)
+            g_s = s.grad[inside].float()  # the cut-off tails move the wide scale's 0 by < 1e-4
+            torch.testing.assert_close(g_s, torch.full_like(g_s, w * d_lattice), **{**grad_tol, "atol": 2e-4})
 
 
 def test_bad_inputs_raise_clear_errors():

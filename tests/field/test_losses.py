@@ -219,3 +219,44 @@ def test_field_loss_passes_the_configured_r0_to_both_grid_terms():
         assert parts["agent"].item() == pytest.approx(r0**2)
         assert parts["reg"].item() == parts["gt"].item() == parts["res"].item() == 0.0
         assert total.item() == pytest.approx(5.0 * r0**2)
+
+
+def test_field_loss_passes_the_configured_turn_scale_to_the_residual_term():
+    # The drifting, turning expert of the closed-form residual test above: on a blank field
+    # L_res = mean_b w_b * mean_k target_k^2 with w = exp(-(0.5 / turn_scale)^2) for the turn.
+    weight, sx, sy = blank_field(batch=2)
+    field = GaussianRiskField(GRID, weight, sx, sy)
+    t = GRID.slice_times()
+    trajectory = straight(2)
+    trajectory[:, :, 1] = 0.5 * t
+    trajectory[1, :, 2] = torch.linspace(0.0, 0.5, 8)
+    targets = FieldTargets(trajectory, torch.tensor([[4.0, 0.0]] * 2), torch.full((8,), 1.5))
+    energy = float(((0.5 * t / 1.5).clamp(0, 1) ** 2).mean())
+    for turn_scale in (0.25, 1.0):
+        weights = FieldLossWeights(ndr=0.0, agent=0.0, reg=0.0, gt=0.0, res=2.0, turn_scale=turn_scale)
+        total, parts = field_loss(field, targets, weights)
+        expected = energy * (1.0 + math.exp(-((0.5 / turn_scale) ** 2))) / 2
+        assert parts["res"].item() == pytest.approx(expected, rel=1e-6)
+        assert total.item() == pytest.approx(2.0 * expected, rel=1e-6)
+
+
+def test_turn_weights_default_scale_is_half_a_radian():
+    trajectory = torch.zeros(1, 8, 3)
+    trajectory[0, -1, 2] = 0.5
+    assert turn_weights(trajectory).item() == pytest.approx(math.exp(-1.0))
+    assert FieldLossWeights().turn_scale == 0.5
+
+
+def test_weighted_parts_keep_their_gradient_and_zero_weighted_ones_do_not():
+    field, w = _field(requires_grad=True)
+    _, parts = field_loss(field, _targets(), FieldLossWeights(reg=0.0, res=0.0))
+    for name in ("ndr", "agent", "gt"):
+        (grad,) = torch.autograd.grad(parts[name], w, retain_graph=True)
+        assert grad.abs().sum() > 0, name
+    assert not parts["reg"].requires_grad and not parts["res"].requires_grad
+
+
+def test_agent_mask_shape_error_names_the_mask():
+    field, _ = _field()
+    with pytest.raises(ValueError, match=r"agent_occupancy must have shape \(2, 8, 20, 16\)"):
+        agent_loss(field.sample_grid(), torch.zeros(2, 8, 80, 64, dtype=torch.bool))

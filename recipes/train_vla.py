@@ -152,7 +152,18 @@ def build_model(config: TrainingConfig, statistics):
 
     model_config = read_vla_config(config)
     stats = {**statistics.to_dict(), **statistics.tensors()}
-    return ReadVLAForPlanning.from_base(model_config.base_model_name_or_path, model_config, statistics=stats)
+    planner = ReadVLAForPlanning.from_base(
+        model_config.base_model_name_or_path, model_config, statistics=stats
+    )
+    if config.data.min_pixels is not None or config.data.max_pixels is not None:
+        # The image budget the model trains on is part of the model: written into the processor
+        # saved with it, so Planner and `read-vla infer` resize images as training did.
+        processor = planner.processor.image_processor
+        processor.size = {
+            "shortest_edge": config.data.min_pixels or processor.size["shortest_edge"],
+            "longest_edge": config.data.max_pixels or processor.size["longest_edge"],
+        }
+    return planner
 
 
 def make_collator(config: TrainingConfig, model, statistics, with_targets: bool, padding_side: str):

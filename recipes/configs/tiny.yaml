@@ -14,6 +14,9 @@ data:
   num_scenes: 2000          # sampled scenes: 1600 train / 200 validation / 200 test, more rows with groups
   val_fraction: 0.1
   test_fraction: 0.1
+  # 512 x 256 pixels for the 256 x 128 camera: 128 image tokens of 16 x 16 camera pixels
+  # instead of 32 tokens of 32 x 32 (saved with the model's processor, so inference matches).
+  min_pixels: 131072
   synthetic:                # a world where the command and the image decide the plan within 4 s
     layout_weights: [0.1, 0.1, 0.4, 0.4]   # straight, curve, T junction, four-way
     near_junction_prob: 0.6                # intersection scenes at the junction's mouth

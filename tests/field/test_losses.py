@@ -260,3 +260,32 @@ def test_agent_mask_shape_error_names_the_mask():
     field, _ = _field()
     with pytest.raises(ValueError, match=r"agent_occupancy must have shape \(2, 8, 20, 16\)"):
         agent_loss(field.sample_grid(), torch.zeros(2, 8, 80, 64, dtype=torch.bool))
+
+
+def test_kinematic_residual_compares_field_and_target_where_both_are_nonzero():
+    # The Gaussian of the test above meets the rollout's pose 0 (risk r); the expert runs 0.3 m
+    # beside the rollout, so every target is 0.3: L = ((r - 0.3)^2 + 7 * 0.3^2) / 8.
+    w, sx, sy = blank_field()
+    w[0, 0, 1, 8] = 1.0
+    field = GaussianRiskField(GRID, w, sx, sy)
+    traj = straight(speed=2.0)
+    traj[..., 1] = 0.3
+    r = math.exp(-0.25) / (2 * math.pi)
+    loss = kinematic_residual_loss(field, traj, torch.tensor([[2.0, 0.0]]), torch.ones(8))
+    assert loss.item() == pytest.approx(((r - 0.3) ** 2 + 7 * 0.09) / 8, rel=1e-5)
+    # The default turn scale is half a radian: a 0.5 rad turn weighs the sample by 1/e.
+    traj[0, -1, 2] = 0.5
+    turned = kinematic_residual_loss(field, traj, torch.tensor([[2.0, 0.0]]), torch.ones(8))
+    assert turned.item() == pytest.approx(loss.item() * math.exp(-1.0), rel=1e-5)
+
+
+def test_kinematic_residual_shape_errors_name_the_argument():
+    field, _ = _field()
+    with pytest.raises(ValueError, match=r"velocity must have shape \(2, 2\), got \(2, 3\)"):
+        kinematic_residual_loss(field, straight(2), torch.zeros(2, 3), torch.ones(8))
+    with pytest.raises(ValueError, match=r"residual_scale must have shape \(8,\) or \(2, 8\), got \(7,\)"):
+        kinematic_residual_loss(field, straight(2), torch.zeros(2, 2), torch.ones(7))
+    with pytest.raises(ValueError, match=r"trajectory must have shape \(B=2, K=8, 3\)"):
+        kinematic_residual_loss(field, straight(3), torch.zeros(3, 2), torch.ones(8))
+    with pytest.raises(ValueError, match=r"FieldLossWeights.gt must be a finite number, got nan"):
+        FieldLossWeights(gt=float("nan"))

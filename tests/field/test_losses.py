@@ -289,3 +289,21 @@ def test_kinematic_residual_shape_errors_name_the_argument():
         kinematic_residual_loss(field, straight(3), torch.zeros(3, 2), torch.ones(8))
     with pytest.raises(ValueError, match=r"FieldLossWeights.gt must be a finite number, got nan"):
         FieldLossWeights(gt=float("nan"))
+
+
+def test_turn_weights_apply_per_sample_and_the_scale_must_be_positive():
+    # Sample 0 follows the rollout exactly (energy 0), sample 1 drifts and turns: the loss is
+    # sample 1's weighted energy over 2, not the mean weight times the mean energy.
+    weight, sx, sy = blank_field(batch=2)
+    field = GaussianRiskField(GRID, weight, sx, sy)
+    t = GRID.slice_times()
+    trajectory = straight(2)
+    trajectory[1, :, 1] = 0.5 * t
+    trajectory[1, :, 2] = torch.linspace(0.0, 0.5, 8)
+    energy = float(((0.5 * t / 1.5).clamp(0, 1) ** 2).mean())
+    loss = kinematic_residual_loss(field, trajectory, torch.tensor([[4.0, 0.0]] * 2), torch.full((8,), 1.5))
+    assert loss.item() == pytest.approx(math.exp(-1.0) * energy / 2, rel=1e-6)
+    with pytest.raises(ValueError, match="turn_scale must be positive, got 0"):
+        turn_weights(trajectory, 0.0)
+    with pytest.raises(ValueError, match="FieldLossWeights.turn_scale must be positive, got 0"):
+        FieldLossWeights(turn_scale=0.0)

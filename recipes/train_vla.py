@@ -496,6 +496,13 @@ def export_model(model, accelerator, folder: Path, rebuild) -> None:
     accelerator.wait_for_everyone()
 
 
+def refresh_model_card(model, folder: Path) -> None:
+    """Rewrite the export's model card once ``eval_results.json`` exists (the export comes first)."""
+    from read_vla.model.hub import card_for
+
+    (folder / "README.md").write_text(card_for(model, folder, None))
+
+
 # ---------------------------------------------------------------------------- main
 def check_launch_device() -> None:
     """A launch that asks for a GPU (an Accelerate config with ``gpu_ids``) where CUDA is missing
@@ -719,6 +726,8 @@ def main(argv: list[str] | None = None) -> int:
                     f"test split ({results['num_scenes']} scenes), written to {path}:\n"
                     f"{format_table(results, table_columns(config))}"
                 )
+                if config.checkpoint.export_final:
+                    refresh_model_card(accelerator.unwrap_model(model), output_dir / "model")
             accelerator.log(
                 {f"test/{p}/{m}": v for p, e in results["planners"].items() for m, v in e.items()}, step=step
             )

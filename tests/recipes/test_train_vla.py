@@ -156,6 +156,10 @@ def test_debug_preset_trains_and_writes_a_loadable_checkpoint(straight):
     assert sensitivity["ade_own_image"] == pytest.approx(results["planners"]["model"]["ade"])
     assert {"auroc_non_drivable", "auroc_agent", "relative_spread"} <= set(results["field"]["model"])
     assert "scene_blind_reference" in results["field"]
+    # The export's model card carries the final table (the export is written before it).
+    card = (out / "model" / "README.md").read_text()
+    model_pdms = results["planners"]["model"]["pdms"]
+    assert "| model | " in card and f"{model_pdms:.3f}" in card
     assert list((out / "logs").rglob("events.out.tfevents.*")), "TensorBoard scalars are written"
 
 

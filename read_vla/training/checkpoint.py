@@ -263,6 +263,11 @@ def verify_checkpoint(folder: str | Path, hashes: bool = True) -> str | None:
     for required in ("trainer_state.json", "scheduler.json", "config.yaml"):
         if required not in files:
             return f"{MANIFEST} does not list {required}"
+    # The weights and the optimizer live in their files, or in engine/ where FSDP/DeepSpeed save them.
+    has_engine = any(name.startswith("engine/") for name in files)
+    for required in ("model.safetensors", "optimizer.safetensors"):
+        if required not in files and not has_engine:
+            return f"{MANIFEST} lists neither {required} nor an engine/ state"
     for name, entry in files.items():
         path = folder / name
         if not path.is_file():

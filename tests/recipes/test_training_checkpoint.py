@@ -2,6 +2,7 @@
 
 import json
 import random
+import re
 import signal
 from pathlib import Path
 
@@ -242,7 +243,10 @@ def test_rotation_keeps_checkpoints_of_other_runs(tmp_path):
     assert verify_checkpoint(tmp_path / "step-00000002.replaced") is None
 
 
-@pytest.mark.parametrize("core", ["trainer_state.json", "scheduler.json", "config.yaml"])
+@pytest.mark.parametrize(
+    "core",
+    ["trainer_state.json", "scheduler.json", "config.yaml", "model.safetensors", "optimizer.safetensors"],
+)
 def test_a_manifest_without_a_core_file_is_skipped_for_the_previous_checkpoint(tmp_path, core):
     # The file and its manifest entry are both gone: every listed file still matches, yet the
     # checkpoint cannot resume, so it must be skipped rather than crash later in load_checkpoint.
@@ -252,9 +256,13 @@ def test_a_manifest_without_a_core_file_is_skipped_for_the_previous_checkpoint(t
     del manifest["files"][core]
     (newest / MANIFEST).write_text(json.dumps(manifest))
     (newest / core).unlink()
-    assert verify_checkpoint(newest) == f"{MANIFEST} does not list {core}"
+    if core.endswith(".safetensors"):
+        reason = f"{MANIFEST} lists neither {core} nor an engine/ state"
+    else:
+        reason = f"{MANIFEST} does not list {core}"
+    assert verify_checkpoint(newest) == reason
     messages = []
     assert find_resume_checkpoint(tmp_path, messages.append).name == "step-00000001"
-    assert messages == [f"skipping checkpoint {newest}: {MANIFEST} does not list {core}"]
-    with pytest.raises(CheckpointError, match=f"does not list {core}"):
+    assert messages == [f"skipping checkpoint {newest}: {reason}"]
+    with pytest.raises(CheckpointError, match=re.escape(reason)):
         load_checkpoint(newest)

@@ -75,6 +75,20 @@ class BuildReport:
 
 
 # ---------------------------------------------------------------------------- output folder
+def _write_rejects(result: Path, out: Path, rejects: list) -> Path | None:
+    """Write ``rejects`` (dicts, or JSON lines already encoded) into the staged ``result``.
+
+    Returns where the file will be once ``result`` is committed to ``out``, or ``None``
+    when nothing was rejected.
+    """
+    if not rejects:
+        return None
+    with (result / REJECTS_FILE).open("w", encoding="utf-8") as handle:
+        for entry in rejects:
+            handle.write((entry if isinstance(entry, str) else json.dumps(entry)) + "\n")
+    return out / REJECTS_FILE
+
+
 def _check_out(out: Path, overwrite: bool) -> None:
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists; pass --overwrite (overwrite=True) to replace it")
@@ -565,12 +579,7 @@ def build_from_records(
                 "format": format,
             },
         )
-        rejects_path = None
-        if rejects:
-            with (result / REJECTS_FILE).open("w", encoding="utf-8") as handle:
-                for entry in rejects:
-                    handle.write(json.dumps(entry) + "\n")
-            rejects_path = out / REJECTS_FILE
+        rejects_path = _write_rejects(result, out, rejects)
         _commit(result, out)
     finally:
         shutil.rmtree(work, ignore_errors=True)

@@ -29,12 +29,12 @@ from pathlib import Path
 
 from read_vla.data.builders import (
     FORMATS,
-    REJECTS_FILE,
     BuildReport,
     _check_out,
     _commit,
     _SplitWriters,
     _write_metadata,
+    _write_rejects,
     hashed_split,
 )
 from read_vla.data.records import SPLITS
@@ -474,12 +474,7 @@ def _assemble(
         tokens_not_found=None if requested is None else len(set(requested) - found),
     )
     _write_metadata(result, statistics, info)
-    rejects_path = None
-    if rejects:
-        with (result / REJECTS_FILE).open("w", encoding="utf-8") as handle:
-            for entry in rejects:
-                handle.write(json.dumps(entry) + "\n")
-        rejects_path = out / REJECTS_FILE
+    rejects_path = _write_rejects(result, out, rejects)
     _commit(result, out)
     return BuildReport(
         out=out,

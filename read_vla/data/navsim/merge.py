@@ -20,6 +20,7 @@ from read_vla.data.builders import (
     _check_out,
     _commit,
     _write_metadata,
+    _write_rejects,
 )
 from read_vla.data.schema import SCHEMA_VERSION
 from read_vla.data.statistics import StatisticsAccumulator
@@ -115,8 +116,7 @@ def merge_datasets(
                 "source_builds": infos,
             },
         )
-        if rejects:
-            (result / REJECTS_FILE).write_text("\n".join(rejects) + "\n")
+        rejects_path = _write_rejects(result, out, rejects)
         _commit(result, out)
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -125,5 +125,5 @@ def merge_datasets(
         split_sizes=sizes,
         statistics=statistics,
         num_rejected=len(rejects),
-        rejects_path=out / REJECTS_FILE if rejects else None,
+        rejects_path=rejects_path,
     )

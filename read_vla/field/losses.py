@@ -1,6 +1,9 @@
-"""The five partial constraints of Sec. 3.2 and their weighted sum.
+"""The five partial constraints of Sec. 3.2, the dense rule-based control, and their weighted sum.
 
-Every loss returns a scalar and is safe on empty masks: it returns an exact 0 that stays
+``ndr`` and ``agent`` are per-scene means (each scene's masked cells, then the scenes that
+have any), so a scene's weight does not depend on its mask's size or on the rest of the
+batch, and gradient accumulation or data-parallel training matches one large batch up to the
+mean over scenes. Both leave the grid's outer ring out (``interior_mask``). Every loss returns a scalar and is safe on empty masks: it returns an exact 0 that stays
 connected to the graph (so distributed training sees a gradient for every parameter),
 never NaN.
 """
@@ -26,8 +29,41 @@ def _check_mask(name: str, mask: torch.Tensor, values: torch.Tensor, shape: tupl
     return mask.to(device=values.device, dtype=torch.bool)
 
 
+def interior_mask(height: int, width: int, border_cells: int, device=None) -> torch.Tensor:
+    """``(H, W)`` bool: True on cells at least ``border_cells`` cells away from the grid's edge.
+
+    No Gaussian sources lie outside the grid, so a field of weights capped at 1 cannot reach
+    ``r0 = 1`` on its outermost ring (about 0.78 on an edge cell, 0.62 on a corner with the
+    representation's 0.7 m scales): ``non_drivable_loss`` and ``agent_loss`` leave that ring out
+    rather than push the decoder towards weights it cannot hold.
+    """
+    if not isinstance(border_cells, int) or border_cells < 0:
+        raise ValueError(f"border_cells must be an integer >= 0, got {border_cells!r}")
+    mask = torch.zeros(height, width, dtype=torch.bool, device=device)
+    b = border_cells
+    if 2 * b < height and 2 * b < width:
+        mask[b : height - b, b : width - b] = True
+    return mask
+
+
+def _per_scene_mean(squared: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean over the scenes that have masked cells of each scene's mean over its masked cells.
+
+    ``squared`` and ``mask`` are ``(B, ...)``; a scene weighs the same whatever its mask's size
+    and whatever else is in the batch (the paper's sets S are a scene's cells).
+    """
+    B = squared.shape[0]
+    mask = mask.reshape(B, -1)
+    counts = mask.sum(dim=1)  # (B,)
+    has = counts > 0
+    if not bool(has.any()):
+        return _zero_like(squared)
+    sums = (squared.reshape(B, -1) * mask).sum(dim=1)  # (B,)
+    return (sums[has] / counts[has]).mean()
+
+
 def non_drivable_loss(
-    values: torch.Tensor, non_drivable: torch.Tensor | None, r0: float = 1.0
+    values: torch.Tensor, non_drivable: torch.Tensor | None, r0: float = 1.0, border_cells: int = 1
 ) -> torch.Tensor:
     """Eq. (3): the time-averaged field should reach ``r0`` on non-drivable cells.
 
@@ -35,39 +71,68 @@ def non_drivable_loss(
         values: ``(B, T, H, W)`` grid samples ``C``.
         non_drivable: ``(B, H, W)`` bool mask (``None`` or all False: the loss is 0).
         r0: target risk.
+        border_cells: cells this close to the grid's edge are left out (``interior_mask``).
 
     Returns:
-        Scalar: mean over every masked cell of the batch of ``(mean_t C - r0)^2``.
+        Scalar: per scene, the mean over its masked interior cells of ``(mean_t C - r0)^2``;
+        then the mean over the scenes that have such cells.
     """
     if non_drivable is None:
         return _zero_like(values)
     B, T, H, W = values.shape
     mask = _check_mask("non_drivable", non_drivable, values, (B, H, W))
-    count = mask.sum()
-    if int(count) == 0:
-        return _zero_like(values)
+    mask = mask & interior_mask(H, W, border_cells, values.device)
     mean_t = values.float().mean(dim=1)  # (B, H, W)
-    return ((mean_t - r0) ** 2 * mask).sum() / count
+    return _per_scene_mean((mean_t - r0) ** 2, mask)
 
 
-def agent_loss(values: torch.Tensor, agent_occupancy: torch.Tensor | None, r0: float = 1.0) -> torch.Tensor:
+def agent_loss(
+    values: torch.Tensor, agent_occupancy: torch.Tensor | None, r0: float = 1.0, border_cells: int = 1
+) -> torch.Tensor:
     """Eq. (4): the field should reach ``r0`` on cells covered by future agent boxes.
 
     Args:
         values: ``(B, T, H, W)`` grid samples.
         agent_occupancy: ``(B, T, H, W)`` bool, cells covered at slice ``k``.
         r0: target risk.
+        border_cells: cells this close to the grid's edge are left out (``interior_mask``).
 
     Returns:
-        Scalar: mean over masked (cell, slice) pairs of ``(C - r0)^2``.
+        Scalar: per scene, the mean over its masked interior (cell, slice) pairs of
+        ``(C - r0)^2``; then the mean over the scenes that have such pairs.
     """
     if agent_occupancy is None:
         return _zero_like(values)
     mask = _check_mask("agent_occupancy", agent_occupancy, values, tuple(values.shape))
-    count = mask.sum()
-    if int(count) == 0:
+    H, W = values.shape[-2:]
+    mask = mask & interior_mask(H, W, border_cells, values.device)
+    return _per_scene_mean((values.float() - r0) ** 2, mask)
+
+
+def dense_target_loss(
+    values: torch.Tensor, target: torch.Tensor | None, border_cells: int = 1
+) -> torch.Tensor:
+    """A dense target for every cell and slice: the rule-based control of Table 5.
+
+    Instead of the five partial constraints, the decoder regresses the grid values of a
+    prescribed field (``read_vla.field.rule_based.rule_based_values``).
+
+    Args:
+        values: ``(B, T, H, W)`` grid samples.
+        target: ``(B, T, H, W)`` target values in ``[0, 1]`` (``None``: the loss is 0).
+        border_cells: cells this close to the grid's edge are left out (``interior_mask``).
+
+    Returns:
+        Scalar: mean over the batch and the interior (cell, slice) pairs of ``(C - target)^2``.
+    """
+    if target is None:
         return _zero_like(values)
-    return ((values.float() - r0) ** 2 * mask).sum() / count
+    if tuple(target.shape) != tuple(values.shape):
+        raise ValueError(f"dense_target must have shape {tuple(values.shape)}, got {tuple(target.shape)}")
+    H, W = values.shape[-2:]
+    inside = interior_mask(H, W, border_cells, values.device)
+    squared = (values.float() - target.to(device=values.device, dtype=torch.float32)) ** 2
+    return squared[..., inside].mean()
 
 
 def sparsity_loss(values: torch.Tensor) -> torch.Tensor:
@@ -183,8 +248,18 @@ class FieldLossWeights:
     res: float = 1.0  # lambda_k, kinematic-residual constraint
     r0: float = 1.0  # target risk on non-drivable and agent cells
     turn_scale: float = 0.5  # radians, heading change that scales the residual weight by 1/e
+    dense: float = 0.0  # lambda_d, dense rule-based target (Table 5's control; 0 for READ)
+    border_cells: int = 1  # outer rings of the grid left out of ndr, agent and dense (interior_mask)
 
     def __post_init__(self) -> None:
+        if (
+            isinstance(self.border_cells, bool)
+            or not isinstance(self.border_cells, int)
+            or self.border_cells < 0
+        ):
+            raise ValueError(
+                f"FieldLossWeights.border_cells must be an integer >= 0, got {self.border_cells!r}"
+            )
         for f in fields(self):
             value = getattr(self, f.name)
             if not isinstance(value, (int, float)) or not math.isfinite(value):
@@ -204,9 +279,10 @@ class FieldTargets:
     residual_scale: torch.Tensor  # (K,) or (B, K) training-set 90th-percentile residuals, m
     non_drivable: torch.Tensor | None = None  # (B, H, W) bool
     agent_occupancy: torch.Tensor | None = None  # (B, T, H, W) bool
+    dense_target: torch.Tensor | None = None  # (B, T, H, W) rule-based grid values (``dense`` term)
 
 
-PART_NAMES = ("ndr", "agent", "reg", "gt", "res")
+PART_NAMES = ("ndr", "agent", "reg", "gt", "res", "dense")
 
 
 def field_loss(
@@ -220,19 +296,21 @@ def field_loss(
 
     Returns:
         ``(total, parts)``: scalar total and a dict with every term by name
-        (``ndr``, ``agent``, ``reg``, ``gt``, ``res``).
+        (``ndr``, ``agent``, ``reg``, ``gt``, ``res``, ``dense``).
     """
     weights = weights or FieldLossWeights()
-    grid_terms_on = any(getattr(weights, n) > 0 for n in ("ndr", "agent", "reg"))
+    grid_terms_on = any(getattr(weights, n) > 0 for n in ("ndr", "agent", "reg", "dense"))
     parts: dict[str, torch.Tensor] = {}
     if grid_terms_on:
         values = field.sample_grid()
-        parts["ndr"] = non_drivable_loss(values, targets.non_drivable, weights.r0)
-        parts["agent"] = agent_loss(values, targets.agent_occupancy, weights.r0)
+        b = weights.border_cells
+        parts["ndr"] = non_drivable_loss(values, targets.non_drivable, weights.r0, b)
+        parts["agent"] = agent_loss(values, targets.agent_occupancy, weights.r0, b)
         parts["reg"] = sparsity_loss(values)
+        parts["dense"] = dense_target_loss(values, targets.dense_target, b)
     else:
         zero = field.weight.sum() * 0.0
-        parts.update(ndr=zero, agent=zero, reg=zero)
+        parts.update(ndr=zero, agent=zero, reg=zero, dense=zero)
 
     def point_term(name: str, fn):
         if getattr(weights, name) > 0:

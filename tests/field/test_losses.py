@@ -9,8 +9,10 @@ from read_vla.field import (
     FieldTargets,
     GaussianRiskField,
     agent_loss,
+    dense_target_loss,
     expert_path_loss,
     field_loss,
+    interior_mask,
     kinematic_residual_loss,
     non_drivable_loss,
     sparsity_loss,
@@ -38,26 +40,93 @@ def test_non_drivable_loss_uses_time_average():
     values[0, :, 1, 1] = 1.0
     mask = torch.zeros(1, 3, 3, dtype=torch.bool)
     mask[0, 0, 0] = mask[0, 1, 1] = True
-    assert torch.isclose(non_drivable_loss(values, mask), torch.tensor(((0.4 - 1) ** 2 + 0.0) / 2))
-    assert torch.isclose(non_drivable_loss(values, mask, r0=0.5), torch.tensor((0.1**2 + 0.5**2) / 2))
+    assert torch.isclose(
+        non_drivable_loss(values, mask, border_cells=0), torch.tensor(((0.4 - 1) ** 2 + 0.0) / 2)
+    )
+    assert torch.isclose(
+        non_drivable_loss(values, mask, r0=0.5, border_cells=0), torch.tensor((0.1**2 + 0.5**2) / 2)
+    )
 
 
-def test_masked_losses_pool_cells_over_the_batch():
-    # Sample 0 has one masked cell, sample 1 three: a pooled mean weighs cells, not samples.
-    values = torch.zeros(2, 1, 2, 2)
+def test_masked_losses_are_per_scene_means_then_a_mean_over_scenes():
+    # Scene 0 has one masked cell (cost 1), scene 1 three (cost 0.25 each), scene 2 none:
+    # each scene with cells weighs the same, whatever its mask's size; scene 2 is left out.
+    values = torch.zeros(3, 1, 2, 2)
     values[1] = 0.5
-    mask = torch.zeros(2, 2, 2, dtype=torch.bool)
+    mask = torch.zeros(3, 2, 2, dtype=torch.bool)
     mask[0, 0, 0] = True
     mask[1, 0, 0] = mask[1, 0, 1] = mask[1, 1, 0] = True
-    pooled = (1.0 + 3 * 0.25) / 4
-    assert torch.isclose(non_drivable_loss(values, mask), torch.tensor(pooled))
-    assert torch.isclose(agent_loss(values, mask[:, None]), torch.tensor(pooled))
+    per_scene = (1.0 + 0.25) / 2
+    assert torch.isclose(non_drivable_loss(values, mask, border_cells=0), torch.tensor(per_scene))
+    assert torch.isclose(agent_loss(values, mask[:, None], border_cells=0), torch.tensor(per_scene))
+
+
+@pytest.mark.parametrize("loss", [non_drivable_loss, agent_loss])
+def test_masked_losses_of_a_batch_are_the_mean_of_its_scenes(loss):
+    # Accumulating two micro-batches of one scene each gives the loss of the batch of two.
+    gen = torch.Generator().manual_seed(3)
+    values = torch.rand(2, 8, 6, 5, generator=gen)
+    mask = torch.rand(2, 8, 6, 5, generator=gen) < torch.tensor([0.1, 0.6]).view(2, 1, 1, 1)
+    if loss is non_drivable_loss:
+        mask = mask[:, 0]
+    whole = loss(values, mask)
+    halves = (loss(values[:1], mask[:1]) + loss(values[1:], mask[1:])) / 2
+    assert torch.isclose(whole, halves)
+
+
+def test_masked_losses_leave_the_grid_border_out():
+    # Only the border ring is masked and wrong: with the default one-cell ring left out the
+    # loss is 0; interior cells still count, and border_cells=2 drops the second ring too.
+    values = torch.zeros(1, 2, 6, 6)
+    ring = torch.ones(1, 6, 6, dtype=torch.bool)
+    ring[0, 1:-1, 1:-1] = False
+    assert non_drivable_loss(values, ring).item() == 0.0
+    assert agent_loss(values, ring[:, None].expand(1, 2, 6, 6)).item() == 0.0
+    assert non_drivable_loss(values, ring, border_cells=0).item() == 1.0
+    second = torch.zeros(1, 6, 6, dtype=torch.bool)
+    second[0, 1, 1:5] = True
+    values[0, :, 2, 2] = 0.5
+    second[0, 2, 2] = True
+    assert non_drivable_loss(values, second).item() == pytest.approx((4 * 1.0 + 0.25) / 5)
+    assert non_drivable_loss(values, second, border_cells=2).item() == pytest.approx(0.25)
+    assert interior_mask(6, 6, 3).sum().item() == 0
+    with pytest.raises(ValueError, match="border_cells must be an integer >= 0, got -1"):
+        interior_mask(6, 6, -1)
+
+
+def test_dense_target_loss_is_the_mean_squared_error_inside_the_border():
+    values = torch.zeros(1, 2, 4, 4)
+    target = torch.zeros(1, 2, 4, 4)
+    target[0, 0, 1, 1] = 0.5  # interior: one of 2 * 4 interior pairs
+    target[0, 1, 0, 0] = 1.0  # border: left out
+    assert dense_target_loss(values, target).item() == pytest.approx(0.25 / 8)
+    assert dense_target_loss(values, target, border_cells=0).item() == pytest.approx((0.25 + 1.0) / 32)
+    assert dense_target_loss(values, None).item() == 0.0
+    with pytest.raises(ValueError, match=r"dense_target must have shape \(1, 2, 4, 4\), got \(1, 4, 4\)"):
+        dense_target_loss(values, target[:, 0])
+
+
+def test_field_loss_dense_term_replaces_the_constraints():
+    # The rule-based control: the five constraints off, the dense term on.
+    field, w = _field(requires_grad=True)
+    targets = _targets()
+    targets.dense_target = torch.full_like(field.weight, 0.3).detach()
+    weights = FieldLossWeights(ndr=0, agent=0, reg=0, gt=0, res=0, dense=2.0)
+    total, parts = field_loss(field, targets, weights)
+    expected = dense_target_loss(field.sample_grid(), targets.dense_target)
+    assert torch.isclose(parts["dense"], expected)
+    assert torch.isclose(total, 2.0 * expected)
+    assert FieldLossWeights().dense == 0.0
+    (grad,) = torch.autograd.grad(total, w)
+    assert grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="FieldLossWeights.border_cells must be an integer >= 0"):
+        FieldLossWeights(border_cells=1.5)
 
 
 def test_agent_loss_is_mean_over_masked_cells_and_slices():
     values = torch.tensor([[[[0.5, 0.0]], [[0.0, 0.9]]]])  # (1, 2, 1, 2)
     mask = torch.tensor([[[[True, False]], [[False, True]]]])
-    assert torch.isclose(agent_loss(values, mask), torch.tensor((0.25 + 0.01) / 2))
+    assert torch.isclose(agent_loss(values, mask, border_cells=0), torch.tensor((0.25 + 0.01) / 2))
 
 
 def test_empty_masks_give_zero_not_nan():
@@ -149,7 +218,7 @@ def test_field_loss_is_weighted_sum_of_named_parts():
     targets = _targets()
     weights = FieldLossWeights(ndr=2.0, agent=0.5, reg=0.25, gt=3.0, res=1.5)
     total, parts = field_loss(field, targets, weights)
-    assert set(parts) == {"ndr", "agent", "reg", "gt", "res"}
+    assert set(parts) == {"ndr", "agent", "reg", "gt", "res", "dense"}
     expected = (
         2.0 * parts["ndr"]
         + 0.5 * parts["agent"]

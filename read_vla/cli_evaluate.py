@@ -56,6 +56,14 @@ def add_evaluate(sub) -> None:
         help="also score every planner refined on the model's field (rule-based field without --model)",
     )
     p.add_argument("--rho", type=float, default=None, help="refinement threshold on mean risk (default 0.1)")
+    p.add_argument(
+        "--field-select",
+        type=float,
+        default=None,
+        metavar="MARGIN",
+        help="also score model+field_select: the lowest-risk proposal among those whose score "
+        "probability is within MARGIN of the best's (read_vla.selection; needs --model)",
+    )
     p.add_argument("--version", choices=("v1", "v2"), default="v1", help="v1: PDMS (default); v2: EPDMS")
     p.add_argument(
         "--no-human-filter",
@@ -172,6 +180,7 @@ class _Chunk:
     seconds: float  # time to make the field (and plans)
     trajectories: object = None  # (B, K, 3) numpy, the model's choice
     proposals: object = None  # (B, M, K, 3) numpy
+    selected: object = None  # (B, K, 3) numpy, the field-selected proposal (--field-select)
 
 
 class _ModelSource:
@@ -180,9 +189,10 @@ class _ModelSource:
     name = "model"
     needs_images = True
 
-    def __init__(self, checkpoint: Path, device: str, base):
+    def __init__(self, checkpoint: Path, device: str, base, select_margin: float | None = None):
         from read_vla.planner import Planner
 
+        self.select_margin = select_margin
         try:
             self.planner = Planner.from_pretrained(checkpoint, device=device, base_model_name_or_path=base)
         except (FileNotFoundError, ValueError, OSError) as error:
@@ -200,10 +210,19 @@ class _ModelSource:
         batch = {key: value.to(planner.device) for key, value in batch.items()}
         with torch.no_grad():
             output = planner.model(**batch)
-        field = planner.model.risk_field(output)
+        try:
+            field = planner.model.risk_field(output)
+        except ValueError as error:
+            raise CLIError(f"--model: {error}") from None
         trajectories = output.trajectory.float().cpu().numpy()
         proposals = output.proposals.float().cpu().numpy()
-        return _Chunk(field, time.perf_counter() - started, trajectories, proposals)
+        selected = None
+        if self.select_margin is not None:
+            from read_vla.selection import field_select
+
+            choice = field_select(output.proposals, output.scores, field, self.select_margin)
+            selected = choice.trajectories.float().cpu().numpy()
+        return _Chunk(field, time.perf_counter() - started, trajectories, proposals, selected)
 
 
 class _RuleBasedSource:
@@ -213,38 +232,14 @@ class _RuleBasedSource:
     needs_images = False
 
     def __call__(self, rows) -> _Chunk:
-        import numpy as np
-        import torch
-
+        from read_vla.data.rule_based import agent_inputs, stored_non_drivable
         from read_vla.field import FieldGrid
         from read_vla.field.rule_based import rule_based_field
 
         started = time.perf_counter()
         grid = FieldGrid()
-        T = grid.num_slices
-        count = max([len(row["agents"]["boxes"]) for row in rows] + [1])
-        boxes = np.zeros((len(rows), T, count, 5), dtype=np.float32)
-        valid = np.zeros((len(rows), T, count), dtype=bool)
-        velocities = np.zeros((len(rows), count, 2), dtype=np.float32)
-        non_drivable = np.zeros((len(rows), grid.height, grid.width), dtype=bool)
-        for b, row in enumerate(rows):
-            agents = row["agents"]
-            a = len(agents["boxes"])
-            if a:
-                future = np.asarray(agents["boxes"], dtype=np.float32)[:, 1 : T + 1]  # (A, T, 5)
-                boxes[b, :, :a] = future.transpose(1, 0, 2)
-                valid[b, :, :a] = np.asarray(agents["valid"], dtype=bool)[:, 1 : T + 1].T
-                velocities[b, :a] = np.asarray(agents["velocity"], dtype=np.float32)
-            raster = np.asarray(row["non_drivable"], dtype=bool)
-            if raster.shape == non_drivable.shape[1:]:
-                non_drivable[b] = raster
-        field = rule_based_field(
-            grid,
-            torch.from_numpy(boxes),
-            torch.from_numpy(valid),
-            torch.from_numpy(velocities),
-            torch.from_numpy(non_drivable),
-        )
+        boxes, valid, velocities = agent_inputs(rows, grid.num_slices)
+        field = rule_based_field(grid, boxes, valid, velocities, stored_non_drivable(rows))
         return _Chunk(field, time.perf_counter() - started)
 
 
@@ -268,6 +263,9 @@ def _risk(field, trajectories):
         return trajectory_risk(field, positions)[:, 0].cpu().numpy()
 
 
+SELECTED = "model+field_select"
+
+
 def field_pass(dataset, source, runs: dict, refine, batch_size: int, progress: bool, desc: str):
     """One pass over ``dataset`` in chunks: the field of every chunk, the model's plans (for a
     model source), terminal and mean risk of every planner, and (``refine``: a RefineConfig)
@@ -275,7 +273,8 @@ def field_pass(dataset, source, runs: dict, refine, batch_size: int, progress: b
 
     Args:
         runs: planner name -> ``PlannerRun`` with trajectories, completed in place with risks;
-            a ``model`` entry with ``trajectories=None`` is filled with the model's plans.
+            a ``model`` entry with ``trajectories=None`` is filled with the model's plans, and a
+            ``model+field_select`` one with the field-selected proposals (``read_vla.selection``).
 
     Returns:
         ``(refined, proposals)``: planner name -> ``PlannerRun`` of the refined planner (empty
@@ -289,7 +288,7 @@ def field_pass(dataset, source, runs: dict, refine, batch_size: int, progress: b
     from read_vla.refine import refine_trajectories
 
     N = len(dataset)
-    model_plans, proposals, model_seconds = [], [], 0.0
+    model_plans, proposals, selected, model_seconds = [], [], [], 0.0
     terminal = {name: np.zeros(N) for name in runs}
     mean = {name: np.zeros(N) for name in runs}
     refined_traj = {name: None for name in runs}
@@ -307,9 +306,14 @@ def field_pass(dataset, source, runs: dict, refine, batch_size: int, progress: b
                 model_plans.append(chunk.trajectories)
                 proposals.append(chunk.proposals)
                 model_seconds += chunk.seconds
+            if chunk.selected is not None:
+                selected.append(chunk.selected)
             chunk_plans = {}
             for name, run in runs.items():
-                plans = chunk.trajectories if run.trajectories is None else run.trajectories[indices]
+                if run.trajectories is not None:
+                    plans = run.trajectories[indices]
+                else:
+                    plans = chunk.selected if name == SELECTED else chunk.trajectories
                 chunk_plans[name] = plans
                 risk = _risk(chunk.field, plans)
                 terminal[name][indices], mean[name][indices] = risk[:, -1], risk.mean(axis=1)
@@ -343,6 +347,9 @@ def field_pass(dataset, source, runs: dict, refine, batch_size: int, progress: b
     if model_plans and "model" in runs:
         runs["model"].trajectories = np.concatenate(model_plans).astype(np.float64)
         runs["model"].plan_seconds = model_seconds
+    if selected and SELECTED in runs:
+        runs[SELECTED].trajectories = np.concatenate(selected).astype(np.float64)
+        runs[SELECTED].plan_seconds = model_seconds
     refined = {}
     for name, run in runs.items():
         run.terminal_risk, run.mean_risk = terminal[name], mean[name]
@@ -523,6 +530,11 @@ def run_evaluate(args) -> None:
     _positive(args.num_worst, "--num-worst", minimum=0)
     names = _baseline_names(args.baselines)
     model = _check_model(args.model)
+    if args.field_select is not None:
+        if model is None:
+            raise CLIError("--field-select needs --model (it chooses among the model's proposals)")
+        if not 0.0 <= args.field_select <= 1.0:
+            raise CLIError(f"--field-select: the margin must lie in [0, 1], got {args.field_select}")
     if model is None and not names:
         raise CLIError("nothing to score: give --model or at least one planner in --baselines")
     refine = _refine_config(args.rho) if (args.refine or args.num_worst) else None
@@ -535,8 +547,10 @@ def run_evaluate(args) -> None:
     runs = _baseline_runs(names, scenes)
     source = None
     if model is not None:
-        source = _ModelSource(model, args.device, args.base)
+        source = _ModelSource(model, args.device, args.base, args.field_select)
         runs = {"model": PlannerRun("model", None), **runs}
+        if args.field_select is not None:
+            runs = {"model": runs.pop("model"), SELECTED: PlannerRun(SELECTED, None), **runs}
     elif args.refine or args.num_worst:
         source = _RuleBasedSource()
     refined = {}

@@ -118,3 +118,27 @@ def test_missing_data_and_model_fail_with_one_line(scene_data, tmp_path, capsys)
     assert _evaluate(scene_data, tmp_path / "out", "--model", str(tmp_path)) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not a planner checkpoint (no config.json)" in err[0]
+
+
+def test_field_select_scores_the_lowest_risk_eligible_proposal(scene_data, tiny_planner, tmp_path, capsys):
+    out, wide = tmp_path / "eval", tmp_path / "wide"
+    args = ["--model", str(tiny_planner), "--baselines", "", "--limit", "3", "--num-worst", "0"]
+    assert _evaluate(scene_data, out, *args, "--field-select", "0") == 0
+    results = json.loads((out / "eval_results.json").read_text())
+    assert list(results["planners"]) == ["model", "model+field_select"]
+    rows = _csv(out / "scores.csv")
+    plain = {r["token"]: r for r in rows if r["planner"] == "model"}
+    # margin 0: only the top-scored proposal is eligible, so nothing changes, scene by scene
+    for row in (r for r in rows if r["planner"] == "model+field_select"):
+        assert row["ade"] == plain[row["token"]]["ade"] and row["pdms"] == plain[row["token"]]["pdms"]
+    # margin 1: the lowest-risk proposal of all, never riskier than the model's own choice
+    assert _evaluate(scene_data, wide, *args, "--field-select", "1") == 0
+    wide_rows = _csv(wide / "scores.csv")
+    own = {r["token"]: float(r["mean_risk"]) for r in wide_rows if r["planner"] == "model"}
+    for row in (r for r in wide_rows if r["planner"] == "model+field_select"):
+        assert float(row["mean_risk"]) <= own[row["token"]] + 1e-6
+    capsys.readouterr()
+    assert _evaluate(scene_data, tmp_path / "bad", "--field-select", "0.1") == 2
+    assert "--field-select needs --model" in capsys.readouterr().err
+    assert _evaluate(scene_data, tmp_path / "bad", *args, "--field-select", "2") == 2
+    assert "--field-select: the margin must lie in [0, 1], got 2.0" in capsys.readouterr().err

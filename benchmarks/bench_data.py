@@ -142,7 +142,7 @@ def main() -> None:
         base = make_tiny_base(tmp / "tiny_base")
         model = tiny_planner(base, preset, statistics)
         collator = ReadVLACollator(
-            model.processor, model.config.num_risk_tokens, model.config.num_queries, statistics=statistics
+            model.processor, model.config.num_risk_tokens, model.config.num_queries
         )
         image = train[0]["image"]
         loader = make_loader(train, collator, batch_size, args.workers)

@@ -183,7 +183,6 @@ def with_targets(batch: dict, config) -> dict:
         "trajectory": trajectory,
         "non_drivable": non_drivable,
         "agent_occupancy": agents,
-        "residual_scale": torch.full((B, K), 2.0),
     }
 
 
@@ -290,7 +289,9 @@ def field_part(model, batch: dict, device: Device):
     """Decoder + five constraints alone (``bench_train.step_field_only``) on this batch's risk states."""
     with torch.no_grad(), device.autocast():
         risk = model(**{k: v for k, v in batch.items() if k != "trajectory"}).risk_hidden_states
-    return device.synced(lambda: step_field_only(model, batch, risk))
+    # bench_train.step_field_only reads the residual scale from the batch; the model holds it.
+    targets = {**batch, "residual_scale": model.trajectory_head.residual_scale}
+    return device.synced(lambda: step_field_only(model, targets, risk))
 
 
 def measure_training(model, one_scene: dict, optimizer, device: Device, args, checkpointing: bool) -> dict:
@@ -424,7 +425,7 @@ def measure_field(config, device: Device, batch_size: int, repeats: int) -> dict
     targets = FieldTargets(
         trajectory=target_batch["trajectory"],
         velocity=torch.tensor([[5.2, 0.0]], device=device.torch).repeat(batch_size, 1),
-        residual_scale=target_batch["residual_scale"],
+        residual_scale=torch.full((grid.num_slices,), 2.0, device=device.torch),
         non_drivable=target_batch["non_drivable"],
         agent_occupancy=target_batch["agent_occupancy"],
     )

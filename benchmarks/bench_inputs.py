@@ -72,7 +72,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the image shuffle")
     args = parser.parse_args()
 
-    dataset, statistics = load_scenes(args.data, args.split)
+    dataset, _ = load_scenes(args.data, args.split)
     rows = [dataset[i] for i in range(min(args.scenes, len(dataset)))]
     model = ReadVLAForPlanning.from_pretrained(args.model)
     config = model.config
@@ -80,7 +80,6 @@ def main() -> None:
         model.processor,
         config.num_risk_tokens,
         config.num_queries,
-        statistics=statistics,
         grid=config.grid,
         min_pixels=args.min_pixels,
         max_pixels=None,

@@ -165,7 +165,6 @@ def training_batch(batch: dict, config: ReadVLAConfig) -> dict:
         "trajectory": trajectory,
         "non_drivable": non_drivable,
         "agent_occupancy": agents,
-        "residual_scale": torch.full((1, K), 2.0),
     }
 
 

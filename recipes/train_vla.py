@@ -166,14 +166,13 @@ def build_model(config: TrainingConfig, statistics):
     return planner
 
 
-def make_collator(config: TrainingConfig, model, statistics, with_targets: bool, padding_side: str):
+def make_collator(config: TrainingConfig, model, with_targets: bool, padding_side: str):
     from read_vla.data.collator import ReadVLACollator
 
     return ReadVLACollator(
         model.processor,
         model.config.num_risk_tokens,
         model.config.num_queries,
-        statistics=statistics,
         grid=model.config.grid,
         min_pixels=config.data.min_pixels,  # None: the processor's own budget
         max_pixels=config.data.max_pixels,
@@ -299,7 +298,7 @@ def forward_rows(model, rows: list[dict], collator, accelerator, batch_size: int
     from read_vla.training.runtime import to_device
 
     planner = accelerator.unwrap_model(model)
-    targets = {"non_drivable", "agent_occupancy", "trajectory", "residual_scale"}
+    targets = {"non_drivable", "agent_occupancy", "trajectory"}
     keep = set(inspect.signature(planner.forward).parameters) - targets
     plans, values, states, non_drivable, agents = [], [], [], [], []
     was_training = model.training
@@ -587,8 +586,8 @@ def main(argv: list[str] | None = None) -> int:
     # ---- model, optimizer, schedule
     set_seed(config.seed)  # the model is rebuilt identically on resume, before its state is loaded
     model = build_model(config, statistics)
-    collator = make_collator(config, model, statistics, with_targets=True, padding_side="right")
-    eval_collator = make_collator(config, model, statistics, with_targets=False, padding_side="left")
+    collator = make_collator(config, model, with_targets=True, padding_side="right")
+    eval_collator = make_collator(config, model, with_targets=False, padding_side="left")
     optimizer, groups = make_optimizer(model, config.optim)
     steps_total = total_steps(config, len(train_set), global_batch_size(config, accelerator))
     scheduler = make_scheduler(optimizer, config.schedule, steps_total)
@@ -712,7 +711,6 @@ def main(argv: list[str] | None = None) -> int:
                 target_collator = make_collator(
                     config,
                     accelerator.unwrap_model(model),
-                    statistics,
                     with_targets=True,
                     padding_side="left",
                 )

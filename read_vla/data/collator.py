@@ -18,8 +18,7 @@ import torch
 
 from read_vla.conventions import POSE_DT, command_index, normalize_command, risk_tokens, traj_tokens
 from read_vla.data.prompt import DEFAULT_SYSTEM_PROMPT, build_messages, render_prompt
-from read_vla.data.schema import NON_DRIVABLE_SHAPE, NUM_AGENT_SLICES
-from read_vla.data.statistics import DatasetStatistics
+from read_vla.data.schema import ARRAY_FIELDS, NON_DRIVABLE_SHAPE, NUM_AGENT_SLICES
 from read_vla.field.grid import FieldGrid
 from read_vla.field.targets import rasterize_boxes, rasterize_polygons
 
@@ -27,6 +26,7 @@ from read_vla.field.targets import rasterize_boxes, rasterize_polygons
 # merged 2 x 2). A 512 x 256 front camera gives 128 tokens.
 DEFAULT_MIN_PIXELS = 16 * 32 * 32
 DEFAULT_MAX_PIXELS = 256 * 32 * 32
+TRAJECTORY_SHAPE = ARRAY_FIELDS["trajectory"][0]  # (K, 3)
 
 
 class MissingPlaceholderTokensError(ValueError):
@@ -76,22 +76,22 @@ class ReadVLACollator:
             without them is refused, since the model's embedding rows must match.
         num_risk_tokens: risk latents ``Nr`` in the prompt.
         num_queries: trajectory queries ``M`` in the prompt.
-        statistics: dataset statistics; their ``residual_scale`` is needed when ``with_targets``.
         grid: field grid of the targets; rasters are re-made from polygons when it differs
             from the stored 80 x 64 m grid.
         min_pixels, max_pixels: image budget in pixels (qwen-vl-utils ``smart_resize``);
             ``None`` takes the processor's own setting (``image_processor.size``).
         padding_side: ``"right"`` for training, ``"left"`` for batched inference (the last
             trajectory query then ends every row).
-        with_targets: add trajectory, masks and residual scale (training / evaluation).
+        with_targets: add the trajectory and the masks (training / evaluation).
         system_prompt: system turn text (``None`` leaves it out).
 
     Calling it on a list of rows returns a dict of tensors: the processor's ``input_ids``,
     ``attention_mask`` (B, L), ``mm_token_type_ids`` (B, L), ``pixel_values`` (sum of patches,
     C * 2 * 16 * 16), ``image_grid_thw`` (B, 3); ``velocity``, ``acceleration`` (B, 2) and
     ``command_index`` (B,) always; with targets also ``trajectory`` (B, K, 3),
-    ``non_drivable`` (B, H, W) bool, ``agent_occupancy`` (B, T, H, W) bool and
-    ``residual_scale`` (B, K).
+    ``non_drivable`` (B, H, W) bool and ``agent_occupancy`` (B, T, H, W) bool. The residual
+    scale of the kinematic constraint is not a batch entry: the model holds it, from the
+    dataset statistics it was built with.
     """
 
     def __init__(
@@ -99,7 +99,6 @@ class ReadVLACollator:
         processor,
         num_risk_tokens: int,
         num_queries: int,
-        statistics: DatasetStatistics | None = None,
         grid: FieldGrid | None = None,
         min_pixels: int | None = DEFAULT_MIN_PIXELS,
         max_pixels: int | None = DEFAULT_MAX_PIXELS,
@@ -145,14 +144,6 @@ class ReadVLACollator:
             getattr(self.grid, name) == getattr(default, name)
             for name in ("x_min", "x_max", "y_min", "y_max", "resolution")
         )
-        self.residual_scale = None
-        if statistics is not None:
-            self.residual_scale = torch.tensor(statistics.residual_scale, dtype=torch.float32)  # (K,)
-        elif with_targets:
-            raise ValueError(
-                "with_targets=True needs the dataset statistics for the residual scale: pass "
-                "statistics=load_scenes(path)[1] (or with_targets=False for inference)"
-            )
 
     def _placeholder_ids(self, tokenizer) -> tuple[list[int], list[int]]:
         risk, traj = risk_tokens(self.num_risk_tokens), traj_tokens(self.num_queries)
@@ -299,10 +290,9 @@ class ReadVLACollator:
             if row.get("trajectory") is None:
                 raise ValueError(f"{where}: missing 'trajectory' (needed with with_targets=True)")
             trajectory = np.asarray(row["trajectory"], dtype=np.float32)
-            if trajectory.shape != (len(self.residual_scale), 3) or not np.isfinite(trajectory).all():
+            if trajectory.shape != TRAJECTORY_SHAPE or not np.isfinite(trajectory).all():
                 raise ValueError(
-                    f"{where}: 'trajectory' must be finite of shape ({len(self.residual_scale)}, 3), "
-                    f"got shape {trajectory.shape}"
+                    f"{where}: 'trajectory' must be finite of shape {TRAJECTORY_SHAPE}, got shape {trajectory.shape}"
                 )
             trajectories.append(trajectory)
             non_drivable.append(self._non_drivable(row, where))
@@ -311,7 +301,6 @@ class ReadVLACollator:
             "trajectory": torch.from_numpy(np.stack(trajectories)),  # (B, K, 3)
             "non_drivable": torch.stack(non_drivable),  # (B, H, W)
             "agent_occupancy": torch.stack(occupancy),  # (B, T, H, W)
-            "residual_scale": self.residual_scale[None].expand(len(rows), -1).clone(),  # (B, K)
         }
 
     def _check_tokens(self, batch: Mapping[str, torch.Tensor]) -> None:

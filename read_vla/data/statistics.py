@@ -1,7 +1,4 @@
-"""Dataset statistics, computed once from the training split and saved beside the data.
-
-``statistics.json`` holds what the model and the training recipe need to normalise targets
-and to scale the kinematic-residual constraint (Sec. 3.2 of the paper):
+"""Computing dataset statistics from a training split (the schema and the file: ``read_vla.statistics``).
 
 - ``residual_scale`` ``[K]``: ``s_t``, the 90th percentile over the training set of
   ``r_t = ||v * t_k - p_gt(t_k)||`` per pose (``read_vla.field.targets.residual_scales``);
@@ -15,116 +12,25 @@ Standard deviations are floored at ``MIN_STD`` so normalising never divides by z
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterable, Mapping
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
 
 import numpy as np
-import torch
 
 from read_vla.conventions import COMMANDS, NUM_POSES, POSE_DT
 from read_vla.data.schema import SCHEMA_VERSION
 from read_vla.field.targets import residual_scales
+from read_vla.statistics import RESIDUAL_QUANTILE, STATISTICS_FILE, DatasetStatistics
 
-STATISTICS_FILE = "statistics.json"
+__all__ = [
+    "MIN_STD",
+    "RESIDUAL_QUANTILE",
+    "STATISTICS_FILE",
+    "DatasetStatistics",
+    "StatisticsAccumulator",
+    "compute_statistics",
+]
+
 MIN_STD = 1e-2  # metres, radians, m/s or m/s^2: floor of every stored standard deviation
-RESIDUAL_QUANTILE = 0.9  # the paper's 90th percentile
-
-# Array fields and their shapes (K = NUM_POSES).
-_SHAPES = {
-    "residual_scale": (NUM_POSES,),
-    "trajectory_mean": (NUM_POSES, 3),
-    "trajectory_std": (NUM_POSES, 3),
-    "velocity_mean": (2,),
-    "velocity_std": (2,),
-    "acceleration_mean": (2,),
-    "acceleration_std": (2,),
-    "residual_mean": (NUM_POSES, 2),
-    "residual_std": (NUM_POSES, 2),
-}
-
-
-@dataclass
-class DatasetStatistics:
-    """Statistics of a scene dataset's training split (see the module docstring)."""
-
-    schema_version: str  # schema the data was built with
-    num_scenes: int  # scenes the statistics were computed from (the train split)
-    residual_scale: list[float]  # [K] s_t in metres
-    trajectory_mean: list[list[float]]  # [K][3]
-    trajectory_std: list[list[float]]  # [K][3]
-    velocity_mean: list[float]  # [2] m/s
-    velocity_std: list[float]  # [2]
-    acceleration_mean: list[float]  # [2] m/s^2
-    acceleration_std: list[float]  # [2]
-    residual_mean: list[list[float]]  # [K][2] of trajectory[..., :2] - v * t_k
-    residual_std: list[list[float]]  # [K][2]
-    command_counts: dict[str, int] = field(default_factory=dict)  # train scenes per command
-    split_sizes: dict[str, int] = field(default_factory=dict)  # scenes per split
-    residual_quantile: float = RESIDUAL_QUANTILE  # q of residual_scale
-
-    def __post_init__(self) -> None:
-        for name, shape in _SHAPES.items():
-            try:
-                array = np.asarray(getattr(self, name), dtype=np.float64)
-            except (TypeError, ValueError):
-                raise ValueError(f"DatasetStatistics.{name} must be numbers of shape {shape}") from None
-            if array.shape != shape:
-                raise ValueError(f"DatasetStatistics.{name} must have shape {shape}, got {array.shape}")
-            if not np.isfinite(array).all():
-                raise ValueError(f"DatasetStatistics.{name} contains NaN or Inf")
-            if name.endswith(("_std", "_scale")) and (array <= 0).any():
-                raise ValueError(f"DatasetStatistics.{name} must be positive")
-            setattr(self, name, array.tolist())
-        if not isinstance(self.num_scenes, int) or self.num_scenes < 1:
-            raise ValueError(
-                f"DatasetStatistics.num_scenes must be a positive integer, got {self.num_scenes!r}"
-            )
-        unknown = sorted(set(self.command_counts) - set(COMMANDS))
-        if unknown:
-            raise ValueError(f"DatasetStatistics.command_counts has unknown command(s) {unknown}")
-
-    # ------------------------------------------------------------------ io
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: Mapping) -> DatasetStatistics:
-        known = set(cls.__dataclass_fields__)
-        required = {n for n in known if n not in ("command_counts", "split_sizes", "residual_quantile")}
-        missing = sorted(required - set(data))
-        if missing:
-            raise ValueError(f"dataset statistics lack {', '.join(missing)}")
-        return cls(**{k: v for k, v in data.items() if k in known})
-
-    def to_json(self, path) -> None:
-        """Write the statistics as JSON to ``path`` (a file, or a directory for ``statistics.json``)."""
-        path = Path(path)
-        if path.is_dir():
-            path = path / STATISTICS_FILE
-        path.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
-
-    @classmethod
-    def from_json(cls, path) -> DatasetStatistics:
-        """Read statistics from a JSON file, or from ``statistics.json`` inside a directory."""
-        path = Path(path)
-        if path.is_dir():
-            path = path / STATISTICS_FILE
-        try:
-            data = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise FileNotFoundError(f"{path} does not exist") from None
-        except json.JSONDecodeError as error:
-            raise ValueError(f"{path} is not valid JSON: {error}") from None
-        try:
-            return cls.from_dict(data)
-        except (TypeError, ValueError) as error:
-            raise ValueError(f"{path}: {error}") from None
-
-    def tensors(self) -> dict[str, torch.Tensor]:
-        """Every array statistic as a float32 tensor, keyed by name."""
-        return {name: torch.tensor(getattr(self, name), dtype=torch.float32) for name in _SHAPES}
 
 
 # ---------------------------------------------------------------------------- computing

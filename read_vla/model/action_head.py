@@ -7,7 +7,7 @@ query's state goes through a small MLP, optionally joined by the numeric ego sta
 the head predicts the offset of each pose from the constant-velocity rollout ``v * t_k``:
 a new head then starts at that kinematic baseline and only has to learn the deviations.
 
-Outputs are normalised with dataset statistics (``read_vla.model.statistics``): the head's
+Outputs are normalised with dataset statistics (``read_vla.statistics``): the head's
 raw outputs are in units of the per-pose spread, so the loss weighs ``x``, ``y`` and heading
 and near and far poses alike.
 """
@@ -21,9 +21,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from read_vla.conventions import COMMANDS
+from read_vla.statistics import check_statistics, default_statistics
 
 from .precision import Float32LayerNorm, Float32Linear
-from .statistics import check_statistics, default_statistics
 
 EGO_FEATURES = 4 + len(COMMANDS)  # vx, vy, ax, ay (normalised) + command one-hot
 
@@ -100,7 +100,7 @@ class TrajectoryHead(nn.Module):
 
     # ------------------------------------------------------------------ statistics
     def set_statistics(self, statistics: dict, source: str = "statistics") -> None:
-        """Load dataset statistics (see ``read_vla.model.statistics``) into the buffers."""
+        """Load dataset statistics (see ``read_vla.statistics``) into the buffers."""
         for key, value in check_statistics(statistics, self.num_poses, source).items():
             getattr(self, key).copy_(value)
 

@@ -28,11 +28,11 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from read_vla.files import honour_umask, temporary_dir
+from read_vla.statistics import STATISTICS_FILE, read_statistics, write_statistics
 
 from . import backbone as backbone_lib
 from .configuration_read_vla import ReadVLAConfig
 from .precision import upcast_trainable
-from .statistics import STATISTICS_FILE, read_statistics, write_statistics
 
 HEADS_FILE = "heads.safetensors"
 VISION_FILE = "backbone_trainable.safetensors"

@@ -139,7 +139,7 @@ class ReadVLAForPlanning(PreTrainedModel):
         Args:
             base_model_name_or_path: the base; defaults to ``config.base_model_name_or_path``.
             config: planner settings; defaults to ``ReadVLAConfig()``.
-            statistics: dataset statistics (``read_vla.model.statistics``); identity if omitted.
+            statistics: dataset statistics (``read_vla.statistics``); identity if omitted.
             trust_remote_code: passed to transformers (Qwen3-VL itself never needs it).
 
         Returns:
@@ -256,7 +256,7 @@ class ReadVLAForPlanning(PreTrainedModel):
     def set_statistics(self, statistics: dict, source: str = "statistics") -> None:
         """Use dataset ``statistics`` (a dict, or an object with ``to_dict()``) to normalise targets.
 
-        See ``read_vla.model.statistics`` for the keys; other keys are kept and saved with them.
+        See ``read_vla.statistics`` for the keys; other keys are kept and saved with them.
         """
         if not isinstance(statistics, dict) and hasattr(statistics, "to_dict"):
             statistics = statistics.to_dict()
@@ -361,7 +361,6 @@ class ReadVLAForPlanning(PreTrainedModel):
         trajectory: torch.Tensor | None = None,
         non_drivable: torch.Tensor | None = None,
         agent_occupancy: torch.Tensor | None = None,
-        residual_scale: torch.Tensor | None = None,
     ) -> ReadVLAOutput:
         """One prefill of the backbone, then the field decoder and the action head.
 
@@ -374,7 +373,6 @@ class ReadVLAForPlanning(PreTrainedModel):
             trajectory: ``(B, K, 3)`` expert poses; when given, the loss is computed.
             non_drivable: ``(B, H, W)`` bool, optional target of ``L_ndr``.
             agent_occupancy: ``(B, T, H, W)`` bool, optional target of ``L_agent``.
-            residual_scale: ``(B, K)`` or ``(K,)`` metres; defaults to the statistics' scale.
 
         Returns:
             ``ReadVLAOutput``.
@@ -401,7 +399,7 @@ class ReadVLAForPlanning(PreTrainedModel):
         loss, loss_dict = None, None
         if trajectory is not None:
             loss, loss_dict = self._loss(
-                field, proposals, scores, trajectory, velocity, non_drivable, agent_occupancy, residual_scale
+                field, proposals, scores, trajectory, velocity, non_drivable, agent_occupancy
             )
         return ReadVLAOutput(
             loss=loss,
@@ -418,7 +416,7 @@ class ReadVLAForPlanning(PreTrainedModel):
         )
 
     def _loss(
-        self, field, proposals, scores, trajectory, velocity, non_drivable, agent_occupancy, residual_scale
+        self, field, proposals, scores, trajectory, velocity, non_drivable, agent_occupancy
     ):
         config = self.config
         if velocity is None:
@@ -427,14 +425,13 @@ class ReadVLAForPlanning(PreTrainedModel):
         trajectory_loss, score_loss, _ = planning_losses(
             proposals, scores, trajectory, self.trajectory_head.error_scale()
         )
-        if residual_scale is None:
-            residual_scale = self.trajectory_head.residual_scale
         # Field math in float32 whatever autocast says (dtype convention: read_vla/model/precision.py).
         with torch.autocast(device_type=proposals.device.type, enabled=False):
             targets = FieldTargets(
                 trajectory=trajectory,
                 velocity=velocity.float(),
-                residual_scale=residual_scale.float(),
+                # s_t of Eq. (7): the model's own buffer, from the statistics it was built with.
+                residual_scale=self.trajectory_head.residual_scale.float(),
                 non_drivable=non_drivable,
                 agent_occupancy=agent_occupancy,
             )

@@ -12,9 +12,9 @@ from __future__ import annotations
 import importlib.util
 from pathlib import Path
 
-from .config import ConfigError, TrainingConfig
+from read_vla.statistics import STATISTICS_FILE
 
-STATISTICS_FILE = "statistics.json"
+from .config import ConfigError, TrainingConfig
 
 
 def read_vla_config(config: TrainingConfig):

@@ -9,7 +9,6 @@ from PIL import Image
 
 from read_vla.conventions import add_placeholder_tokens
 from read_vla.data.collator import MissingPlaceholderTokensError, ReadVLACollator
-from read_vla.data.statistics import compute_statistics
 from read_vla.testing import make_tiny_processor
 from tests.data.test_records import straight_trajectory
 
@@ -21,14 +20,6 @@ def processor():
     processor = make_tiny_processor()
     add_placeholder_tokens(processor.tokenizer, NUM_RISK, NUM_QUERIES)
     return processor
-
-
-@pytest.fixture(scope="module")
-def statistics():
-    trajectories = np.stack([straight_trajectory(s) for s in (2.0, 5.0, 8.0)])
-    trajectories[:, :, 1] += np.array([0.0, 1.0, 3.0])[:, None]
-    velocities = np.array([[2.0, 0.0], [5.0, 0.0], [8.0, 0.0]])
-    return compute_statistics(trajectories, velocities, np.zeros((3, 2)), ["turn left"] * 3)
 
 
 def scene(width: int = 256, height: int = 128, **overrides) -> dict:
@@ -53,16 +44,16 @@ def scene(width: int = 256, height: int = 128, **overrides) -> dict:
     return row
 
 
-def collator(processor, statistics, **kwargs) -> ReadVLACollator:
-    return ReadVLACollator(processor, NUM_RISK, NUM_QUERIES, statistics=statistics, **kwargs)
+def collator(processor, **kwargs) -> ReadVLACollator:
+    return ReadVLACollator(processor, NUM_RISK, NUM_QUERIES, **kwargs)
 
 
 def ids_of(processor, tokens) -> list[int]:
     return processor.tokenizer.convert_tokens_to_ids(tokens)
 
 
-def test_image_tokens_match_the_grid_and_images_fit_the_pixel_budget(processor, statistics):
-    collate = collator(processor, statistics)
+def test_image_tokens_match_the_grid_and_images_fit_the_pixel_budget(processor):
+    collate = collator(processor)
     batch = collate([scene(96, 64), scene(256, 128), scene(1024, 512)])
     # 96 x 64 (6144 px) is scaled up to 160 x 128 px to reach min_pixels = 16384; 256 x 128 is kept;
     # 1024 x 512 is scaled down to 704 x 352 px to stay under max_pixels = 262144.
@@ -75,10 +66,8 @@ def test_image_tokens_match_the_grid_and_images_fit_the_pixel_budget(processor, 
     assert torch.equal(mm == 1, batch["input_ids"] == image_id)
 
 
-def test_placeholders_appear_once_in_order_after_the_image(processor, statistics):
-    batch = collator(processor, statistics)(
-        [scene(), scene(instruction="Yield to the cyclist on the right.")]
-    )
+def test_placeholders_appear_once_in_order_after_the_image(processor):
+    batch = collator(processor)([scene(), scene(instruction="Yield to the cyclist on the right.")])
     risk = ids_of(processor, [f"<|risk_{i}|>" for i in range(NUM_RISK)])
     traj = ids_of(processor, [f"<|traj_{i}|>" for i in range(NUM_QUERIES)])
     vision_end = ids_of(processor, "<|vision_end|>")
@@ -93,8 +82,8 @@ def test_placeholders_appear_once_in_order_after_the_image(processor, statistics
         assert all(t == pad for t in ids[length:]) and mask == [1] * length + [0] * (len(ids) - length)
 
 
-def test_left_padding_puts_pads_first_and_aligns_the_last_query(processor, statistics):
-    collate = collator(processor, statistics, padding_side="left")
+def test_left_padding_puts_pads_first_and_aligns_the_last_query(processor):
+    collate = collator(processor, padding_side="left")
     batch = collate([scene(), scene(instruction="A long instruction about a parked car blocking the lane.")])
     mask = batch["attention_mask"]
     assert mask[0, 0] == 0 and mask[1].all()
@@ -105,8 +94,8 @@ def test_left_padding_puts_pads_first_and_aligns_the_last_query(processor, stati
     assert (batch["input_ids"][:, -1] == last_query).all()
 
 
-def test_text_layout_of_the_prompt(processor, statistics):
-    batch = collator(processor, statistics)([scene(instruction="Mind the bus.")])
+def test_text_layout_of_the_prompt(processor):
+    batch = collator(processor)([scene(instruction="Mind the bus.")])
     text = processor.tokenizer.decode(batch["input_ids"][0])
     assert "<|im_start|>system\nYou are a driving planner." in text
     assert "<|vision_end|>Command: turn left. Ego: 5.2 m/s, accel 0.3 m/s^2. Mind the bus.<|im_end|>" in text
@@ -115,15 +104,15 @@ def test_text_layout_of_the_prompt(processor, statistics):
     )
 
 
-def test_prompt_field_replaces_the_user_text_but_keeps_image_and_placeholders(processor, statistics):
-    batch = collator(processor, statistics)([scene(prompt="Drive to the second exit of the roundabout.")])
+def test_prompt_field_replaces_the_user_text_but_keeps_image_and_placeholders(processor):
+    batch = collator(processor)([scene(prompt="Drive to the second exit of the roundabout.")])
     text = processor.tokenizer.decode(batch["input_ids"][0])
     assert "<|vision_end|>Drive to the second exit of the roundabout.<|im_end|>" in text
     assert "Command:" not in text
     assert text.count("<|image_pad|>") == 32 and text.endswith("<|traj_1|>")
 
 
-def test_targets_round_trip(processor, statistics):
+def test_targets_round_trip(processor):
     boxes = np.zeros((2, 9, 5), dtype=np.float32)
     boxes[0, 0] = [60.5, -20.5, 0.0, 1.0, 1.0]  # t = 0: never part of the future occupancy
     for k in range(8):
@@ -136,7 +125,7 @@ def test_targets_round_trip(processor, statistics):
     non_drivable = np.zeros((80, 64), dtype=bool)
     non_drivable[:, :10] = True
     row = scene(agents=agents, non_drivable=non_drivable, command="Right")
-    batch = collator(processor, statistics)([row, scene()])
+    batch = collator(processor)([row, scene()])
     torch.testing.assert_close(batch["trajectory"][0], torch.tensor(row["trajectory"]))
     assert batch["trajectory"].dtype == torch.float32 and batch["trajectory"].shape == (2, 8, 3)
     torch.testing.assert_close(batch["velocity"][0], torch.tensor([5.2, 0.1]))
@@ -152,7 +141,11 @@ def test_targets_round_trip(processor, statistics):
             expected[40, 42] = True
         assert torch.equal(occupancy[0, k], expected), k
     assert not occupancy[1].any()
-    torch.testing.assert_close(batch["residual_scale"], torch.tensor([statistics.residual_scale] * 2))
+    # The residual scale is the model's (from its statistics), never a batch entry.
+    assert set(batch) == {
+        "input_ids", "attention_mask", "mm_token_type_ids", "pixel_values", "image_grid_thw",
+        "velocity", "acceleration", "command_index", "trajectory", "non_drivable", "agent_occupancy",
+    }  # fmt: skip
 
 
 def test_inference_rows_are_plain_dicts(processor):
@@ -185,8 +178,8 @@ def test_refuses_a_tokenizer_without_placeholders_and_leaves_it_alone():
     assert len(bare.tokenizer) == size
 
 
-def test_bad_rows_and_settings_give_clear_errors(processor, statistics):
-    collate = collator(processor, statistics)
+def test_bad_rows_and_settings_give_clear_errors(processor):
+    collate = collator(processor)
     row = scene()
     del row["command"]
     with pytest.raises(ValueError, match="row 0 \\(token 'scene'\\): missing 'command'"):
@@ -199,21 +192,19 @@ def test_bad_rows_and_settings_give_clear_errors(processor, statistics):
         collate([scene(trajectory=np.zeros((7, 3)))])
     with pytest.raises(ValueError, match="'ego_velocity' must be two finite numbers"):
         collate([scene(ego_velocity=np.array([np.nan, 0.0]))])
-    with pytest.raises(ValueError, match="with_targets=True needs the dataset statistics"):
-        ReadVLACollator(processor, NUM_RISK, NUM_QUERIES)
     with pytest.raises(ValueError, match="padding_side must be 'left' or 'right'"):
-        collator(processor, statistics, padding_side="middle")
+        collator(processor, padding_side="middle")
     with pytest.raises(ValueError, match="min_pixels <= max_pixels"):
-        collator(processor, statistics, min_pixels=10_000, max_pixels=5_000)
+        collator(processor, min_pixels=10_000, max_pixels=5_000)
 
 
-def test_none_pixel_budget_takes_the_processors_own(processor, statistics):
-    collate = collator(processor, statistics, min_pixels=None, max_pixels=None)
+def test_none_pixel_budget_takes_the_processors_own(processor):
+    collate = collator(processor, min_pixels=None, max_pixels=None)
     size = processor.image_processor.size
     assert (collate.min_pixels, collate.max_pixels) == (size["shortest_edge"], size["longest_edge"])
 
 
-def test_batch_runs_through_the_tiny_qwen3_vl(processor, statistics):
+def test_batch_runs_through_the_tiny_qwen3_vl(processor):
     from transformers import Qwen3VLForConditionalGeneration
 
     from read_vla.testing import tiny_config
@@ -222,7 +213,7 @@ def test_batch_runs_through_the_tiny_qwen3_vl(processor, statistics):
     torch.manual_seed(0)
     model = Qwen3VLForConditionalGeneration(config).eval()
     model.resize_token_embeddings(len(processor.tokenizer))
-    batch = collator(processor, statistics, padding_side="left")([scene(96, 64), scene(instruction="Stop.")])
+    batch = collator(processor, padding_side="left")([scene(96, 64), scene(instruction="Stop.")])
     keys = ("input_ids", "attention_mask", "mm_token_type_ids", "pixel_values", "image_grid_thw")
     with torch.no_grad():
         out = model(**{k: batch[k] for k in keys})
@@ -244,8 +235,7 @@ def test_rows_read_back_from_a_built_dataset(processor, tmp_path):
     ]
     write_records(tmp_path / "r.jsonl", records)
     build_from_records(tmp_path / "r.jsonl", tmp_path / "images", tmp_path / "data", progress=False)
-    train, stats = load_scenes(tmp_path / "data", "train")
-    batch = ReadVLACollator(processor, NUM_RISK, NUM_QUERIES, statistics=stats)([train[0], train[1]])
+    train, _ = load_scenes(tmp_path / "data", "train")
+    batch = ReadVLACollator(processor, NUM_RISK, NUM_QUERIES)([train[0], train[1]])
     assert batch["agent_occupancy"][0, 3, 16, 32] and batch["agent_occupancy"][0].sum() == 8
     assert batch["non_drivable"][1].sum() == 80 * 54 and not batch["non_drivable"][0].any()
-    torch.testing.assert_close(batch["residual_scale"][0], torch.tensor(stats.residual_scale))

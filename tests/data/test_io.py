@@ -52,11 +52,11 @@ def test_statistics_json_round_trip_and_validation(tmp_path):
     data = json.loads((tmp_path / "statistics.json").read_text())
     del data["residual_scale"]
     (tmp_path / "broken.json").write_text(json.dumps(data))
-    with pytest.raises(ValueError, match="broken.json: dataset statistics lack residual_scale"):
+    with pytest.raises(ValueError, match="broken.json: missing key 'residual_scale'"):
         DatasetStatistics.from_json(tmp_path / "broken.json")
     data = stats.to_dict()
     data["trajectory_std"] = [[1.0, 1.0]] * 8
-    with pytest.raises(ValueError, match=r"trajectory_std must have shape \(8, 3\), got \(8, 2\)"):
+    with pytest.raises(ValueError, match=r"'trajectory_std' must have shape \[8, 3\], got \[8, 2\]"):
         DatasetStatistics.from_dict(data)
 
 

@@ -106,5 +106,4 @@ def make_batch(
         agents[:, :, 10:13, 4:6] = True
         batch["non_drivable"] = non_drivable
         batch["agent_occupancy"] = agents
-        batch["residual_scale"] = torch.full((batch_size, K), 2.0)
     return batch

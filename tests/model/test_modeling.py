@@ -291,3 +291,25 @@ def test_total_loss_is_its_weighted_parts_with_the_configured_r0(tiny_base):
     torch.testing.assert_close(parts["ndr"], non_drivable_loss(values, batch["non_drivable"], r0=0.6))
     torch.testing.assert_close(parts["agent"], agent_loss(values, batch["agent_occupancy"], r0=0.6))
     assert not torch.isclose(parts["agent"], agent_loss(values, batch["agent_occupancy"], r0=1.0))
+
+
+def test_the_residual_term_uses_the_models_own_residual_scale(tiny_base):
+    from read_vla.field import kinematic_residual_loss
+
+    model = ReadVLAForPlanning.from_base(tiny_base, small_config())
+    statistics = model.statistics
+    statistics["residual_scale"] = torch.linspace(0.5, 4.0, model.config.num_poses)
+    model.set_statistics(statistics)
+    batch = make_batch(model.processor, model.config, batch_size=2)
+    assert "residual_scale" not in batch  # the collator never carries it
+    with pytest.raises(TypeError, match="residual_scale"):
+        model(**batch, residual_scale=torch.ones(model.config.num_poses))
+    with torch.no_grad():
+        out = model(**batch)
+    field = model.risk_field(out)
+    turn = model.config.field_turn_scale
+    args = (field, batch["trajectory"], batch["velocity"])
+    expected = kinematic_residual_loss(*args, statistics["residual_scale"], turn)
+    torch.testing.assert_close(out.loss_dict["res"], expected)
+    # The scale matters here: the identity scale gives another value.
+    assert not torch.isclose(out.loss_dict["res"], kinematic_residual_loss(*args, torch.ones(8), turn))

@@ -18,6 +18,7 @@ import torch
 
 from read_vla.conventions import POSE_DT, command_index, normalize_command, risk_tokens, traj_tokens
 from read_vla.data.prompt import DEFAULT_SYSTEM_PROMPT, build_messages, render_prompt
+from read_vla.data.rule_based import rule_based_target
 from read_vla.data.schema import ARRAY_FIELDS, NON_DRIVABLE_SHAPE, NUM_AGENT_SLICES
 from read_vla.field.grid import FieldGrid
 from read_vla.field.targets import rasterize_boxes, rasterize_polygons
@@ -84,6 +85,9 @@ class ReadVLACollator:
             trajectory query then ends every row).
         with_targets: add the trajectory and the masks (training / evaluation).
         system_prompt: system turn text (``None`` leaves it out).
+        rule_based_target: with targets, also ``rule_based_target`` (B, T, H, W): the
+            rule-based field's grid values, the dense target of the Table-5 control
+            (``ReadVLAConfig.field_weight_dense``; ``read_vla.data.rule_based``).
 
     Calling it on a list of rows returns a dict of tensors: the processor's ``input_ids``,
     ``attention_mask`` (B, L), ``mm_token_type_ids`` (B, L), ``pixel_values`` (sum of patches,
@@ -105,6 +109,7 @@ class ReadVLACollator:
         padding_side: str = "right",
         with_targets: bool = True,
         system_prompt: str | None = DEFAULT_SYSTEM_PROMPT,
+        rule_based_target: bool = False,
     ):
         self.processor = processor
         self.num_risk_tokens = num_risk_tokens
@@ -113,6 +118,7 @@ class ReadVLACollator:
         self.padding_side = padding_side
         self.with_targets = with_targets
         self.system_prompt = system_prompt
+        self.rule_based_target = rule_based_target
         build_messages("go straight", 0.0, 0.0, num_risk_tokens, num_queries)  # validates the counts
         if padding_side not in ("left", "right"):
             raise ValueError(f"padding_side must be 'left' or 'right', got {padding_side!r}")
@@ -297,11 +303,14 @@ class ReadVLACollator:
             trajectories.append(trajectory)
             non_drivable.append(self._non_drivable(row, where))
             occupancy.append(self._agent_occupancy(row, where))
-        return {
+        targets = {
             "trajectory": torch.from_numpy(np.stack(trajectories)),  # (B, K, 3)
             "non_drivable": torch.stack(non_drivable),  # (B, H, W)
             "agent_occupancy": torch.stack(occupancy),  # (B, T, H, W)
         }
+        if self.rule_based_target:  # the dense target of the rule-based control (Table 5)
+            targets["rule_based_target"] = rule_based_target(rows, self.grid, targets["non_drivable"])
+        return targets
 
     def _check_tokens(self, batch: Mapping[str, torch.Tensor]) -> None:
         """Every image keeps all its tokens and every placeholder appears exactly once."""

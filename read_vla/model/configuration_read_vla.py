@@ -72,6 +72,8 @@ class ReadVLAConfig(PretrainedConfig):
     field_weight_res: float = 1.0  # lambda_k, kinematic-residual constraint
     field_risk_target: float = 1.0  # r0, target risk on non-drivable and agent cells
     field_turn_scale: float = 0.5  # radians of heading change that scale the residual term by 1/e
+    field_weight_dense: float = 0.0  # lambda_d, dense rule-based target instead of the constraints (Table 5)
+    field_border_cells: int = 1  # outer rings of the grid left out of ndr, agent and dense
     # ---- what trains
     llm_training: str = "lora"  # lora (adapters + token rows), full (every LLM weight) or frozen (token rows)
     lora_rank: int = 16  # LoRA rank r
@@ -109,7 +111,14 @@ class ReadVLAConfig(PretrainedConfig):
             res=self.field_weight_res,
             r0=self.field_risk_target,
             turn_scale=self.field_turn_scale,
+            dense=self.field_weight_dense,
+            border_cells=self.field_border_cells,
         )
+
+    @property
+    def uses_field(self) -> bool:
+        """Whether the field is decoded at all: ``beta_field = 0`` skips the decoder and its losses."""
+        return self.beta_field > 0
 
     @property
     def pose_times(self) -> list[float]:
@@ -171,6 +180,13 @@ class ReadVLAConfig(PretrainedConfig):
         for name in ("field_weight_gt", "field_weight_res", "field_risk_target"):
             number(name, 0.0)
         number("field_turn_scale", 0.0, low_open=True)
+        number("field_weight_dense", 0.0)
+        if (
+            isinstance(self.field_border_cells, bool)
+            or not isinstance(self.field_border_cells, int)
+            or self.field_border_cells < 0
+        ):
+            fail("field_border_cells", f"must be an integer >= 0, got {self.field_border_cells!r}")
         if not isinstance(self.init_seed, int) or self.init_seed < 0:
             fail("init_seed", f"must be a non-negative integer, got {self.init_seed!r}")
 

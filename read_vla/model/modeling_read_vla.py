@@ -30,7 +30,7 @@ from .action_head import TrajectoryHead, planning_losses
 from .configuration_read_vla import ConfigError, ReadVLAConfig
 from .field_decoder import RiskFieldDecoder
 
-LOSS_PARTS = ("trajectory", "score", "field", "ndr", "agent", "reg", "gt", "res")
+LOSS_PARTS = ("trajectory", "score", "field", "ndr", "agent", "reg", "gt", "res", "dense")
 
 
 @dataclass
@@ -40,13 +40,14 @@ class ReadVLAOutput(ModelOutput):
     Attributes:
         loss: scalar total loss (only when the batch holds a ``trajectory``).
         loss_dict: every part by name: ``trajectory``, ``score``, ``field`` (the weighted sum
-            of the five constraints, before ``beta``) and ``ndr``, ``agent``, ``reg``, ``gt``,
-            ``res``; detached.
+            of the field terms, before ``beta``) and ``ndr``, ``agent``, ``reg``, ``gt``,
+            ``res``, ``dense``; detached (the field terms are 0 when ``beta_field = 0``).
         proposals: ``(B, M, K, 3)`` poses ``(x, y, heading)`` in the ego frame.
         scores: ``(B, M)`` proposal logits.
         trajectory: ``(B, K, 3)`` the best-scored proposal.
         best_index: ``(B,)`` its index.
-        field_weight, field_sigma_x, field_sigma_y: ``(B, T, H, W)`` float32 field parameters.
+        field_weight, field_sigma_x, field_sigma_y: ``(B, T, H, W)`` float32 field parameters;
+            None when ``beta_field = 0`` (the decoder is skipped).
         risk_hidden_states: ``(B, Nr, d)`` ``H_r``.
         query_hidden_states: ``(B, M, d)`` ``H_a``.
     """
@@ -108,6 +109,9 @@ class ReadVLAForPlanning(PreTrainedModel):
                 config.head_uses_ego_state,
                 config.predict_residual,
             )
+        if not config.uses_field:
+            # beta_field = 0: the decoder never runs, so it gets no gradient and no optimiser state.
+            self.field_decoder.requires_grad_(False)
         self.register_buffer("risk_token_ids", torch.tensor(config.risk_token_ids), persistent=False)
         self.register_buffer("traj_token_ids", torch.tensor(config.traj_token_ids), persistent=False)
         self.post_init()
@@ -278,6 +282,11 @@ class ReadVLAForPlanning(PreTrainedModel):
 
     def risk_field(self, output: ReadVLAOutput) -> GaussianRiskField:
         """The queryable ``GaussianRiskField`` of a forward output."""
+        if output.field_weight is None:
+            raise ValueError(
+                "this planner was trained with beta_field = 0 and decodes no risk field; "
+                "refine on the rule-based field instead (read_vla.field.rule_based_field)"
+            )
         return GaussianRiskField(
             self.config.grid,
             output.field_weight,
@@ -361,6 +370,7 @@ class ReadVLAForPlanning(PreTrainedModel):
         trajectory: torch.Tensor | None = None,
         non_drivable: torch.Tensor | None = None,
         agent_occupancy: torch.Tensor | None = None,
+        rule_based_target: torch.Tensor | None = None,
     ) -> ReadVLAOutput:
         """One prefill of the backbone, then the field decoder and the action head.
 
@@ -373,6 +383,8 @@ class ReadVLAForPlanning(PreTrainedModel):
             trajectory: ``(B, K, 3)`` expert poses; when given, the loss is computed.
             non_drivable: ``(B, H, W)`` bool, optional target of ``L_ndr``.
             agent_occupancy: ``(B, T, H, W)`` bool, optional target of ``L_agent``.
+            rule_based_target: ``(B, T, H, W)`` rule-based grid values, the target of the
+                dense control term (``field_weight_dense > 0``).
 
         Returns:
             ``ReadVLAOutput``.
@@ -391,7 +403,8 @@ class ReadVLAForPlanning(PreTrainedModel):
             hidden, input_ids, self.traj_token_ids, "trajectory"
         )  # (B, M, d)
 
-        field = self.field_decoder(risk_states)  # float32 parameters (B, T, H, W)
+        # float32 parameters (B, T, H, W); beta_field = 0 skips the decoder and its losses.
+        field = self.field_decoder(risk_states) if self.config.uses_field else None
         proposals, scores = self.trajectory_head(query_states, velocity, acceleration, command_index)
         best = scores.argmax(dim=-1)  # (B,)
         chosen = proposals[torch.arange(proposals.shape[0], device=proposals.device), best]  # (B, K, 3)
@@ -399,7 +412,14 @@ class ReadVLAForPlanning(PreTrainedModel):
         loss, loss_dict = None, None
         if trajectory is not None:
             loss, loss_dict = self._loss(
-                field, proposals, scores, trajectory, velocity, non_drivable, agent_occupancy
+                field,
+                proposals,
+                scores,
+                trajectory,
+                velocity,
+                non_drivable,
+                agent_occupancy,
+                rule_based_target,
             )
         return ReadVLAOutput(
             loss=loss,
@@ -408,23 +428,42 @@ class ReadVLAForPlanning(PreTrainedModel):
             scores=scores,
             trajectory=chosen,
             best_index=best,
-            field_weight=field.weight,
-            field_sigma_x=field.sigma_x,
-            field_sigma_y=field.sigma_y,
+            field_weight=None if field is None else field.weight,
+            field_sigma_x=None if field is None else field.sigma_x,
+            field_sigma_y=None if field is None else field.sigma_y,
             risk_hidden_states=risk_states,
             query_hidden_states=query_states,
         )
 
     def _loss(
-        self, field, proposals, scores, trajectory, velocity, non_drivable, agent_occupancy
+        self,
+        field,
+        proposals,
+        scores,
+        trajectory,
+        velocity,
+        non_drivable,
+        agent_occupancy,
+        rule_based_target,
     ):
         config = self.config
-        if velocity is None:
-            raise ValueError("the loss needs velocity (B, 2) for the kinematic-residual constraint")
         trajectory = trajectory.float()
         trajectory_loss, score_loss, _ = planning_losses(
             proposals, scores, trajectory, self.trajectory_head.error_scale()
         )
+        loss = trajectory_loss + config.lambda_score * score_loss
+        if field is None:  # beta_field = 0: no decoder, no field terms
+            zero = torch.zeros((), device=trajectory.device)
+            loss_dict = {"trajectory": trajectory_loss, "score": score_loss}
+            loss_dict.update({name: zero for name in LOSS_PARTS[2:]})
+            return loss, {name: loss_dict[name].detach() for name in LOSS_PARTS}
+        if velocity is None:
+            raise ValueError("the loss needs velocity (B, 2) for the kinematic-residual constraint")
+        if config.field_weight_dense > 0 and rule_based_target is None:
+            raise ValueError(
+                "field_weight_dense > 0 needs the batch's rule_based_target (B, T, H, W); "
+                "build the collator with rule_based_target=True"
+            )
         # Field math in float32 whatever autocast says (dtype convention: read_vla/model/precision.py).
         with torch.autocast(device_type=proposals.device.type, enabled=False):
             targets = FieldTargets(
@@ -434,8 +473,9 @@ class ReadVLAForPlanning(PreTrainedModel):
                 residual_scale=self.trajectory_head.residual_scale.float(),
                 non_drivable=non_drivable,
                 agent_occupancy=agent_occupancy,
+                dense_target=rule_based_target,
             )
             field_total, parts = field_loss(field, targets, config.field_loss_weights)
-        loss = trajectory_loss + config.lambda_score * score_loss + config.beta_field * field_total
+        loss = loss + config.beta_field * field_total
         loss_dict = {"trajectory": trajectory_loss, "score": score_loss, "field": field_total, **parts}
         return loss, {name: loss_dict[name].detach() for name in LOSS_PARTS}

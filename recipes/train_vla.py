@@ -6,15 +6,19 @@
         --config recipes/configs/qwen3vl_2b_navsim.yaml --set data.path=/data/navsim_scenes
     accelerate launch recipes/train_vla.py --config ... --resume auto   # continue the newest checkpoint
 
-Without arguments it builds (or reuses) a small synthetic dataset and a tiny random
-Qwen3-VL, trains, evaluates on held-out scenes against the constant-velocity baseline and
-writes, under ``outputs/<preset>/``:
+Without arguments (the tiny preset) it builds (or reuses) a small synthetic dataset and a tiny
+random Qwen3-VL, trains, evaluates on held-out scenes against the constant-velocity baseline
+and writes, under ``outputs/<preset>/``:
 
     config.yaml            the resolved configuration
     checkpoints/step-*/    resumable checkpoints (see read_vla.training.checkpoint)
     model/                 the final planner (ReadVLAForPlanning.save_pretrained; read-vla infer --model)
     eval_results.json      one entry per planner: ADE, FDE, collision and off-road rates
     logs/                  TensorBoard (and W&B when asked for) scalars
+
+Only presets that opt in build missing inputs (``data.build_synthetic``,
+``model.build_tiny_base``: the debug and tiny presets); for any other, a missing dataset or
+local backbone stops the run with one line naming the key (``train_inputs.py``).
 
 SIGTERM or Ctrl-C finishes the current step, saves a checkpoint and exits with status 0;
 ``--resume auto`` then continues exactly where it stopped.
@@ -35,7 +39,13 @@ import torch
 
 from read_vla.training.config import ConfigError, TrainingConfig, flatten, load_config
 
-DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "tiny.yaml"
+RECIPES = Path(__file__).resolve().parent
+if str(RECIPES) not in sys.path:  # train_inputs.py lives beside the recipe (also when loaded by path)
+    sys.path.insert(0, str(RECIPES))
+
+from train_inputs import ensure_inputs, preflight, read_vla_config  # noqa: E402
+
+DEFAULT_CONFIG = RECIPES / "configs" / "tiny.yaml"
 
 
 # ---------------------------------------------------------------------------- command line
@@ -148,7 +158,6 @@ def load_data(config: TrainingConfig):
 
 def build_model(config: TrainingConfig, statistics):
     from read_vla.model import ReadVLAForPlanning
-    from read_vla.training.preflight import read_vla_config
 
     model_config = read_vla_config(config)
     stats = {**statistics.to_dict(), **statistics.tensors()}
@@ -523,8 +532,6 @@ def _is_main_process() -> bool:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from read_vla.training.preflight import ensure_inputs, preflight
-
     args = parse_args(argv)
     try:
         check_launch_device()

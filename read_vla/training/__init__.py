@@ -1,5 +1,6 @@
 """Library code of the training recipe: configuration, optimizer groups and schedule, data order,
-checkpoints, graceful stop, and the checks a run makes before loading a model."""
+checkpoints and graceful stop. Deciding to build data, make a tiny model or run evaluation is the
+recipe's (``recipes/train_vla.py`` and ``recipes/train_inputs.py``)."""
 
 from .checkpoint import CheckpointError, find_resume_checkpoint, load_checkpoint, save_checkpoint
 from .config import ConfigError, TrainingConfig, load_config

@@ -8,7 +8,9 @@ allowed. The resolved configuration is what the recipe prints and saves beside e
 checkpoint (``to_dict`` / ``to_yaml``).
 
 The ``model.config`` section is a free mapping of ``ReadVLAConfig`` fields; the recipe
-checks its keys against ``ReadVLAConfig`` before any model is loaded.
+checks its keys against ``ReadVLAConfig`` (and ``eval.baselines`` against the evaluation's
+baselines) before any model is loaded: this module imports nothing of the model, the data
+builders or the evaluation. Building missing inputs is off unless a preset opts in.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ class DataConfig:
     """Where the scenes come from and how they become batches."""
 
     path: str = "outputs/data/synthetic"  # dataset directory written by a builder (load_scenes)
-    build_synthetic: bool = True  # when `path` is missing, build it with the synthetic world
+    build_synthetic: bool = False  # when `path` is missing, build it with the synthetic world (debug, tiny)
     num_scenes: int = 1000  # synthetic build only: scenes over all splits
     synthetic_seed: int = 0  # synthetic build only: base seed of the world
     val_fraction: float = 0.1  # synthetic build only: share of scenes in the validation split
@@ -79,8 +81,10 @@ class DataConfig:
 class ModelConfig:
     """The backbone to start from and the READ model's settings."""
 
-    base: str = "outputs/tiny_base"  # local Qwen3-VL directory or hub name of the backbone
-    build_tiny_base: bool = True  # when `base` is a missing local path, write a tiny random one there
+    base: str = "Qwen/Qwen3-VL-2B-Instruct"  # local Qwen3-VL directory or hub name of the backbone
+    build_tiny_base: bool = (
+        False  # when `base` is a missing local path, write a tiny random one (debug, tiny)
+    )
     config: dict = field(default_factory=dict)  # ReadVLAConfig fields (checked against it)
 
     def __post_init__(self) -> None:
@@ -224,6 +228,7 @@ class EvalConfig:
     test_scenes: int | None = None  # scenes of the final test evaluation (null: the whole split)
     batch_size: int = 8  # scenes per forward pass per process
     final: bool = True  # evaluate on the test split at the end and write eval_results.json
+    # names of read_vla.eval.baselines.BASELINES (checked by the recipe before it loads anything)
     baselines: list[str] = field(default_factory=lambda: ["constant_velocity", "constant_acceleration"])
     input_checks: bool = True  # final evaluation: image/command sensitivity and field quality too
     input_check_scenes: int | None = None  # scenes of those checks (null: the test scenes)
@@ -252,14 +257,6 @@ class EvalConfig:
             value = getattr(self, name)
             _require(value is None or value >= 1, f"eval.{name}", f"must be >= 1 or null, got {value}")
         _require(self.batch_size >= 1, "eval.batch_size", f"must be >= 1, got {self.batch_size}")
-        from read_vla.eval.baselines import BASELINES
-
-        for name in self.baselines:
-            _require(
-                name in BASELINES,
-                "eval.baselines",
-                f"unknown baseline {name!r}; available: {', '.join(sorted(BASELINES))}",
-            )
 
 
 @dataclass

@@ -55,7 +55,6 @@ def test_overrides_parse_types():
         ("train.per_device_batch_size=0", "config key 'train.per_device_batch_size' must be >= 1, got 0"),
         ("train.mixed_precision=fp8", "config key 'train.mixed_precision' must be no, fp16, bf16 or null"),
         ("checkpoint.keep_last=1.5", "config key 'checkpoint.keep_last' expects an integer, got 1.5"),
-        ("eval.baselines=[oracle]", "config key 'eval.baselines' unknown baseline 'oracle'"),
         ("logging.trackers=[mlflow]", "config key 'logging.trackers' unknown tracker 'mlflow'"),
         ("train.max_steps=5", "set exactly one of train.max_steps and train.epochs"),
         ("optim=3", "config section 'optim' must be a mapping"),

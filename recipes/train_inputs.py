@@ -1,10 +1,15 @@
-"""Checks a training run makes before it loads anything heavy, and the inputs it builds if asked.
+"""What ``train_vla.py`` checks before it loads anything heavy, and the inputs it builds if asked.
+
+The recipe, not the library, joins the configuration to the model, the data builders, the
+evaluation and ``read_vla.testing``: this module is the recipe's, beside it.
 
 ``preflight(config)`` turns every configuration problem that can be found without a model
-into a ``ConfigError`` naming the key or path: unknown ``model.config`` fields, an
-uninstalled tracker, a dataset folder that is missing (and not to be built) or lacks its
-``statistics.json`` or a split. ``ensure_inputs`` then writes the tiny backbone and the
-synthetic dataset when the configuration asks for them and they are not there yet.
+into a ``ConfigError`` naming the key or path: unknown ``model.config`` fields, an unknown
+baseline, an uninstalled tracker, a dataset folder or a local backbone that is missing (and
+not to be built) or a dataset that lacks its ``statistics.json`` or a split.
+``ensure_inputs`` then writes the tiny backbone and the synthetic dataset when the preset
+opts in (``model.build_tiny_base``, ``data.build_synthetic``: only ``debug`` and ``tiny`` do)
+and they are not there yet.
 """
 
 from __future__ import annotations
@@ -13,8 +18,7 @@ import importlib.util
 from pathlib import Path
 
 from read_vla.statistics import STATISTICS_FILE
-
-from .config import ConfigError, TrainingConfig
+from read_vla.training.config import ConfigError, TrainingConfig
 
 
 def read_vla_config(config: TrainingConfig):
@@ -98,6 +102,17 @@ def required_splits(config: TrainingConfig) -> list[str]:
     return list(dict.fromkeys(splits))
 
 
+def check_baselines(config: TrainingConfig) -> None:
+    """``eval.baselines`` names planners of ``read_vla.eval.baselines.BASELINES``."""
+    from read_vla.eval.baselines import BASELINES
+
+    for name in config.eval.baselines:
+        if name not in BASELINES:
+            raise ConfigError(
+                f"config key 'eval.baselines' unknown baseline {name!r}; available: {', '.join(sorted(BASELINES))}"
+            )
+
+
 def synthetic_config(config: TrainingConfig):
     """The ``SyntheticConfig`` of ``data.synthetic`` (lists become the config's ranges), or ``None``."""
     if not config.data.synthetic:
@@ -126,6 +141,7 @@ def preflight(config: TrainingConfig, resume: str | None = None) -> None:
         ConfigError: naming the key or path and what to do.
     """
     read_vla_config(config)
+    check_baselines(config)
     if config.data.build_synthetic:
         synthetic_config(config)
     if "wandb" in config.logging.trackers and importlib.util.find_spec("wandb") is None:
@@ -143,13 +159,17 @@ def preflight(config: TrainingConfig, resume: str | None = None) -> None:
     elif not config.data.build_synthetic:
         raise ConfigError(
             f"config key 'data.path': dataset {data} does not exist; build it with data_prep/ "
-            "(e.g. data_prep/build_synthetic.py --out ...) or set data.build_synthetic=true"
+            f"(e.g. python data_prep/build_synthetic.py --out {data}) or set data.build_synthetic=true "
+            "in the preset (or --set data.build_synthetic=true) to build a synthetic one there, as the "
+            "debug and tiny presets do"
         )
     base = Path(config.model.base).expanduser()
     if not base.exists() and not config.model.build_tiny_base and _looks_like_path(config.model.base):
         raise ConfigError(
-            f"config key 'model.base': {base} does not exist (give a local Qwen3-VL folder or a hub id "
-            "such as Qwen/Qwen3-VL-2B-Instruct)"
+            f"config key 'model.base': {base} does not exist; give a local Qwen3-VL folder or a hub id "
+            "such as Qwen/Qwen3-VL-2B-Instruct, or set model.build_tiny_base=true in the preset (or --set "
+            "model.build_tiny_base=true) to write a tiny random backbone there, as the debug and tiny "
+            "presets do"
         )
     if resume not in (None, "auto") and not Path(resume).is_dir():
         raise ConfigError(f"--resume {resume}: no such checkpoint folder (use --resume auto for the newest)")

@@ -14,14 +14,14 @@ One forward pass of the backbone serves a whole batch; nothing is generated as t
 The chosen trajectory is made physical before it is returned (``settle_trajectory``): a
 plan that slows down stops instead of creeping backwards, and a pose that barely moves
 keeps the heading of the pose before it (a heading follows motion only when there is
-motion). ``Plan.extra["predicted"]`` keeps the model's own poses.
+motion). ``Plan.proposals[Plan.best_index]`` keeps the model's own poses.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 
@@ -47,8 +47,6 @@ class Plan:
         initial_trajectory: ``(K, 3)`` the best-scored proposal before refinement (settled).
         times: ``(K,)`` seconds of the poses.
         command, velocity, acceleration, instruction: the inputs, as understood.
-        extra: ``predicted`` ``(K, 3)`` the best proposal exactly as the model gave it, and
-            ``settled`` whether ``settle_trajectory`` changed it.
     """
 
     trajectory: torch.Tensor
@@ -64,7 +62,6 @@ class Plan:
     velocity: tuple[float, float]
     acceleration: tuple[float, float]
     instruction: str | None = None
-    extra: dict = field(default_factory=dict)
 
     @property
     def mean_risk(self) -> float:
@@ -352,10 +349,6 @@ class Planner:
                     velocity=row["velocity"],
                     acceleration=row["acceleration"],
                     instruction=row["instruction"],
-                    extra={
-                        "predicted": predicted[b].cpu(),
-                        "settled": not torch.equal(predicted[b], chosen[b]),
-                    },
                 )
             )
         return plans

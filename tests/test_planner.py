@@ -10,7 +10,7 @@ import torch
 
 from read_vla.field import GaussianRiskField
 from read_vla.model import ReadVLAForPlanning
-from read_vla.planner import Plan, Planner
+from read_vla.planner import Plan, Planner, settle_trajectory
 from read_vla.refine import RefineConfig
 from read_vla.testing import make_tiny_base
 from read_vla.viz.plan import plot_plan
@@ -131,12 +131,21 @@ def spread_planner(checkpoint, monkeypatch):
     return spread
 
 
+def others(plan):
+    return [p for m, p in enumerate(plan.proposals) if m != plan.best_index]
+
+
 def test_the_plan_is_the_top_scored_proposal_not_the_bottom(spread_planner):
     for seed, command in ((0, "turn left"), (1, "go straight")):
         plan = spread_planner.plan(random_image(seed), command, 4.0)
         assert int(plan.scores.argmax()) != int(plan.scores.argmin())  # best and worst differ
         assert plan.best_index == int(plan.scores.argmax())
-        assert torch.equal(plan.extra["predicted"], plan.proposals[int(plan.scores.argmax())])
+        # The plan starts from that proposal (settled: never backwards), not from another one.
+        best = plan.proposals[plan.best_index]
+        assert torch.equal(plan.initial_trajectory, settle_trajectory(best[None])[0])
+        assert not any(
+            torch.equal(plan.initial_trajectory, settle_trajectory(p[None])[0]) for p in others(plan)
+        )
 
 
 def test_plan_risk_and_its_gradient_match_the_closed_form_field(spread_planner):

@@ -163,12 +163,27 @@ def _write_metadata(result: Path, statistics: DatasetStatistics, build_info: dic
     (result / BUILD_FILE).write_text(json.dumps(build_info, indent=2) + "\n")
 
 
+def worker_context():
+    """The ``multiprocessing`` context of the builders' workers: forkserver, or spawn where it is missing.
+
+    Never fork: the builders run inside processes that have loaded torch (the training
+    recipe builds its data in-process, tests run under pytest), and a forked child inherits
+    their threads' locks half-held. Workers start from a fresh interpreter with this module
+    preloaded (forkserver), so nothing but the task travels.
+    """
+    if "forkserver" in multiprocessing.get_all_start_methods():
+        context = multiprocessing.get_context("forkserver")
+        context.set_forkserver_preload([__name__])
+        return context
+    return multiprocessing.get_context("spawn")
+
+
 def _imap(function: Callable, items: Iterable, num_proc: int, chunksize: int) -> Iterator:
-    """``map`` in order, in ``num_proc`` worker processes when ``num_proc > 1``."""
+    """``map`` in order, in ``num_proc`` worker processes (``worker_context``) when ``num_proc > 1``."""
     if num_proc <= 1:
         yield from map(function, items)
         return
-    with multiprocessing.get_context().Pool(num_proc) as pool:
+    with worker_context().Pool(num_proc) as pool:
         yield from pool.imap(function, items, chunksize=chunksize)
 
 

@@ -14,6 +14,7 @@ from huggingface_hub.dataclasses import strict
 from transformers import PretrainedConfig
 
 from read_vla.conventions import NUM_POSES, POSE_DT
+from read_vla.errors import ConfigError
 from read_vla.field.grid import FieldGrid
 from read_vla.field.losses import FieldLossWeights
 
@@ -24,10 +25,6 @@ ATTN_IMPLEMENTATIONS = ("sdpa", "eager", "flash_attention_2", "flash_attention_3
 # The linear layers of Qwen3-VL's language model (the vision tower names its layers
 # ``qkv``/``proj``/``linear_fc*``, so these names never touch it).
 DEFAULT_LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
-
-
-class ConfigError(ValueError):
-    """A ``ReadVLAConfig`` field holds a value outside its allowed range."""
 
 
 @strict
@@ -175,12 +172,13 @@ class ReadVLAConfig(PretrainedConfig):
             "field_weight_ndr",
             "field_weight_agent",
             "field_weight_reg",
+            "field_weight_gt",
+            "field_weight_res",
+            "field_weight_dense",
+            "field_risk_target",
         ):
             number(name, 0.0)
-        for name in ("field_weight_gt", "field_weight_res", "field_risk_target"):
-            number(name, 0.0)
         number("field_turn_scale", 0.0, low_open=True)
-        number("field_weight_dense", 0.0)
         if (
             isinstance(self.field_border_cells, bool)
             or not isinstance(self.field_border_cells, int)

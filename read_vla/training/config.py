@@ -26,9 +26,7 @@ from typing import Any
 
 import yaml
 
-
-class ConfigError(ValueError):
-    """A configuration problem a user can fix; the message names the key or file."""
+from read_vla.errors import ConfigError
 
 
 # ---------------------------------------------------------------------------- sections

@@ -377,3 +377,35 @@ def test_build_synthetic_script(tmp_path, capsys):
     )
     assert code == 2 and "leave no training scene" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+
+
+def test_workers_start_fresh_never_forked_from_a_process_that_loaded_torch():
+    from read_vla.data.builders import worker_context
+
+    assert "torch" in sys.modules  # as in the training recipe and under pytest
+    method = worker_context().get_start_method()
+    assert method in ("forkserver", "spawn") and method != "fork"
+
+
+def test_a_training_process_builds_with_workers(tmp_path):
+    # The recipe builds its synthetic data in-process after torch (and its threads) started:
+    # the same bytes as a one-process build.
+    code = (
+        "import sys, torch\n"
+        "torch.ones(64, 64) @ torch.ones(64, 64)  # start torch's thread pool\n"
+        "from read_vla.data.builders import build_synthetic\n"
+        "from read_vla.data.synthetic import SyntheticConfig\n"
+        "single = SyntheticConfig(counterfactual_prob=0.0)\n"
+        "build_synthetic(sys.argv[1], 6, seed=2, config=single, num_proc=2, progress=False)\n"
+    )
+    subprocess.run([sys.executable, "-c", code, str(tmp_path / "two")], check=True, timeout=300)
+    from read_vla.data.builders import build_synthetic
+    from read_vla.data.synthetic import SyntheticConfig
+
+    build_synthetic(
+        tmp_path / "one", 6, seed=2, config=SyntheticConfig(counterfactual_prob=0.0), progress=False
+    )
+    one, two = load_scenes(tmp_path / "one")[0], load_scenes(tmp_path / "two")[0]
+    assert {name: ds.to_dict() for name, ds in one.items()} == {
+        name: ds.to_dict() for name, ds in two.items()
+    }

@@ -76,3 +76,33 @@ def test_round_trip_through_config_json_and_autoconfig(tmp_path):
     assert isinstance(loaded, ReadVLAConfig)
     assert loaded.to_diff_dict() == config.to_diff_dict()
     assert loaded.grid == config.grid and loaded.field_loss_weights == config.field_loss_weights
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        "lambda_score",
+        "beta_field",
+        "field_weight_ndr",
+        "field_weight_agent",
+        "field_weight_reg",
+        "field_weight_gt",
+        "field_weight_res",
+        "field_weight_dense",
+        "field_risk_target",
+    ],
+)
+def test_every_loss_weight_is_checked_once_and_named(name):
+    with pytest.raises(ConfigError, match=rf"^ReadVLAConfig\.{name} must be >= 0.0, got -1.0$"):
+        ReadVLAConfig(**{name: -1.0})
+    with pytest.raises(ConfigError, match=rf"^ReadVLAConfig\.{name} must be a finite number, got nan$"):
+        ReadVLAConfig(**{name: float("nan")})
+
+
+def test_one_config_error_for_the_model_and_the_training_configuration():
+    from read_vla.errors import ConfigError as shared
+    from read_vla.training import ConfigError as training_error
+
+    assert ConfigError is shared is training_error
+    with pytest.raises(training_error, match="ReadVLAConfig.lora_dropout must lie in"):
+        ReadVLAConfig(lora_dropout=1.5)

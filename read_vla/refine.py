@@ -43,6 +43,8 @@ from dataclasses import dataclass, fields
 
 import torch
 
+from read_vla.field.grid import FieldGrid
+
 __all__ = ["RefineConfig", "RefineResult", "refine_trajectories", "trajectory_regulariser", "trajectory_risk"]
 
 
@@ -138,7 +140,7 @@ def _default_times(field, K: int, device) -> torch.Tensor:
     grid = getattr(field, "grid", None)
     if grid is not None and hasattr(grid, "slice_times") and getattr(grid, "num_slices", 0) >= K:
         return grid.slice_times(device=device, dtype=torch.float32)[:K]
-    return 0.5 * torch.arange(1, K + 1, device=device, dtype=torch.float32)
+    return FieldGrid(num_slices=K).slice_times(device=device, dtype=torch.float32)
 
 
 def _check_times(times, K: int, device) -> torch.Tensor:
@@ -356,7 +358,7 @@ def refine_trajectories(
             (e.g. ``GaussianRiskField``); pose ``k`` is queried at slice ``k``.
         config: the refinement constants; default ``RefineConfig()``.
         times: ``(K,)`` pose times in seconds for the kinematic terms; default the field grid's
-            slice times when it has a grid, else ``0.5 * (k + 1)``.
+            slice times when it has a grid, else those of a ``FieldGrid`` with ``K`` slices.
 
     Returns:
         ``RefineResult``; headings of refined trajectories are wrapped to (-pi, pi].

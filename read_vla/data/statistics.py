@@ -15,10 +15,12 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping
 
 import numpy as np
+import torch
 
-from read_vla.conventions import COMMANDS, NUM_POSES, POSE_DT
+from read_vla.conventions import COMMANDS, NUM_POSES
 from read_vla.data.schema import SCHEMA_VERSION
-from read_vla.field.targets import residual_scales
+from read_vla.field.grid import FieldGrid
+from read_vla.field.targets import constant_velocity_rollout, residual_scales
 from read_vla.statistics import RESIDUAL_QUANTILE, STATISTICS_FILE, DatasetStatistics
 
 __all__ = [
@@ -34,11 +36,6 @@ MIN_STD = 1e-2  # metres, radians, m/s or m/s^2: floor of every stored standard 
 
 
 # ---------------------------------------------------------------------------- computing
-def pose_times(num_poses: int = NUM_POSES) -> np.ndarray:
-    """``(K,)`` pose times ``t_k = 0.5 * (k + 1)`` in seconds."""
-    return POSE_DT * (np.arange(num_poses, dtype=np.float64) + 1.0)
-
-
 def _std(values: np.ndarray) -> list:
     return np.maximum(values.std(axis=0), MIN_STD).tolist()
 
@@ -73,7 +70,8 @@ def compute_statistics(
         raise ValueError(
             f"velocities and accelerations must have shape ({len(traj)}, 2), got {vel.shape} and {acc.shape}"
         )
-    offsets = traj[..., :2] - vel[:, None, :] * pose_times()[None, :, None]  # (N, K, 2)
+    rollout = constant_velocity_rollout(torch.from_numpy(vel), FieldGrid().slice_times(dtype=torch.float64))
+    offsets = traj[..., :2] - rollout.numpy()  # (N, K, 2)
     counts = {command: 0 for command in COMMANDS}
     for command in commands:
         counts[command] += 1

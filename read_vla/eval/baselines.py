@@ -10,15 +10,11 @@ from __future__ import annotations
 
 import torch
 
-from read_vla.conventions import NUM_POSES, POSE_DT
+from read_vla.field.grid import FieldGrid
+from read_vla.field.targets import constant_velocity_rollout
 
 # Below this speed (m/s) the direction of travel is unknown and the heading stays 0.
 _MIN_SPEED = 0.1
-
-
-def pose_times(num_poses: int = NUM_POSES, dt: float = POSE_DT) -> torch.Tensor:
-    """``(K,)`` pose times ``dt * (k + 1)`` in seconds."""
-    return dt * (torch.arange(num_poses, dtype=torch.float64) + 1)
 
 
 def _direction(velocity: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -49,9 +45,9 @@ def constant_velocity(velocity: torch.Tensor, acceleration: torch.Tensor | None 
         ``(N, K, 3)`` float64 poses.
     """
     velocity = _check_state("velocity", velocity)
-    times = pose_times()
+    times = FieldGrid().slice_times(dtype=torch.float64)  # (K,) the pose times
     _, _, heading = _direction(velocity)
-    xy = velocity[:, None, :] * times[None, :, None]  # (N, K, 2)
+    xy = constant_velocity_rollout(velocity, times)  # (N, K, 2)
     return torch.cat([xy, heading[:, None, None].expand(-1, len(times), 1)], dim=-1)
 
 
@@ -70,7 +66,7 @@ def constant_acceleration(velocity: torch.Tensor, acceleration: torch.Tensor) ->
     """
     velocity = _check_state("velocity", velocity)
     acceleration = _check_state("acceleration", acceleration)
-    times = pose_times()[None, :]  # (1, K)
+    times = FieldGrid().slice_times(dtype=torch.float64)[None, :]  # (1, K) the pose times
     speed, direction, heading = _direction(velocity)
     along = (acceleration * direction).sum(dim=-1)  # (N,)
     # A stopped ego that brakes stays put; one that starts (a > 0) moves along x.

@@ -4,7 +4,9 @@ Conventions (``read_vla/conventions.py``): NAVSIM's ego frame, x forward, y left
 ``x in [x_min, x_max)`` and ``y in [y_min, y_max)`` with square cells of ``resolution``
 metres. Rows ``i`` run along x (``height`` of them), columns ``j`` along y (``width``).
 Cell ``(i, j)`` has centre ``(x_min + (i + 0.5) * res, y_min + (j + 0.5) * res)``.
-Slice ``k`` of a field is the time ``slice_dt * (k + 1)``.
+Slice ``k`` of a field is the time ``slice_dt * (k + 1)``: ``slice_times`` is the project's one
+definition of the planning horizon (the pose times of every trajectory are the slice times of
+the default grid, ``conventions.NUM_POSES`` slices every ``conventions.POSE_DT`` seconds).
 """
 
 from __future__ import annotations
@@ -13,6 +15,8 @@ import math
 from dataclasses import dataclass
 
 import torch
+
+from read_vla.conventions import NUM_POSES, POSE_DT
 
 
 def _is_multiple(span: float, step: float) -> bool:
@@ -29,8 +33,8 @@ class FieldGrid:
     y_min: float = -32.0  # right edge along y, inclusive
     y_max: float = 32.0  # left edge along y, exclusive
     resolution: float = 1.0  # side of one square cell in metres
-    num_slices: int = 8  # number of future time slices T
-    slice_dt: float = 0.5  # seconds between slices; slice k is at slice_dt * (k + 1)
+    num_slices: int = NUM_POSES  # number of future time slices T (the trajectory's K poses)
+    slice_dt: float = POSE_DT  # seconds between slices; slice k is at slice_dt * (k + 1)
 
     def __post_init__(self) -> None:
         for name in ("x_min", "x_max", "y_min", "y_max", "resolution", "slice_dt"):

@@ -16,7 +16,7 @@ from dataclasses import dataclass, fields
 import torch
 
 from .gaussian import GaussianRiskField
-from .targets import constant_velocity_rollout
+from .targets import constant_velocity_rollout, kinematic_residuals
 
 
 def _zero_like(values: torch.Tensor) -> torch.Tensor:
@@ -213,8 +213,9 @@ def kinematic_residual_loss(
         raise ValueError("residual_scale must be positive; compute it with read_vla.field.residual_scales")
     traj = trajectory.to(field.dtype)
     times = field.grid.slice_times(device=traj.device, dtype=field.dtype)
-    p_kin = constant_velocity_rollout(velocity.to(field.dtype), times)  # (B, K, 2)
-    residual = torch.linalg.vector_norm(p_kin - traj[..., :2], dim=-1)  # (B, K)
+    velocity = velocity.to(field.dtype)
+    p_kin = constant_velocity_rollout(velocity, times)  # (B, K, 2)
+    residual = kinematic_residuals(traj, velocity, times)  # (B, K), the r_t of residual_scales
     target = (residual / scale).clamp(0.0, 1.0)
     index = torch.arange(K, device=traj.device).expand(B, K)
     risk = field.query(p_kin, index)  # (B, K)

@@ -201,7 +201,7 @@ def residual_scales(
         trajectories: ``(N, K, 3)`` (or ``(N, K, 2)``) expert poses.
         velocities: ``(N, 2)`` ego velocities.
         q: quantile in (0, 1]; the paper uses the 90th percentile.
-        times: ``(K,)`` pose times; default ``0.5 * (k + 1)``.
+        times: ``(K,)`` pose times; default the slice times of a ``FieldGrid`` with ``K`` slices.
         min_scale: floor in metres so a set with no deviation at some slice (e.g. all
             stationary at t=0.5 s) does not divide by zero.
 
@@ -218,9 +218,8 @@ def residual_scales(
         raise ValueError("residual_scales needs at least one trajectory")
     if not 0.0 < q <= 1.0:
         raise ValueError(f"q must lie in (0, 1], got {q}")
-    K = traj.shape[1]
     if times is None:
-        times = 0.5 * (torch.arange(K, dtype=torch.float64) + 1)
+        times = FieldGrid(num_slices=traj.shape[1]).slice_times(dtype=torch.float64)
     else:
         times = _as_tensor(times, "times", dtype=torch.float64)
     residual = kinematic_residuals(traj, vel, times)  # (N, K)

@@ -21,6 +21,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from read_vla.conventions import COMMANDS
+from read_vla.field.targets import constant_velocity_rollout
 from read_vla.statistics import check_statistics, default_statistics
 
 from .precision import Float32LayerNorm, Float32Linear
@@ -39,7 +40,7 @@ class TrajectoryHead(nn.Module):
     Args:
         input_dim: width ``d`` of the query hidden states.
         num_poses: ``K``.
-        pose_times: ``K`` times in seconds of the poses (``t_k = 0.5 (k + 1)``).
+        pose_times: ``K`` times in seconds of the poses (the field grid's ``slice_times``).
         hidden_size: MLP width.
         num_layers: hidden layers of the MLP (at least 1).
         uses_ego_state: join the normalised ego state and command to each query's state.
@@ -120,8 +121,7 @@ class TrajectoryHead(nn.Module):
         """``(B, K, 3)`` what a zero raw output decodes to (mean pose, or rollout + mean offset)."""
         base = self.trajectory_mean.expand(batch_size, -1, -1).clone()
         if self.predict_residual:
-            rollout = velocity.float()[:, None, :] * self.pose_times[None, :, None]  # (B, K, 2) = v t_k
-            base[..., :2] = rollout + self.residual_mean
+            base[..., :2] = constant_velocity_rollout(velocity.float(), self.pose_times) + self.residual_mean
         return base
 
     # ------------------------------------------------------------------ forward

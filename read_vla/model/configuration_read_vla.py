@@ -10,10 +10,11 @@ from __future__ import annotations
 
 import math
 
+import torch
 from huggingface_hub.dataclasses import strict
 from transformers import PretrainedConfig
 
-from read_vla.conventions import NUM_POSES, POSE_DT
+from read_vla.conventions import NUM_POSES
 from read_vla.errors import ConfigError
 from read_vla.field.grid import FieldGrid
 from read_vla.field.losses import FieldLossWeights
@@ -46,8 +47,7 @@ class ReadVLAConfig(PretrainedConfig):
     num_risk_tokens: int = 80  # Nr risk latents, one per cell of the coarse grid
     risk_grid: list[int] | tuple[int, ...] = (10, 8)  # coarse grid (rows along x, columns along y)
     num_queries: int = 6  # M trajectory queries = proposals
-    num_poses: int = NUM_POSES  # K future poses per proposal
-    pose_dt: float = POSE_DT  # seconds between poses; pose k at pose_dt * (k + 1)
+    num_poses: int = NUM_POSES  # K future poses per proposal, at the field grid's K slice times
     # ---- risk field and its decoder
     field_grid: dict | None = None  # FieldGrid fields (extents, resolution, slices); None = NAVSIM grid
     sigma_min: float = 0.25  # smallest Gaussian scale in metres
@@ -119,8 +119,8 @@ class ReadVLAConfig(PretrainedConfig):
 
     @property
     def pose_times(self) -> list[float]:
-        """``[pose_dt * (k + 1) for k < K]``, seconds."""
-        return [self.pose_dt * (k + 1) for k in range(self.num_poses)]
+        """The ``K`` pose times in seconds: the field grid's ``slice_times`` (pose ``k`` at slice ``k``)."""
+        return self.grid.slice_times(dtype=torch.float64).tolist()
 
     # ------------------------------------------------------------------ validation
     def check(self) -> None:
@@ -156,7 +156,6 @@ class ReadVLAConfig(PretrainedConfig):
         for name in ("num_risk_tokens", "num_queries", "num_poses", "head_hidden_size", "head_num_layers"):
             positive_int(name)
         positive_int("lora_rank")
-        number("pose_dt", 0.0, low_open=True)
         number("sigma_min", 0.0, low_open=True)
         number("sigma_max", self.sigma_min)
         number("decoder_initial_weight", 0.0, 1.0, low_open=True)
@@ -209,8 +208,14 @@ class ReadVLAConfig(PretrainedConfig):
             fail("field_grid", f"is not a valid FieldGrid ({error})")
         if grid.num_slices != self.num_poses:
             fail("field_grid", f"must have num_slices == num_poses = {self.num_poses}, got {grid.num_slices}")
-        if abs(grid.slice_dt - self.pose_dt) > 1e-9:
-            fail("field_grid", f"must have slice_dt == pose_dt = {self.pose_dt}, got {grid.slice_dt}")
+        # Configs saved before the pose times became the grid's carry a pose_dt equal to its slice_dt.
+        legacy_dt = getattr(self, "pose_dt", None)
+        if legacy_dt is not None and legacy_dt != grid.slice_dt:
+            fail(
+                "pose_dt",
+                f"is no longer a field: pose k is at field_grid's slice_dt * (k + 1) = {grid.slice_dt} * (k + 1) "
+                f"s; set field_grid={{'slice_dt': {legacy_dt}}} instead of pose_dt={legacy_dt}",
+            )
         channels = tuple(self.decoder_channels)
         if not channels or any(not isinstance(c, int) or c < 1 for c in channels):
             fail("decoder_channels", f"must be a non-empty list of positive integers, got {channels}")

@@ -126,3 +126,26 @@ def test_residual_scales_is_per_slice_quantile():
         residual_scales(trajectories, velocities, q=0.0)
     with pytest.raises(ValueError, match=r"velocities must have shape \(11, 2\)"):
         residual_scales(trajectories, velocities[:3])
+
+
+def test_the_residual_loss_and_the_residual_scales_measure_one_residual():
+    from read_vla.field import GaussianRiskField, kinematic_residual_loss
+
+    grid = FieldGrid()
+    times = grid.slice_times(dtype=torch.float64)
+    assert times.tolist() == [0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0]  # the one horizon
+    velocity = torch.tensor([[4.0, 1.0]])
+    # The expert drifts 0.3 (k + 1) m to the right of v t and keeps its heading (turn weight 1).
+    expert = torch.zeros(1, 8, 3, dtype=torch.float64)
+    expert[0, :, :2] = constant_velocity_rollout(velocity.double(), times)[0]
+    expert[0, :, 1] -= 0.3 * torch.arange(1, 9)
+    scale = residual_scales(expert, velocity, q=1.0)  # one sample: its own residual, with default times
+    torch.testing.assert_close(scale, (0.3 * torch.arange(1, 9)).float())
+    # On an empty field the loss is the mean squared target clamp(r / s): exactly 1 when both
+    # sides compute the same r_t at the same times.
+    shape = (1, *grid.shape)
+    field = GaussianRiskField(grid, torch.zeros(shape), torch.ones(shape), torch.ones(shape))
+    loss = kinematic_residual_loss(field, expert.float(), velocity, scale)
+    torch.testing.assert_close(loss, torch.tensor(1.0))
+    half = kinematic_residual_loss(field, expert.float(), velocity, 2 * scale)
+    torch.testing.assert_close(half, torch.tensor(0.25))

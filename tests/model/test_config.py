@@ -106,3 +106,15 @@ def test_one_config_error_for_the_model_and_the_training_configuration():
     assert ConfigError is shared is training_error
     with pytest.raises(training_error, match="ReadVLAConfig.lora_dropout must lie in"):
         ReadVLAConfig(lora_dropout=1.5)
+
+
+def test_pose_times_are_the_field_grids_slice_times():
+    fine = ReadVLAConfig(field_grid={"slice_dt": 0.25})
+    assert fine.pose_times == [0.25 * (k + 1) for k in range(8)]
+    assert ReadVLAConfig(pose_dt=0.5).pose_times == ReadVLAConfig().pose_times  # configs saved with pose_dt
+    message = (
+        r"^ReadVLAConfig\.pose_dt is no longer a field: pose k is at field_grid's slice_dt \* \(k \+ 1\) = "
+        r"0\.5 \* \(k \+ 1\) s; set field_grid=\{'slice_dt': 0\.25\} instead of pose_dt=0\.25$"
+    )
+    with pytest.raises(ConfigError, match=message):
+        ReadVLAConfig(pose_dt=0.25)

@@ -193,10 +193,12 @@ class _ModelSource:
         from read_vla.planner import Planner
 
         self.select_margin = select_margin
+        self.has_field = None  # known once loaded: False for a model trained with beta_field = 0
         try:
             self.planner = Planner.from_pretrained(checkpoint, device=device, base_model_name_or_path=base)
         except (FileNotFoundError, ValueError, OSError) as error:
             raise CLIError(f"{checkpoint}: {str(error).splitlines()[0]}") from None
+        self.has_field = self.planner.model.config.uses_field
 
     def __call__(self, rows) -> _Chunk:
         import torch
@@ -210,10 +212,8 @@ class _ModelSource:
         batch = {key: value.to(planner.device) for key, value in batch.items()}
         with torch.no_grad():
             output = planner.model(**batch)
-        try:
-            field = planner.model.risk_field(output)
-        except ValueError as error:
-            raise CLIError(f"--model: {error}") from None
+        # beta_field = 0: plans without a field (no risks, no refinement, no field selection)
+        field = planner.model.risk_field(output) if self.has_field else None
         trajectories = output.trajectory.float().cpu().numpy()
         proposals = output.proposals.float().cpu().numpy()
         selected = None
@@ -315,6 +315,9 @@ def field_pass(dataset, source, runs: dict, refine, batch_size: int, progress: b
                 else:
                     plans = chunk.selected if name == SELECTED else chunk.trajectories
                 chunk_plans[name] = plans
+                if chunk.field is None:  # a model without a field: no risks to report
+                    terminal[name][indices] = mean[name][indices] = np.nan
+                    continue
                 risk = _risk(chunk.field, plans)
                 terminal[name][indices], mean[name][indices] = risk[:, -1], risk.mean(axis=1)
             if refine is not None:
@@ -351,8 +354,9 @@ def field_pass(dataset, source, runs: dict, refine, batch_size: int, progress: b
         runs[SELECTED].trajectories = np.concatenate(selected).astype(np.float64)
         runs[SELECTED].plan_seconds = model_seconds
     refined = {}
+    has_field = getattr(source, "has_field", True)
     for name, run in runs.items():
-        run.terminal_risk, run.mean_risk = terminal[name], mean[name]
+        run.terminal_risk, run.mean_risk = (terminal[name], mean[name]) if has_field else (None, None)
         if refine is None:
             continue
         # A refined planner costs its own planning, the refinement, and a rule-based field
@@ -548,6 +552,17 @@ def run_evaluate(args) -> None:
     source = None
     if model is not None:
         source = _ModelSource(model, args.device, args.base, args.field_select)
+        if not source.has_field:
+            needs = [
+                flag
+                for flag, on in (("--refine", args.refine), ("--field-select", args.field_select is not None))
+                if on
+            ]
+            if needs:
+                raise CLIError(
+                    f"{' and '.join(needs)}: {model} was trained with beta_field = 0 and has no risk field; "
+                    "score it without them (or refine on the rule-based field with read-vla refine)"
+                )
         runs = {"model": PlannerRun("model", None), **runs}
         if args.field_select is not None:
             runs = {"model": runs.pop("model"), SELECTED: PlannerRun(SELECTED, None), **runs}
@@ -598,7 +613,9 @@ def run_evaluate(args) -> None:
         report.write_csv(work / "scores.csv")
         _write_plots(report, work / "plots", refine if args.refine else None)
         primary = "model" if model is not None else names[0]
-        if args.num_worst and source is not None:
+        if args.num_worst and source is not None and not getattr(source, "has_field", True):
+            print(f"note: {model} has no risk field (beta_field = 0); no worst-scene pictures drawn")
+        elif args.num_worst and source is not None:
             _draw_worst(report, dataset, source, primary, refine, args.num_worst, work / "plots" / "worst")
         _commit_folder(work, out)
     finally:
@@ -661,6 +678,11 @@ def run_refine(args) -> None:
     scenes = scenes_from_dataset(subset)
     plans = trajectories_by_token(source_file.trajectories, tokens)
     source = _ModelSource(model, args.device, args.base) if model is not None else _RuleBasedSource()
+    if not getattr(source, "has_field", True):
+        raise CLIError(
+            f"--field-model: {model} was trained with beta_field = 0 and has no risk field; "
+            "pass --rule-based-field or a planner trained with a field"
+        )
     runs = {"input": PlannerRun("input", plans)}
     refined, _ = field_pass(subset, source, runs, refine, args.batch_size, progress, desc="refine")
     after = refined["input"]

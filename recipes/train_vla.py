@@ -187,6 +187,8 @@ def make_collator(config: TrainingConfig, model, with_targets: bool, padding_sid
         max_pixels=config.data.max_pixels,
         padding_side=padding_side,
         with_targets=with_targets,
+        # the rule-based control (field_weight_dense > 0) regresses the rule-based field
+        rule_based_target=with_targets and model.config.field_weight_dense > 0,
     )
 
 
@@ -303,12 +305,14 @@ def table_columns(config: TrainingConfig) -> tuple[str, ...]:
 @torch.no_grad()
 def forward_rows(model, rows: list[dict], collator, accelerator, batch_size: int, with_field: bool = False):
     """Plans ``(N, K, 3)`` of ``rows`` and, ``with_field``, the field's grid samples
-    ``(N, T, H, W)``, the risk states ``(N, Nr, d)`` and the collator's masks."""
+    ``(N, T, H, W)`` (None for a model without a field, ``beta_field = 0``), the risk states
+    ``(N, Nr, d)`` and the collator's masks."""
     from read_vla.training.runtime import to_device
 
     planner = accelerator.unwrap_model(model)
-    targets = {"non_drivable", "agent_occupancy", "trajectory"}
+    targets = {"non_drivable", "agent_occupancy", "trajectory", "rule_based_target"}
     keep = set(inspect.signature(planner.forward).parameters) - targets
+    sample_field = with_field and planner.config.uses_field
     plans, values, states, non_drivable, agents = [], [], [], [], []
     was_training = model.training
     model.eval()
@@ -316,15 +320,17 @@ def forward_rows(model, rows: list[dict], collator, accelerator, batch_size: int
         batch = collator(rows[begin : begin + batch_size])
         output = model(**to_device({k: v for k, v in batch.items() if k in keep}, accelerator.device))
         plans.append(output.trajectory.float().cpu().numpy())
-        if with_field:
+        if sample_field:
             values.append(planner.risk_field(output).sample_grid().float().cpu().numpy())
+        if with_field:
             states.append(output.risk_hidden_states.float().cpu().numpy())
             non_drivable.append(batch["non_drivable"].numpy())
             agents.append(batch["agent_occupancy"].numpy())
     model.train(was_training)
     if not with_field:
         return np.concatenate(plans)
-    return tuple(np.concatenate(x) for x in (plans, values, states, non_drivable, agents))
+    values = np.concatenate(values) if sample_field else None
+    return (np.concatenate(plans), values, *(np.concatenate(x) for x in (states, non_drivable, agents)))
 
 
 def run_input_checks(model, dataset, target_collator, accelerator, config: TrainingConfig) -> dict:
@@ -356,7 +362,7 @@ def run_input_checks(model, dataset, target_collator, accelerator, config: Train
         return forward_rows(model, changed, target_collator, accelerator, size)
 
     border = config.eval.field_border
-    return {
+    results = {
         "sensitivity": {
             "model": {
                 **image_sensitivity(plan_with_images, experts, groups, seed=config.seed),
@@ -364,17 +370,18 @@ def run_input_checks(model, dataset, target_collator, accelerator, config: Train
                 "risk_state_spread": state_spread(states),
             }
         },
-        "field": {
+    }
+    if values is not None:  # beta_field = 0: the model has no field to judge
+        results["field"] = {
             "model": field_quality(values, non_drivable, agents, border),
             "scene_blind_reference": scene_blind_reference(non_drivable, agents, border),
-        },
-    }
+        }
+    return results
 
 
 def format_input_checks(results: dict) -> str:
     """The input checks and the split errors as a few readable lines."""
     sensitivity = results["sensitivity"]["model"]
-    field, blind = results["field"]["model"], results["field"]["scene_blind_reference"]
     model, velocity = results["planners"]["model"], results["planners"].get("constant_velocity", {})
     lines = [
         f"image: ADE {sensitivity['ade_own_image']:.3f} m own, {sensitivity['ade_shuffled_image']:.3f} m "
@@ -385,11 +392,16 @@ def format_input_checks(results: dict) -> str:
         f"{velocity.get('command_following', float('nan')):.3f})",
         f"turning scenes: ADE {model.get('ade_turning', float('nan')):.3f} m, constant velocity "
         f"{velocity.get('ade_turning', float('nan')):.3f} m",
+    ]
+    if "field" not in results:
+        return "\n".join([*lines, "field: none (beta_field = 0)"])
+    field, blind = results["field"]["model"], results["field"]["scene_blind_reference"]
+    lines.append(
         f"field AUROC non-drivable {field['auroc_non_drivable']:.3f} (scene-blind "
         f"{blind['auroc_non_drivable']:.3f}), agents {field.get('auroc_agent', float('nan')):.3f} "
         f"(scene-blind {blind.get('auroc_agent', float('nan')):.3f}); across-scene spread "
-        f"{field['relative_spread']:.3f}",
-    ]
+        f"{field['relative_spread']:.3f}"
+    )
     return "\n".join(lines)
 
 

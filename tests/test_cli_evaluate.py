@@ -142,3 +142,54 @@ def test_field_select_scores_the_lowest_risk_eligible_proposal(scene_data, tiny_
     assert "--field-select needs --model" in capsys.readouterr().err
     assert _evaluate(scene_data, tmp_path / "bad", *args, "--field-select", "2") == 2
     assert "--field-select: the margin must lie in [0, 1], got 2.0" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def fieldless_planner(tmp_path_factory):
+    """A planner trained with beta_field = 0: it plans, but has no risk field."""
+    from read_vla.model import ReadVLAForPlanning
+    from read_vla.testing import make_tiny_base
+    from tests.model.conftest import tiny_config
+
+    root = tmp_path_factory.mktemp("fieldless")
+    model = ReadVLAForPlanning.from_base(make_tiny_base(root / "base"), tiny_config(beta_field=0.0))
+    model.save_pretrained(root / "planner")
+    return root / "planner"
+
+
+def test_a_model_without_a_field_is_scored_without_risks(scene_data, fieldless_planner, tmp_path, capsys):
+    out = tmp_path / "eval"
+    args = ["--model", str(fieldless_planner), "--baselines", "constant_velocity", "--limit", "2"]
+    assert _evaluate(scene_data, out, *args) == 0
+    printed = capsys.readouterr().out
+    assert "has no risk field (beta_field = 0); no worst-scene pictures drawn" in printed
+    results = json.loads((out / "eval_results.json").read_text())
+    assert (
+        "terminal_risk" not in results["planners"]["model"] and 0 <= results["planners"]["model"]["pdms"] <= 1
+    )
+    assert not (out / "plots" / "worst").exists()
+    for flag in (["--refine"], ["--field-select", "0.1"]):
+        assert _evaluate(scene_data, tmp_path / "bad", *args, *flag) == 2
+        err = capsys.readouterr().err
+        assert f"{flag[0]}: {fieldless_planner} was trained with beta_field = 0 and has no risk field" in err
+    trajectories = tmp_path / "plans.json"
+    token = _csv(out / "scores.csv")[0]["token"]
+    trajectories.write_text(json.dumps({token: [[1.0 * (k + 1), 0.0, 0.0] for k in range(8)]}))
+    code = main(
+        [
+            "refine",
+            "--trajectories",
+            str(trajectories),
+            "--data",
+            str(scene_data),
+            "--field-model",
+            str(fieldless_planner),
+            "--out",
+            str(tmp_path / "refined.json"),
+            "--quiet",
+        ]
+    )
+    assert code == 2
+    err = capsys.readouterr().err
+    assert f"--field-model: {fieldless_planner} was trained with beta_field = 0 and has no risk field" in err
+    assert not (tmp_path / "refined.json").exists()

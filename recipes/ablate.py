@@ -1,0 +1,769 @@
+"""Run the paper's ablations: every variant trained alike, scored on the same held-out scenes.
+
+    python recipes/ablate.py --suite paper --seeds 3 --out outputs/ablation
+    python recipes/ablate.py --suite paper --seeds 3 --out outputs/ablation --resume      # continue
+    python recipes/ablate.py --suite paper --out outputs/ablation --variant no_field --seed 1  # one run
+    python recipes/ablate.py --suite paper --out outputs/ablation --variant=-agent --seed 0    # names with a dash
+    python recipes/ablate.py --suite paper --seeds 3 --out outputs/ablation --report-only
+    python recipes/ablate.py --suite quick --out /tmp/ablation                          # a smoke test
+
+Every training variant runs ``recipes/train_vla.py`` on the same preset (default: the tiny
+demo) with the same data, steps, batch and seeds; only the variant's settings differ. Seed
+``s`` sets both the data order (``seed``) and the heads' and placeholder rows' initialisation
+(``model.config.init_seed``). Each finished model is then scored by ``read-vla evaluate`` on
+the preset's test split (PDMS and its sub-scores, ADE/FDE, collision and off-road rates), and
+the recipe's own final evaluation adds the input checks (image sensitivity, command
+following, field AUROCs). Inference-time rows (``+refine``, ``+field_select``) reuse the
+``read`` checkpoints.
+
+Writes, under ``--out``:
+
+    runs/<variant>/seed-<s>/     the recipe's output folder (model/, eval_results.json, logs)
+    runs/<variant>/seed-<s>/evaluate/   read-vla evaluate's eval_results.json and scores.csv
+    ablation.json                every metric per variant and seed, means, 95% intervals, and
+                                 the paired differences against ``read``
+    ablation.md                  the same as tables, the paper's rows beside ours
+    ablation.png                 PDMS and collision rate per variant with their intervals
+
+Intervals: with two or more seeds, Student-t intervals over the seeds (for the paired
+differences: over the per-seed differences, same seed, same scenes); with one seed, over the
+scenes (the scene-to-scene spread only, which ignores training noise). A finished
+variant/seed is skipped; an interrupted one resumes from its newest checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import shlex
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+RECIPE = Path(__file__).resolve().parent / "train_vla.py"
+DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "tiny.yaml"
+FIELD_TERMS = ("ndr", "agent", "reg", "gt", "res")
+PAPER_REG = 0.5  # the paper's lambda_r, the value the preset's own sparsity weight stands for
+
+# Metric name -> (where it comes from, label in the tables). "evaluate": read-vla evaluate's
+# row of the planner; "recipe": the recipe's eval_results.json (input checks).
+METRICS = {
+    "pdms": ("evaluate", "PDMS"),
+    "no_at_fault_collisions": ("evaluate", "NC"),
+    "drivable_area_compliance": ("evaluate", "DAC"),
+    "ego_progress": ("evaluate", "EP"),
+    "time_to_collision_within_bound": ("evaluate", "TTC"),
+    "comfort": ("evaluate", "C"),
+    "ade": ("evaluate", "ADE"),
+    "fde": ("evaluate", "FDE"),
+    "collision_rate": ("evaluate", "coll."),
+    "offroad_rate": ("evaluate", "off-road"),
+    "image_ade_ratio": ("recipe", "img ratio"),
+    "command_following": ("recipe", "cmd"),
+    "auroc_non_drivable": ("recipe", "AUROC ndr"),
+    "auroc_agent": ("recipe", "AUROC agent"),
+}
+# Per-scene columns of scores.csv for the paired differences.
+PER_SCENE = {
+    "pdms": "pdms",
+    "no_at_fault_collisions": "no_at_fault_collisions",
+    "drivable_area_compliance": "drivable_area_compliance",
+    "ego_progress": "ego_progress",
+    "time_to_collision_within_bound": "time_to_collision_within_bound",
+    "comfort": "comfort",
+    "ade": "ade",
+    "fde": "fde",
+    "collision_rate": "collision",
+    "offroad_rate": "offroad",
+}
+PAPER_COLUMNS = ("pdms", "no_at_fault_collisions", "drivable_area_compliance", "ego_progress")
+PAPER_COLUMNS += ("time_to_collision_within_bound",)
+
+
+class AblationError(Exception):
+    """A problem with the command line, a run or the output folder; printed as one line."""
+
+
+# ---------------------------------------------------------------------------- variants
+@dataclass(frozen=True)
+class Variant:
+    """One row of the ablation table.
+
+    ``settings(config)`` returns the recipe's ``--set`` items given the preset's resolved
+    model settings (so relative weights can follow the preset). Inference rows have
+    ``base`` (the trained variant whose checkpoints they evaluate) and ``planner`` (the row of
+    ``read-vla evaluate`` to read); ``same_as`` names a variant with identical settings whose
+    runs are reported again instead of retrained.
+    """
+
+    name: str
+    description: str
+    settings: Callable[[dict], list[str]] = lambda model: []
+    paper: dict | None = None  # the paper's row: table, PDMS, NC, DAC, EP, TTC (percent)
+    base: str | None = None
+    planner: str = "model"
+    same_as: str | None = None
+
+    @property
+    def trains(self) -> bool:
+        return self.base is None and self.same_as is None
+
+
+def _paper(table: str, pdms, nc, dac, ep, ttc) -> dict:
+    values = dict(zip(PAPER_COLUMNS, (pdms, nc, dac, ep, ttc)))
+    return {"table": table, **{k: v / 100.0 for k, v in values.items()}}
+
+
+def _without(term: str) -> Callable[[dict], list[str]]:
+    return lambda model: [f"model.config.field_weight_{term}=0.0"]
+
+
+def _lambda_r(value: float) -> Callable[[dict], list[str]]:
+    # The preset's sparsity weight plays the paper's 0.5; the others scale with it.
+    return lambda model: [f"model.config.field_weight_reg={model['field_weight_reg'] * value / PAPER_REG:g}"]
+
+
+def _rule_based_target(model: dict) -> list[str]:
+    # The same decoder regresses the rule-based field's grid values instead of the five
+    # constraints, weighted like the preset's heaviest cell constraint.
+    weight = max(model[f"field_weight_{t}"] for t in ("ndr", "agent"))
+    return [f"model.config.field_weight_{t}=0.0" for t in FIELD_TERMS] + [
+        f"model.config.field_weight_dense={weight:g}"
+    ]
+
+
+READ_PAPER = _paper("Tables 3-5 (READ, full)", 90.02, 98.95, 97.21, 83.75, 96.36)
+VARIANTS = {
+    v.name: v
+    for v in (
+        Variant("read", "all five constraints (the preset as it is)", paper=READ_PAPER),
+        Variant(
+            "no_field",
+            "beta = 0: no field decoder, no field loss",
+            lambda model: ["model.config.beta_field=0.0"],
+            paper=_paper("Table 1 (Drive-JEPA planner without READ)", 89.1, 98.7, 96.7, 83.2, 95.4),
+        ),
+        Variant(
+            "-ndr",
+            "without the non-drivable constraint",
+            _without("ndr"),
+            _paper("Table 3", 89.57, 98.91, 96.95, 83.41, 96.06),
+        ),
+        Variant(
+            "-agent",
+            "without the future-agent constraint",
+            _without("agent"),
+            _paper("Table 3", 89.71, 98.85, 97.25, 83.69, 95.76),
+        ),
+        Variant(
+            "-reg",
+            "without the sparsity prior",
+            _without("reg"),
+            _paper("Table 3", 89.80, 98.95, 97.06, 83.70, 96.17),
+        ),
+        Variant(
+            "-gt",
+            "without the expert-path constraint",
+            _without("gt"),
+            _paper("Table 3", 89.62, 98.95, 96.97, 83.59, 95.92),
+        ),
+        Variant(
+            "-res",
+            "without the kinematic-residual constraint",
+            _without("res"),
+            _paper("Table 3", 89.73, 98.93, 97.07, 83.61, 96.07),
+        ),
+        Variant(
+            "lambda_r=0.1",
+            "sparsity weight at 0.1 / 0.5 of the preset's",
+            _lambda_r(0.1),
+            _paper("Table 4", 89.29, 98.86, 96.72, 83.22, 95.92),
+        ),
+        Variant(
+            "lambda_r=0.5",
+            "the preset's own sparsity weight (the runs of read)",
+            paper=_paper("Table 4", 90.02, 98.95, 97.21, 83.75, 96.36),
+            same_as="read",
+        ),
+        Variant(
+            "lambda_r=1.0",
+            "sparsity weight at 1.0 / 0.5 of the preset's",
+            _lambda_r(1.0),
+            _paper("Table 4", 89.66, 98.88, 97.04, 83.59, 96.00),
+        ),
+        Variant(
+            "rule_based_target",
+            "the decoder regresses the rule-based field instead of the constraints",
+            _rule_based_target,
+            _paper("Table 5 (rule-based field)", 89.49, 98.91, 96.91, 83.56, 95.80),
+        ),
+        Variant(
+            "+refine",
+            "read's plans refined on its own field (read_vla.refine)",
+            base="read",
+            planner="model+refine",
+        ),
+        Variant(
+            "+field_select",
+            "read's lowest-risk proposal among those scored near the best (read_vla.selection)",
+            base="read",
+            planner="model+field_select",
+        ),
+    )
+}
+
+
+@dataclass(frozen=True)
+class Suite:
+    variants: tuple[str, ...]
+    seeds: int  # default seed count
+    settings: tuple[str, ...] = ()  # recipe --set items applied before the user's own
+
+
+SUITES = {
+    "paper": Suite(tuple(VARIANTS), 3),
+    "quick": Suite(("read", "no_field", "+refine", "+field_select"), 1, ("train.max_steps=20",)),
+}
+# Every run: no periodic validation, no PDM in the recipe (read-vla evaluate scores it).
+RUN_SETTINGS = ("eval.every_steps=0", "eval.pdm=false")
+
+
+# ---------------------------------------------------------------------------- statistics
+def mean_interval(values) -> tuple[float, float]:
+    """Mean and the half-width of its 95% Student-t interval (NaN half-width for one value)."""
+    from scipy import stats
+
+    values = np.asarray([v for v in values if v is not None and not math.isnan(v)], dtype=np.float64)
+    if values.size == 0:
+        return float("nan"), float("nan")
+    mean = float(values.mean())
+    if values.size < 2:
+        return mean, float("nan")
+    half = float(stats.t.ppf(0.975, values.size - 1) * values.std(ddof=1) / math.sqrt(values.size))
+    return mean, half
+
+
+# ---------------------------------------------------------------------------- one run
+@dataclass
+class Run:
+    variant: str
+    seed: int
+    folder: Path
+
+    @property
+    def evaluation(self) -> Path:
+        return self.folder / "evaluate"
+
+    @property
+    def record(self) -> Path:
+        return self.folder / "ablation_run.json"
+
+    def finished(self) -> bool:
+        return self.record.is_file() and (self.evaluation / "eval_results.json").is_file()
+
+    def trained(self) -> bool:
+        return (self.folder / "model" / "config.json").is_file() and (
+            self.folder / "eval_results.json"
+        ).is_file()
+
+
+class Ablation:
+    def __init__(self, args: argparse.Namespace) -> None:
+        from read_vla.training.config import load_config
+
+        self.args = args
+        self.out = Path(args.out)
+        self.suite = SUITES[args.suite]
+        self.user_settings = list(args.set)
+        base = [*self.suite.settings, *RUN_SETTINGS, *self.user_settings]
+        try:
+            self.config = load_config(args.config, base)
+        except Exception as error:  # the recipe's own config errors, one line
+            raise AblationError(f"--config/--set: {str(error).splitlines()[0]}") from None
+        self.model_settings = dict(self.config.model.config)
+        defaults = _model_defaults()
+        for name in (*(f"field_weight_{t}" for t in FIELD_TERMS), "field_weight_dense"):
+            self.model_settings.setdefault(name, defaults[name])
+        names = list(self.suite.variants)
+        if args.variant:
+            unknown = [v for v in args.variant if v not in names]
+            if unknown:
+                raise AblationError(
+                    f"--variant {unknown[0]!r} is not in suite {args.suite!r}; it has {', '.join(names)}"
+                )
+            names = args.variant
+        self.variants = [VARIANTS[n] for n in names]
+        seeds = args.seeds if args.seeds is not None else self.suite.seeds
+        self.seeds = [args.seed] if args.seed is not None else list(range(seeds))
+
+    # ------------------------------------------------------------------ runs
+    def run_for(self, variant: Variant, seed: int) -> Run:
+        owner = variant.base or variant.same_as or variant.name
+        return Run(owner, seed, self.out / "runs" / _safe(owner) / f"seed-{seed}")
+
+    def training_runs(self) -> list[Run]:
+        """The (variant, seed) runs the selected rows need, each once, in suite order."""
+        seen, runs = set(), []
+        for variant in self.variants:
+            for seed in self.seeds:
+                run = self.run_for(variant, seed)
+                if (run.variant, seed) not in seen:
+                    seen.add((run.variant, seed))
+                    runs.append(run)
+        return runs
+
+    def settings_for(self, run: Run) -> list[str]:
+        variant = VARIANTS[run.variant]
+        return [
+            *self.suite.settings,
+            *RUN_SETTINGS,
+            *variant.settings(self.model_settings),
+            f"seed={run.seed}",
+            f"model.config.init_seed={run.seed}",
+            *self.user_settings,
+        ]
+
+    def needs(self, run: Run) -> tuple[bool, bool]:
+        """Whether ``run``'s evaluation adds ``--refine`` and ``--field-select``."""
+        planners = {v.planner for v in self.variants if (v.base or v.same_as or v.name) == run.variant}
+        return "model+refine" in planners, "model+field_select" in planners
+
+    def train(self, run: Run, index: int, total: int) -> float:
+        run.folder.mkdir(parents=True, exist_ok=True)
+        command = [
+            *shlex.split(self.args.launcher),
+            str(RECIPE),
+            "--config",
+            str(self.args.config),
+            "--output-dir",
+            str(run.folder),
+            "--resume",
+            "auto",
+        ]
+        for item in self.settings_for(run):
+            command += ["--set", item]
+        log = run.folder / "train.log"
+        print(f"[{index}/{total}] {run.variant} seed {run.seed}: training (log: {log})", flush=True)
+        started = time.perf_counter()
+        with open(log, "a") as file:
+            file.write(f"$ {shlex.join(command)}\n")
+            file.flush()
+            env = {**os.environ, "TQDM_MININTERVAL": "30"}
+            result = subprocess.run(command, stdout=file, stderr=subprocess.STDOUT, env=env)
+        seconds = time.perf_counter() - started
+        if result.returncode != 0:
+            tail = log.read_text().strip().splitlines()[-1:] or ["(no output)"]
+            raise AblationError(
+                f"{run.variant} seed {run.seed}: training exited with status {result.returncode} "
+                f"({tail[0].strip()}); see {log}; rerun with --resume to continue"
+            )
+        if not run.trained():
+            raise AblationError(
+                f"{run.variant} seed {run.seed}: training finished without {run.folder}/model and "
+                f"eval_results.json (is checkpoint.export_final off, or the test split empty?); see {log}"
+            )
+        return seconds
+
+    def evaluate(self, run: Run) -> float:
+        from read_vla.cli import main as read_vla_main
+
+        refine, select = self.needs(run)
+        baselines = "constant_velocity,constant_acceleration" if run.variant == "read" else ""
+        argv = [
+            "evaluate",
+            "--data",
+            str(self.config.data.path),
+            "--split",
+            self.config.data.test_split,
+            "--model",
+            str(run.folder / "model"),
+            "--baselines",
+            baselines,
+            "--num-worst",
+            "0",
+            "--num-proc",
+            str(self.args.num_proc),
+            "--out",
+            str(run.evaluation),
+            "--overwrite",
+            "--quiet",
+        ]
+        if self.config.eval.test_scenes:
+            argv += ["--limit", str(self.config.eval.test_scenes)]
+        if refine:
+            argv += ["--refine"]
+        if select:
+            argv += ["--field-select", str(self.args.select_margin)]
+        started = time.perf_counter()
+        code = read_vla_main(argv)
+        if code != 0:
+            raise AblationError(f"{run.variant} seed {run.seed}: read-vla evaluate failed (status {code})")
+        return time.perf_counter() - started
+
+    def execute(self) -> None:
+        runs = self.training_runs()
+        done = [r for r in runs if r.finished()]
+        started = [r for r in runs if r.folder.exists() and not r.finished()]
+        if (done or started) and not (self.args.resume or self.args.variant):
+            raise AblationError(
+                f"{self.out} already holds {len(done)} finished and {len(started)} unfinished runs of "
+                "this suite; pass --resume to continue them (finished runs are skipped)"
+            )
+        todo = [r for r in runs if not r.finished()]
+        for n, run in enumerate(todo, 1):
+            train_seconds = 0.0 if run.trained() else self.train(run, n, len(todo))
+            print(f"[{n}/{len(todo)}] {run.variant} seed {run.seed}: scoring", flush=True)
+            eval_seconds = self.evaluate(run)
+            previous = _read_json(run.record) or {}
+            record = {
+                "variant": run.variant,
+                "seed": run.seed,
+                "settings": self.settings_for(run),
+                "train_seconds": previous.get("train_seconds", 0.0) + train_seconds,
+                "evaluate_seconds": eval_seconds,
+            }
+            _write_json(run.record, record)
+
+    # ------------------------------------------------------------------ report
+    def collect(self) -> dict:
+        rows, missing = {}, []
+        reference = {}
+        for variant in self.variants:
+            seeds = {}
+            for seed in self.seeds:
+                run = self.run_for(variant, seed)
+                if not run.finished():
+                    missing.append(f"{variant.name} seed {seed}")
+                    continue
+                metrics, per_scene = _run_metrics(run, variant.planner)
+                seeds[seed] = {"metrics": metrics, "per_scene": per_scene}
+            rows[variant.name] = seeds
+            if variant.name == "read":
+                reference = seeds
+        report = {
+            "suite": self.args.suite,
+            "config": str(self.args.config),
+            "settings": [*self.suite.settings, *RUN_SETTINGS, *self.user_settings],
+            "seeds": self.seeds,
+            "interval": "t over seeds" if len(self.seeds) > 1 else "t over scenes (one seed)",
+            "missing": missing,
+            "variants": {},
+        }
+        compute = 0.0
+        for run in self.training_runs():
+            record = _read_json(run.record) or {}
+            compute += record.get("train_seconds", 0.0) + record.get("evaluate_seconds", 0.0)
+        report["compute_seconds"] = compute
+        report["steps"] = self.config.train.max_steps
+        report["batch"] = (
+            self.config.train.per_device_batch_size * self.config.train.gradient_accumulation_steps
+        )
+        for variant in self.variants:
+            seeds = rows[variant.name]
+            entry = {
+                "description": variant.description,
+                "paper": variant.paper,
+                "runs": {str(s): v["metrics"] for s, v in seeds.items()},
+                "mean": {},
+                "ci95": {},
+                "paired": {},
+            }
+            for metric in METRICS:
+                values = [v["metrics"].get(metric) for v in seeds.values()]
+                if len(self.seeds) > 1:
+                    mean, half = mean_interval(values)
+                else:
+                    scene_values = [x for v in seeds.values() for x in v["per_scene"].get(metric, [])]
+                    mean = mean_interval(values)[0]
+                    half = mean_interval(scene_values)[1] if scene_values else float("nan")
+                entry["mean"][metric], entry["ci95"][metric] = mean, half
+            if variant.name != "read" and reference:
+                entry["paired"] = _paired(seeds, reference, len(self.seeds) > 1)
+            report["variants"][variant.name] = entry
+        baselines = _baselines(self.run_for(VARIANTS["read"], self.seeds[0])) if reference else {}
+        report["baselines"] = baselines
+        return report
+
+    def write_report(self) -> dict:
+        report = self.collect()
+        self.out.mkdir(parents=True, exist_ok=True)
+        _write_json(self.out / "ablation.json", report)
+        _write_text(self.out / "ablation.md", format_markdown(report))
+        if any(v["runs"] for v in report["variants"].values()):
+            plot_ablation(report, self.out / "ablation.png")
+        return report
+
+
+def _model_defaults() -> dict:
+    from read_vla.model import ReadVLAConfig
+
+    return ReadVLAConfig().to_dict()
+
+
+def _safe(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_.=" else "_" for c in name).replace("+", "plus_")
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _finite_or_null(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite_or_null(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_null(v) for v in value]
+    return value
+
+
+def _write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _write_json(path: Path, data) -> None:
+    _write_text(Path(path), json.dumps(_finite_or_null(data), indent=2) + "\n")
+
+
+def _run_metrics(run: Run, planner: str) -> tuple[dict, dict]:
+    """A run's metrics for one planner row, and its per-scene values (token order)."""
+    evaluation = _read_json(run.evaluation / "eval_results.json") or {}
+    entry = evaluation.get("planners", {}).get(planner)
+    if entry is None:
+        raise AblationError(
+            f"{run.evaluation}/eval_results.json has no planner {planner!r}; rerun the suite with --resume "
+            "after deleting that folder (it was scored without the row this variant needs)"
+        )
+    recipe = _read_json(run.folder / "eval_results.json") or {}
+    metrics = {}
+    for metric, (source, _) in METRICS.items():
+        if source == "evaluate":
+            metrics[metric] = entry.get(metric)
+    sensitivity = recipe.get("sensitivity", {}).get("model", {})
+    quality = recipe.get("field", {}).get("model", {})
+    metrics["image_ade_ratio"] = sensitivity.get("ade_ratio")
+    metrics["command_following"] = recipe.get("planners", {}).get("model", {}).get("command_following")
+    metrics["auroc_non_drivable"] = quality.get("auroc_non_drivable")
+    metrics["auroc_agent"] = quality.get("auroc_agent")
+    per_scene: dict[str, list[float]] = {m: [] for m in PER_SCENE}
+    tokens = []
+    with open(run.evaluation / "scores.csv", newline="") as file:
+        for row in csv.DictReader(file):
+            if row["planner"] != planner:
+                continue
+            tokens.append(row["token"])
+            for metric, column in PER_SCENE.items():
+                cell = row.get(column, "")
+                per_scene[metric].append(float(cell) if cell not in ("", None) else float("nan"))
+    per_scene["token"] = tokens
+    return metrics, per_scene
+
+
+def _baselines(run: Run) -> dict:
+    evaluation = _read_json(run.evaluation / "eval_results.json") or {}
+    planners = evaluation.get("planners", {})
+    return {
+        name: {m: planners[name].get(m) for m, (source, _) in METRICS.items() if source == "evaluate"}
+        for name in ("constant_velocity", "constant_acceleration", "expert")
+        if name in planners
+    }
+
+
+def _paired(seeds: dict, reference: dict, over_seeds: bool) -> dict:
+    """Per metric: the mean of (variant - read) on the same seeds and scenes, and its interval."""
+    out = {}
+    common = [s for s in seeds if s in reference]
+    for metric in PER_SCENE:
+        per_seed, per_scene = [], []
+        for s in common:
+            mine, theirs = seeds[s]["per_scene"], reference[s]["per_scene"]
+            if mine["token"] != theirs["token"]:
+                raise AblationError(f"seed {s}: the variant and read were scored on different scenes")
+            diff = np.asarray(mine[metric]) - np.asarray(theirs[metric])
+            diff = diff[~np.isnan(diff)]
+            if diff.size:
+                per_seed.append(float(diff.mean()))
+                per_scene.extend(diff.tolist())
+        if not per_seed:
+            continue
+        mean, half = mean_interval(per_seed) if over_seeds else mean_interval(per_scene)
+        out[metric] = {"diff": mean, "ci95": half, "num_seeds": len(per_seed)}
+    return out
+
+
+# ---------------------------------------------------------------------------- tables and plot
+def _cell(mean, half, digits: int = 3) -> str:
+    if mean is None or (isinstance(mean, float) and math.isnan(mean)):
+        return "n/a"
+    if half is None or (isinstance(half, float) and math.isnan(half)):
+        return f"{mean:.{digits}f}"
+    return f"{mean:.{digits}f} ± {half:.{digits}f}"
+
+
+def format_markdown(report: dict) -> str:
+    seeds = report["seeds"]
+    lines = [
+        f"# Ablation: suite {report['suite']}, {len(seeds)} seed(s) {seeds}",
+        "",
+        f"Preset `{report['config']}`, {report['steps']} steps of {report['batch']} scenes, extra settings "
+        f"`{' '.join(report['settings']) or '-'}`. Mean and 95% interval ({report['interval']}). "
+        f"Compute: {report['compute_seconds'] / 60:.1f} min of training and scoring.",
+        "",
+    ]
+    if report["missing"]:
+        lines += [f"Not finished yet: {', '.join(report['missing'])}.", ""]
+    names = list(METRICS)
+    header = "| variant | " + " | ".join(METRICS[m][1] for m in names) + " |"
+    lines += ["## Ours", "", header, "| --- |" + " ---: |" * len(names)]
+    for name, entry in report["variants"].items():
+        cells = [_cell(entry["mean"].get(m), entry["ci95"].get(m)) for m in names]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    for name, values in report.get("baselines", {}).items():
+        cells = [_cell(values.get(m), None) if m in values else "" for m in names]
+        lines.append(f"| {name} (baseline) | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "## Paired against read (same seed, same scenes): variant - read",
+        "",
+        "| variant | " + " | ".join(METRICS[m][1] for m in PER_SCENE) + " |",
+        "| --- |" + " ---: |" * len(PER_SCENE),
+    ]
+    for name, entry in report["variants"].items():
+        if not entry["paired"]:
+            continue
+        cells = []
+        for m in PER_SCENE:
+            pair = entry["paired"].get(m)
+            cells.append("n/a" if pair is None else _cell(pair["diff"], pair["ci95"], 4))
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "## The paper's rows (NAVSIM navtest; Tables 1, 3, 4, 5)",
+        "",
+        "| variant | paper row | " + " | ".join(METRICS[m][1] for m in PAPER_COLUMNS) + " |",
+        "| --- | --- |" + " ---: |" * len(PAPER_COLUMNS),
+    ]
+    for name, entry in report["variants"].items():
+        paper = entry["paper"]
+        if paper:
+            cells = [f"{paper[m]:.4f}" for m in PAPER_COLUMNS]
+            lines.append(f"| {name} | {paper['table']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_ablation(report: dict, out: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [n for n, e in report["variants"].items() if e["runs"]]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 0.45 * len(names) + 1.6), sharey=True)
+    for ax, metric, label in (
+        (axes[0], "pdms", "PDMS (higher is better)"),
+        (axes[1], "collision_rate", "collision rate (lower is better)"),
+    ):
+        means = [report["variants"][n]["mean"].get(metric) for n in names]
+        halves = [report["variants"][n]["ci95"].get(metric) for n in names]
+        means = [np.nan if m is None else m for m in means]
+        halves = [0.0 if h is None or math.isnan(h) else h for h in halves]
+        y = np.arange(len(names))
+        colors = ["tab:blue" if n == "read" else "tab:gray" for n in names]
+        ax.barh(y, means, xerr=halves, color=colors, capsize=3)
+        reference = report["variants"].get("read", {}).get("mean", {}).get(metric)
+        if reference is not None and not math.isnan(reference):
+            ax.axvline(reference, color="tab:blue", linestyle="--", linewidth=1)
+        ax.set_xlabel(label)
+        ax.set_yticks(y, names)
+        high = [min(1.0, m + h) for m, h in zip(means, halves) if not math.isnan(m)]
+        low = [max(0.0, m - h) for m, h in zip(means, halves) if not math.isnan(m)]
+        if high:  # both metrics live in [0, 1]; zoom on the spread of the variants
+            span = max(high) - min(low)
+            ax.set_xlim(max(0.0, min(low) - 0.15 * span - 1e-3), min(1.0, max(high) + 0.15 * span + 1e-3))
+    axes[0].invert_yaxis()  # shared: the suite's order from the top
+    fig.suptitle(f"Ablation ({report['suite']}, {len(report['seeds'])} seed(s), 95% intervals)")
+    fig.tight_layout()
+    tmp = out.with_name(f".{out.stem}.tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    os.replace(tmp, out)
+    return out
+
+
+# ---------------------------------------------------------------------------- command line
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        description=__doc__.splitlines()[0], formatter_class=argparse.RawTextHelpFormatter
+    )
+    parser.add_argument("--suite", choices=sorted(SUITES), default="paper", help="which rows (default paper)")
+    parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="training preset (default: tiny)")
+    parser.add_argument("--out", required=True, help="folder for the runs and the tables")
+    parser.add_argument("--seeds", type=int, default=None, help="seeds 0..N-1 (default: the suite's)")
+    parser.add_argument("--variant", action="append", help="run only this variant (repeat); see --list")
+    parser.add_argument("--seed", type=int, default=None, help="run only this seed")
+    parser.add_argument("--resume", action="store_true", help="continue: skip finished runs, resume the rest")
+    parser.add_argument("--report-only", action="store_true", help="write the tables from finished runs")
+    parser.add_argument("--list", action="store_true", help="print the suite's variants and exit")
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="recipe override for every run"
+    )
+    parser.add_argument(
+        "--launcher",
+        default=shlex.quote(sys.executable),
+        help="command that runs the recipe (default: this Python); e.g. 'accelerate launch "
+        "--config_file recipes/accelerate/multi_gpu.yaml'",
+    )
+    parser.add_argument("--num-proc", type=int, default=2, help="processes of the PDM scorer (default 2)")
+    parser.add_argument(
+        "--select-margin", type=float, default=0.1, help="score-probability margin of +field_select (0.1)"
+    )
+    args = parser.parse_args(argv)
+    for name in ("seeds", "num_proc"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+    if args.seed is not None and args.seed < 0:
+        parser.error(f"--seed must be >= 0, got {args.seed}")
+    if not 0.0 <= args.select_margin <= 1.0:
+        parser.error(f"--select-margin must lie in [0, 1], got {args.select_margin}")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        ablation = Ablation(args)
+        if args.list:
+            for variant in ablation.variants:
+                extra = " ".join(
+                    VARIANTS[ablation.run_for(variant, 0).variant].settings(ablation.model_settings)
+                )
+                print(f"{variant.name:20s} {variant.description}" + (f"  [{extra}]" if extra else ""))
+            return 0
+        if not args.report_only:
+            ablation.execute()
+        report = ablation.write_report()
+    except AblationError as error:
+        print(f"ablate.py: error: {error}", file=sys.stderr)
+        return 2
+    print(format_markdown(report))
+    print(f"wrote {ablation.out}/ablation.md, ablation.json and ablation.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,159 @@
+"""``recipes/ablate.py``: the quick suite end to end, resuming, the variants' settings, intervals."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+import math
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+DEBUG = REPO / "recipes" / "configs" / "debug.yaml"
+TINY = REPO / "recipes" / "configs" / "tiny.yaml"
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location("ablate", REPO / "recipes" / "ablate.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["ablate"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+ablate = _load()
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    """The quick suite on the debug preset (2 steps), once for the module."""
+    from read_vla.data.builders import build_synthetic
+    from read_vla.testing import make_tiny_base
+
+    root = tmp_path_factory.mktemp("ablation")
+    build_synthetic(root / "data", 24, seed=0, progress=False)
+    make_tiny_base(root / "base")
+    argv = [
+        "--suite",
+        "quick",
+        "--config",
+        str(DEBUG),
+        "--out",
+        str(root / "out"),
+        "--set",
+        "train.max_steps=2",
+        "--set",
+        f"data.path={root / 'data'}",
+        "--set",
+        f"model.base={root / 'base'}",
+        "--num-proc",
+        "1",
+    ]
+    old = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    os.environ.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    try:
+        assert ablate.main(argv) == 0
+    finally:
+        for k, v in old.items():
+            os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
+    return root, argv
+
+
+def _csv(path):
+    with open(path, newline="") as file:
+        return list(csv.DictReader(file))
+
+
+@pytest.mark.slow
+def test_quick_suite_trains_scores_and_reports_every_row(quick):
+    root, _ = quick
+    out = root / "out"
+    report = json.loads((out / "ablation.json").read_text())
+    assert list(report["variants"]) == ["read", "no_field", "+refine", "+field_select"]
+    assert report["seeds"] == [0] and report["steps"] == 2 and report["missing"] == []
+    read, no_field = report["variants"]["read"], report["variants"]["no_field"]
+    # no_field trains without a decoder: the recipe reports no field, the model has none
+    recipe = json.loads((out / "runs" / "no_field" / "seed-0" / "eval_results.json").read_text())
+    assert "field" not in recipe and "sensitivity" in recipe
+    assert no_field["runs"]["0"]["auroc_non_drivable"] is None
+    assert 0.0 <= read["runs"]["0"]["auroc_non_drivable"] <= 1.0
+    config = json.loads((out / "runs" / "no_field" / "seed-0" / "model" / "config.json").read_text())
+    assert config["beta_field"] == 0.0
+    record = json.loads((out / "runs" / "no_field" / "seed-0" / "ablation_run.json").read_text())
+    assert "model.config.beta_field=0.0" in record["settings"] and "seed=0" in record["settings"]
+    assert record["train_seconds"] > 0
+    # inference rows reuse read's checkpoint: one evaluation holds all three planners
+    scored = json.loads((out / "runs" / "read" / "seed-0" / "evaluate" / "eval_results.json").read_text())
+    planners = scored["planners"]
+    assert {"model", "model+refine", "model+field_select"} <= set(planners)
+    assert not (out / "runs" / "plus_refine").exists()
+    # the paired difference (from per-scene rows) matches the difference of the two means
+    for variant, planner in (("+refine", "model+refine"), ("+field_select", "model+field_select")):
+        pair = report["variants"][variant]["paired"]["pdms"]
+        assert pair["diff"] == pytest.approx(planners[planner]["pdms"] - planners["model"]["pdms"], abs=1e-5)
+        assert report["variants"][variant]["mean"]["ade"] == pytest.approx(planners[planner]["ade"])
+    rows = _csv(out / "runs" / "no_field" / "seed-0" / "evaluate" / "scores.csv")
+    theirs = {
+        r["token"]: float(r["ade"])
+        for r in _csv(out / "runs" / "read" / "seed-0" / "evaluate" / "scores.csv")
+        if r["planner"] == "model"
+    }
+    expected = np.mean([float(r["ade"]) - theirs[r["token"]] for r in rows if r["planner"] == "model"])
+    assert no_field["paired"]["ade"]["diff"] == pytest.approx(expected, abs=1e-5)
+    text = (out / "ablation.md").read_text()
+    assert "| read |" in text and "| no_field | Table 1" in text and "Paired against read" in text
+    assert (out / "ablation.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_a_second_call_needs_resume_and_then_skips_finished_runs(quick, capsys):
+    root, argv = quick
+    record = root / "out" / "runs" / "read" / "seed-0" / "ablation_run.json"
+    before = record.read_text()
+    capsys.readouterr()
+    assert ablate.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "already holds 2 finished and 0 unfinished runs" in err and "pass --resume" in err
+    assert ablate.main([*argv, "--resume"]) == 0
+    printed = capsys.readouterr().out
+    assert ": training (log:" not in printed and ": scoring" not in printed
+    assert record.read_text() == before
+
+
+def test_variant_settings_follow_the_preset(capsys):
+    assert ablate.main(["--suite", "paper", "--config", str(TINY), "--out", "unused", "--list"]) == 0
+    lines = {line.split()[0]: line for line in capsys.readouterr().out.splitlines()}
+    assert list(lines) == list(ablate.VARIANTS)
+    # the tiny preset's sparsity weight (10) stands for the paper's 0.5
+    assert "[model.config.field_weight_reg=2]" in lines["lambda_r=0.1"]
+    assert "model.config.field_weight_reg=20" in lines["lambda_r=1.0"]
+    assert "model.config.beta_field=0.0" in lines["no_field"]
+    rule = lines["rule_based_target"]
+    assert (
+        all(f"field_weight_{t}=0.0" in rule for t in ablate.FIELD_TERMS) and "field_weight_dense=10" in rule
+    )
+    assert "field_weight_ndr=0.0" in lines["-ndr"] and "field_weight_agent" not in lines["-ndr"]
+
+
+def test_bad_arguments_fail_with_one_line(capsys, tmp_path):
+    assert ablate.main(["--suite", "quick", "--out", str(tmp_path), "--variant=-ndr"]) == 2
+    assert "--variant '-ndr' is not in suite 'quick'; it has read, no_field, +refine, +field_select" in (
+        capsys.readouterr().err
+    )
+    with pytest.raises(SystemExit):
+        ablate.parse_args(["--out", str(tmp_path), "--seeds", "0"])
+    assert "--seeds must be >= 1, got 0" in capsys.readouterr().err
+
+
+def test_intervals_are_student_t():
+    mean, half = ablate.mean_interval([1.0, 2.0, 3.0])
+    assert mean == 2.0 and half == pytest.approx(4.302653 / math.sqrt(3), rel=1e-6)
+    assert ablate.mean_interval([0.5])[1] != ablate.mean_interval([0.5])[1]  # NaN: one value
+    assert ablate.mean_interval([float("nan"), 1.0, 3.0]) == pytest.approx(
+        (2.0, 12.706205 * math.sqrt(2) / math.sqrt(2))
+    )

@@ -138,9 +138,9 @@ def scene_inputs(planner, remap_config=None):
         max_pixels=IMAGE_SIZE[0] * IMAGE_SIZE[1],
         with_targets=False,
     )
-    row = {"image": image, "command": "turn left", "velocity": [5.2, 0.0], "acceleration": [0.3, 0.0]}
+    row = {"image": image, "command": "turn left", "ego_velocity": [5.2, 0.0], "ego_acceleration": [0.3, 0.0]}
     batch = collator([row])
-    messages = build_messages("turn left", 5.2, 0.3, config.num_risk_tokens, config.num_queries)
+    messages = build_messages("turn left", (5.2, 0.0), (0.3, 0.0), config.num_risk_tokens, config.num_queries)
     context = render_prompt(planner.processor, messages)
     context = context[: context.index("<|risk_0|>")]  # the same prompt, answer left to generate
     text = dict(planner.processor(text=[context], images=[collator.resize(image)], return_tensors="pt"))

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import torch
 
-from read_vla.conventions import POSE_DT, normalize_command
+from read_vla.conventions import POSE_DT
 from read_vla.field import GaussianRiskField
 from read_vla.model import ReadVLAForPlanning
 
@@ -145,16 +145,6 @@ def check_device(device) -> torch.device:
     if device.type == "mps" and not torch.backends.mps.is_available():
         raise ValueError(f"device {str(device)!r}: MPS is not available on this machine; use --device cpu")
     return device
-
-
-def _pair(value, name: str) -> tuple[float, float]:
-    """A scalar (forward component) or an ``(x, y)`` pair as two finite floats."""
-    tensor = torch.as_tensor(value, dtype=torch.float64).flatten()
-    if tensor.numel() == 1:
-        tensor = torch.cat([tensor, tensor.new_zeros(1)])
-    if tensor.numel() != 2 or not torch.isfinite(tensor).all():
-        raise ValueError(f"{name} must be a finite number or a finite (x, y) pair, got {value!r}")
-    return float(tensor[0]), float(tensor[1])
 
 
 class Planner:
@@ -292,32 +282,25 @@ class Planner:
                 raise ValueError(f"{name} has {len(values)} entries for {n} images")
         if n == 0:
             return []
-        rows = []
-        for index in range(n):
-            where = f"scene {index}"
-            try:
-                command = normalize_command(commands[index])
-                velocity = _pair(velocities[index], "velocity")
-                acceleration = _pair(accelerations[index], "acceleration")
-            except ValueError as error:
-                raise ValueError(f"{where}: {error}") from None
-            rows.append(
-                {
-                    "image": images[index],
-                    "command": command,
-                    "velocity": velocity,
-                    "acceleration": acceleration,
-                    "instruction": instructions[index],
-                }
-            )
-        batch = self.collator(rows)
+        # The collator checks the command and the ego state (read_vla.data.collator.row_inputs).
+        rows = [
+            {
+                "image": images[index],
+                "command": commands[index],
+                "ego_velocity": velocities[index],
+                "ego_acceleration": accelerations[index],
+                "instruction": instructions[index],
+            }
+            for index in range(n)
+        ]
+        batch, understood = self.collator.collate(rows)
         device = self.device
         batch = {key: value.to(device) for key, value in batch.items()}
         # no_grad rather than inference_mode: the plans' fields stay usable in autograd
         # (refinement, or a user's own optimisation through field.query).
         with torch.no_grad():
             output = self.model(**batch)
-        field_all = self.model.risk_field(output)
+        field_all = self.model.risk_field(output)  # output.field, the decoder's own
         predicted = output.trajectory.float()  # (B, K, 3)
         chosen = self._settle(predicted)
         refined = torch.zeros(n, dtype=torch.bool, device=device)
@@ -345,9 +328,9 @@ class Planner:
                     refined=bool(refined[b]),
                     initial_trajectory=chosen[b].cpu(),
                     times=times.clone(),
-                    command=row["command"],
-                    velocity=row["velocity"],
-                    acceleration=row["acceleration"],
+                    command=understood[b].command,
+                    velocity=understood[b].velocity,
+                    acceleration=understood[b].acceleration,
                     instruction=row["instruction"],
                 )
             )

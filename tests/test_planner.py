@@ -163,12 +163,15 @@ def test_plan_risk_and_its_gradient_match_the_closed_form_field(spread_planner):
 
 
 def test_bad_inputs_name_the_scene_and_the_problem(planner, tmp_path):
-    with pytest.raises(ValueError, match="scene 0: unknown command 'sideways'"):
+    # The collator checks the rows the planner hands it (one check for training and planning).
+    with pytest.raises(ValueError, match="^row 0: unknown command 'sideways'; use one of"):
         planner.plan(random_image(0), "sideways", 3.0)
-    with pytest.raises(
-        ValueError, match=r"scene 0: velocity must be a finite number or a finite \(x, y\) pair"
-    ):
-        planner.plan(random_image(0), "left", float("nan"))
+    message = (
+        r"^row 1: 'ego_velocity' must be a finite number \(the forward component\) or two finite numbers "
+        r"\(x, y\), got nan$"
+    )
+    with pytest.raises(ValueError, match=message):
+        planner.plan_batch([random_image(0), random_image(1)], ["left", "left"], [3.0, float("nan")])
     with pytest.raises(ValueError, match="does not exist"):
         planner.plan(tmp_path / "missing.png", "left", 3.0)
     with pytest.raises(ValueError, match="commands has 1 entries for 2 images"):

@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import io
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from read_vla.conventions import POSE_DT, command_index, normalize_command, risk_tokens, traj_tokens
+from read_vla.conventions import COMMANDS, POSE_DT, normalize_command, risk_tokens, traj_tokens
 from read_vla.data.prompt import DEFAULT_SYSTEM_PROMPT, build_messages, render_prompt
 from read_vla.data.rule_based import rule_based_target
 from read_vla.data.schema import ARRAY_FIELDS, NON_DRIVABLE_SHAPE, NUM_AGENT_SLICES
@@ -56,16 +57,72 @@ def load_image(image, where: str = "image"):
     return image if image.mode == "RGB" else image.convert("RGB")
 
 
-def _pair(row: Mapping, names: tuple[str, ...], where: str) -> np.ndarray:
-    for name in names:
-        if name in row and row[name] is not None:
-            value = np.asarray(row[name], dtype=np.float32)
-            if value.ndim == 0:
-                value = np.array([float(value), 0.0], dtype=np.float32)
-            if value.shape != (2,) or not np.isfinite(value).all():
-                raise ValueError(f"{where}: {name!r} must be two finite numbers (x, y), got {row[name]!r}")
-            return value
-    raise ValueError(f"{where}: missing {' or '.join(repr(n) for n in names)}")
+# ---------------------------------------------------------------------------- a row's inputs
+# The ego state's keys are the scene schema's (read_vla.data.schema); the short names are the
+# agents' velocities and Planner.plan's arguments, never a row's.
+_NOT_ROW_KEYS = {"velocity": "ego_velocity", "acceleration": "ego_acceleration"}
+
+
+@dataclass(frozen=True)
+class RowInputs:
+    """A row's command and ego state, as understood where the row enters the collator."""
+
+    command: str  # canonical, one of read_vla.conventions.COMMANDS
+    velocity: tuple[float, float]  # (vx, vy) m/s in the ego frame
+    acceleration: tuple[float, float]  # (ax, ay) m/s^2 in the ego frame
+
+    @property
+    def command_index(self) -> int:
+        """Index in NAVSIM's one-hot order (left, straight, right, unknown)."""
+        return COMMANDS.index(self.command)
+
+
+def _ego_pair(row: Mapping, key: str, where: str) -> tuple[float, float]:
+    value = row.get(key)
+    if value is None:
+        raise ValueError(f"{where}: missing {key!r}")
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        array = np.empty(0)
+    if array.ndim == 0:
+        array = np.array([float(array), 0.0])  # a forward speed (or acceleration)
+    if array.shape != (2,) or not np.isfinite(array.astype(np.float32)).all():
+        raise ValueError(
+            f"{where}: {key!r} must be a finite number (the forward component) or two finite numbers "
+            f"(x, y), got {value!r}"
+        )
+    return float(array[0]), float(array[1])
+
+
+def row_inputs(row: Mapping, where: str = "row") -> RowInputs:
+    """Check a row's ``command``, ``ego_velocity`` and ``ego_acceleration``: the one place they are checked.
+
+    Every row the model sees passes here (training rows, evaluation rows, the Planner's
+    inference rows), so the prompt and the model never re-check them. The keys are the scene
+    schema's; a number stands for a forward component ``(v, 0)``; the command may be a
+    synonym (``read_vla.conventions.normalize_command``).
+
+    Raises:
+        ValueError: naming ``where`` and the key: a missing or unknown command, a missing or
+            non-finite ego state, or a row that spells the ego state ``velocity`` /
+            ``acceleration``.
+    """
+    for wrong, right in _NOT_ROW_KEYS.items():
+        if wrong in row:
+            raise ValueError(
+                f"{where}: rows carry the ego state as {right!r} (the scene schema's key), not {wrong!r}; "
+                f"rename {wrong!r} to {right!r}"
+            )
+    if row.get("command") is None:
+        raise ValueError(f"{where}: missing 'command'")
+    try:
+        command = normalize_command(row["command"])
+    except ValueError as error:
+        raise ValueError(f"{where}: {error}") from None
+    return RowInputs(
+        command, _ego_pair(row, "ego_velocity", where), _ego_pair(row, "ego_acceleration", where)
+    )
 
 
 class ReadVLACollator:
@@ -119,7 +176,9 @@ class ReadVLACollator:
         self.with_targets = with_targets
         self.system_prompt = system_prompt
         self.rule_based_target = rule_based_target
-        build_messages("go straight", 0.0, 0.0, num_risk_tokens, num_queries)  # validates the counts
+        build_messages(
+            "go straight", (0.0, 0.0), (0.0, 0.0), num_risk_tokens, num_queries
+        )  # checks the counts
         if padding_side not in ("left", "right"):
             raise ValueError(f"padding_side must be 'left' or 'right', got {padding_side!r}")
         image_processor = processor.image_processor
@@ -191,19 +250,18 @@ class ReadVLACollator:
 
     def prompt_text(self, row: Mapping, where: str = "row") -> str:
         """The rendered chat prompt of one row (image placeholder not yet expanded)."""
-        velocity = _pair(row, ("ego_velocity", "velocity"), where)
-        acceleration = _pair(row, ("ego_acceleration", "acceleration"), where)
-        return self._text(row, velocity, acceleration, where)
+        return self._text(row, row_inputs(row, where), where)
 
-    def _text(self, row: Mapping, velocity: np.ndarray, acceleration: np.ndarray, where: str) -> str:
+    def _text(self, row: Mapping, inputs: RowInputs, where: str) -> str:
         for name in ("instruction", "prompt"):
             text = row.get(name)
             if text and any(token in text for token in self._special_tokens):
                 raise ValueError(f"{where}: {name!r} contains a special token of the tokenizer; remove it")
         messages = build_messages(
-            command=row["command"],
-            velocity=velocity,
-            acceleration=acceleration,
+            command=inputs.command,
+            # float32, the values the model reads as numbers
+            velocity=np.asarray(inputs.velocity, dtype=np.float32),
+            acceleration=np.asarray(inputs.acceleration, dtype=np.float32),
             num_risk_tokens=self.num_risk_tokens,
             num_queries=self.num_queries,
             instruction=row.get("instruction") or None,
@@ -253,23 +311,21 @@ class ReadVLACollator:
 
     # ------------------------------------------------------------------ batch
     def __call__(self, rows: Sequence[Mapping]) -> dict[str, torch.Tensor]:
+        return self.collate(rows)[0]
+
+    def collate(self, rows: Sequence[Mapping]) -> tuple[dict[str, torch.Tensor], list[RowInputs]]:
+        """The batch of ``rows`` and each row's inputs as understood (``row_inputs``)."""
         if isinstance(rows, Mapping) or not len(rows):
             raise ValueError("the collator takes a non-empty list of rows")
-        texts, images, velocity, acceleration, commands = [], [], [], [], []
+        texts, images, inputs = [], [], []
         for index, row in enumerate(rows):
             if not isinstance(row, Mapping):
                 raise ValueError(f"row {index}: expected a dict, got {type(row).__name__}")
             where = f"row {index}" + (f" (token {row['token']!r})" if row.get("token") else "")
-            for name in ("image", "command"):
-                if row.get(name) is None:
-                    raise ValueError(f"{where}: missing {name!r}")
-            try:
-                commands.append(command_index(normalize_command(row["command"])))
-            except ValueError as error:
-                raise ValueError(f"{where}: {error}") from None
-            velocity.append(_pair(row, ("ego_velocity", "velocity"), where))
-            acceleration.append(_pair(row, ("ego_acceleration", "acceleration"), where))
-            texts.append(self._text(row, velocity[-1], acceleration[-1], where))
+            if row.get("image") is None:
+                raise ValueError(f"{where}: missing 'image'")
+            inputs.append(row_inputs(row, where))
+            texts.append(self._text(row, inputs[-1], where))
             images.append(self.resize(load_image(row["image"], where)))
         batch = dict(
             self.processor(
@@ -282,12 +338,12 @@ class ReadVLACollator:
             )
         )
         self._check_tokens(batch)
-        batch["velocity"] = torch.from_numpy(np.stack(velocity))
-        batch["acceleration"] = torch.from_numpy(np.stack(acceleration))
-        batch["command_index"] = torch.tensor(commands, dtype=torch.long)
+        batch["velocity"] = torch.tensor([i.velocity for i in inputs], dtype=torch.float32)  # (B, 2)
+        batch["acceleration"] = torch.tensor([i.acceleration for i in inputs], dtype=torch.float32)  # (B, 2)
+        batch["command_index"] = torch.tensor([i.command_index for i in inputs], dtype=torch.long)  # (B,)
         if self.with_targets:
             batch.update(self._targets(rows))
-        return batch
+        return batch, inputs
 
     def _targets(self, rows: Sequence[Mapping]) -> dict[str, torch.Tensor]:
         trajectories, non_drivable, occupancy = [], [], []

@@ -9,32 +9,19 @@ model sees exactly the same text at inference as in training::
 
 The assistant turn holds only the placeholder tokens and is not closed: the sequence ends
 at the last trajectory query, whose hidden state is read after one forward pass.
+
+These functions format; they do not check. The command and the ego state reach them checked
+and canonical from ``read_vla.data.collator.row_inputs``, where every row enters.
 """
 
 from __future__ import annotations
 
-import numpy as np
-
-from read_vla.conventions import normalize_command, placeholder_tokens
+from read_vla.conventions import placeholder_tokens
 
 DEFAULT_SYSTEM_PROMPT = (
     "You are a driving planner. From the front camera image, the navigation command and the ego "
     "state, assess the risk around the ego vehicle and plan its trajectory for the next 4 seconds."
 )
-
-
-def _vector(value, name: str) -> tuple[float, float]:
-    try:
-        array = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number or an (x, y) pair, got {value!r}") from None
-    if array.ndim == 0:
-        array = np.array([float(array), 0.0])
-    if array.shape != (2,):
-        raise ValueError(f"{name} must be a number or an (x, y) pair, got shape {array.shape}")
-    if not np.isfinite(array).all():
-        raise ValueError(f"{name} must be finite, got {array.tolist()}")
-    return float(array[0]), float(array[1])
 
 
 def _fixed(value: float) -> str:
@@ -47,31 +34,29 @@ def format_ego_state(velocity, acceleration) -> str:
     """The ego-state sentence, e.g. ``"Ego: 5.2 m/s, accel 0.3 m/s^2."``.
 
     Args:
-        velocity: ``(vx, vy)`` in m/s (ego frame) or a scalar forward speed.
-        acceleration: ``(ax, ay)`` in m/s^2 or a scalar forward acceleration.
+        velocity: ``(vx, vy)`` in m/s (ego frame).
+        acceleration: ``(ax, ay)`` in m/s^2.
 
     Returns:
         The sentence with the longitudinal components ``vx`` and ``ax`` (signed: braking reads
         as a negative acceleration). The lateral parts reach the model as numbers, not text.
     """
-    vx, _ = _vector(velocity, "velocity")
-    ax, _ = _vector(acceleration, "acceleration")
-    return f"Ego: {_fixed(vx)} m/s, accel {_fixed(ax)} m/s^2."
+    return f"Ego: {_fixed(float(velocity[0]))} m/s, accel {_fixed(float(acceleration[0]))} m/s^2."
 
 
 def format_user_text(command: str, velocity, acceleration, instruction: str | None = None) -> str:
     """The text of the user turn: command, ego state, then the optional free-text instruction.
 
     Args:
-        command: a navigation command or a synonym (``read_vla.conventions.normalize_command``).
-        velocity: ``(vx, vy)`` m/s or a scalar speed.
-        acceleration: ``(ax, ay)`` m/s^2 or a scalar.
+        command: a canonical navigation command (``read_vla.conventions.COMMANDS``).
+        velocity: ``(vx, vy)`` m/s.
+        acceleration: ``(ax, ay)`` m/s^2.
         instruction: extra free text appended after the ego state; empty or ``None`` for none.
 
     Returns:
         e.g. ``"Command: turn left. Ego: 5.2 m/s, accel 0.3 m/s^2. Yield to the cyclist."``.
     """
-    text = f"Command: {normalize_command(command)}. {format_ego_state(velocity, acceleration)}"
+    text = f"Command: {command}. {format_ego_state(velocity, acceleration)}"
     if instruction is not None and not isinstance(instruction, str):
         raise ValueError(f"instruction must be a string, got {type(instruction).__name__}")
     if instruction and instruction.strip():
@@ -110,7 +95,6 @@ def build_messages(
     if prompt is not None and not isinstance(prompt, str):
         raise ValueError(f"prompt must be a string, got {type(prompt).__name__}")
     if prompt and prompt.strip():
-        normalize_command(command)  # the command still feeds the targets; reject a bad one here too
         user_text = prompt.strip()
     else:
         user_text = format_user_text(command, velocity, acceleration, instruction)

@@ -47,9 +47,12 @@ class ReadVLAOutput(ModelOutput):
         trajectory: ``(B, K, 3)`` the best-scored proposal.
         best_index: ``(B,)`` its index.
         field_weight, field_sigma_x, field_sigma_y: ``(B, T, H, W)`` float32 field parameters;
-            None when ``beta_field = 0`` (the decoder is skipped).
+            None when ``beta_field = 0`` (the decoder is skipped). Plain tensors, for whatever
+            moves or gathers outputs as tensors; ``field`` holds the same ones.
         risk_hidden_states: ``(B, Nr, d)`` ``H_r``.
         query_hidden_states: ``(B, M, d)`` ``H_a``.
+        field: the decoded ``GaussianRiskField`` (batch ``B``), queryable anywhere; None when
+            ``beta_field = 0``.
     """
 
     loss: torch.Tensor | None = None
@@ -63,6 +66,7 @@ class ReadVLAOutput(ModelOutput):
     field_sigma_y: torch.Tensor | None = None
     risk_hidden_states: torch.Tensor | None = None
     query_hidden_states: torch.Tensor | None = None
+    field: GaussianRiskField | None = None
 
 
 class ReadVLAForPlanning(PreTrainedModel):
@@ -281,21 +285,13 @@ class ReadVLAForPlanning(PreTrainedModel):
         return backbone_lib.vision_language_model(self.backbone)
 
     def risk_field(self, output: ReadVLAOutput) -> GaussianRiskField:
-        """The queryable ``GaussianRiskField`` of a forward output."""
-        if output.field_weight is None:
+        """The queryable ``GaussianRiskField`` of a forward output (``output.field``)."""
+        if output.field is None:
             raise ValueError(
                 "this planner was trained with beta_field = 0 and decodes no risk field; "
                 "refine on the rule-based field instead (read_vla.field.rule_based_field)"
             )
-        return GaussianRiskField(
-            self.config.grid,
-            output.field_weight,
-            output.field_sigma_x,
-            output.field_sigma_y,
-            self.config.sigma_min,
-            self.config.sigma_max,
-            validate=False,
-        )
+        return output.field
 
     def trainable_parameter_counts(self) -> dict[str, int]:
         """Trainable parameters by part: ``lora``, ``token_rows``, ``backbone`` (other weights), heads."""
@@ -433,6 +429,7 @@ class ReadVLAForPlanning(PreTrainedModel):
             field_sigma_y=None if field is None else field.sigma_y,
             risk_hidden_states=risk_states,
             query_hidden_states=query_states,
+            field=field,
         )
 
     def _loss(

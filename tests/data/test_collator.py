@@ -8,7 +8,7 @@ import torch
 from PIL import Image
 
 from read_vla.conventions import add_placeholder_tokens
-from read_vla.data.collator import MissingPlaceholderTokensError, ReadVLACollator
+from read_vla.data.collator import MissingPlaceholderTokensError, ReadVLACollator, RowInputs, row_inputs
 from read_vla.testing import make_tiny_processor
 from tests.data.test_records import straight_trajectory
 
@@ -153,11 +153,12 @@ def test_inference_rows_are_plain_dicts(processor):
     row = {
         "image": Image.new("RGB", (256, 128)),
         "command": "left",
-        "velocity": 5.2,
-        "acceleration": [0.3, 0.0],
+        "ego_velocity": 5.2,  # a forward speed
+        "ego_acceleration": [0.3, 0.0],
         "instruction": "Yield to the cyclist.",
     }
-    batch = collate([row])
+    batch, inputs = collate.collate([row])
+    assert inputs == [RowInputs("turn left", (5.2, 0.0), (0.3, 0.0))]
     assert set(batch) == {
         "input_ids", "attention_mask", "mm_token_type_ids", "pixel_values", "image_grid_thw",
         "velocity", "acceleration", "command_index",
@@ -190,7 +191,7 @@ def test_bad_rows_and_settings_give_clear_errors(processor):
         collate([scene(instruction="go <|traj_0|>")])
     with pytest.raises(ValueError, match=r"'trajectory' must be finite of shape \(8, 3\)"):
         collate([scene(trajectory=np.zeros((7, 3)))])
-    with pytest.raises(ValueError, match="'ego_velocity' must be two finite numbers"):
+    with pytest.raises(ValueError, match="'ego_velocity' must be a finite number .* or two finite numbers"):
         collate([scene(ego_velocity=np.array([np.nan, 0.0]))])
     with pytest.raises(ValueError, match="padding_side must be 'left' or 'right'"):
         collator(processor, padding_side="middle")
@@ -239,3 +240,41 @@ def test_rows_read_back_from_a_built_dataset(processor, tmp_path):
     batch = ReadVLACollator(processor, NUM_RISK, NUM_QUERIES)([train[0], train[1]])
     assert batch["agent_occupancy"][0, 3, 16, 32] and batch["agent_occupancy"][0].sum() == 8
     assert batch["non_drivable"][1].sum() == 80 * 54 and not batch["non_drivable"][0].any()
+
+
+def test_the_ego_state_has_one_spelling_the_schemas():
+    from read_vla.data.schema import ARRAY_FIELDS
+
+    assert {"ego_velocity", "ego_acceleration"} <= set(ARRAY_FIELDS)  # the keys rows are checked by
+    for wrong, right in (("velocity", "ego_velocity"), ("acceleration", "ego_acceleration")):
+        row = scene(**{wrong: [5.0, 0.0]})
+        del row[right]
+        with pytest.raises(ValueError) as info:
+            row_inputs(row, "row 3 (token 'x')")
+        assert str(info.value) == (
+            f"row 3 (token 'x'): rows carry the ego state as {right!r} (the scene schema's key), not "
+            f"{wrong!r}; rename {wrong!r} to {right!r}"
+        )
+    # Given both spellings, the row is refused too: 'velocity' would otherwise be silently ignored.
+    with pytest.raises(ValueError, match="not 'velocity'"):
+        row_inputs(scene(velocity=[9.0, 0.0]))
+    row = scene()
+    del row["ego_acceleration"]
+    with pytest.raises(ValueError, match=r"^row: missing 'ego_acceleration'$"):
+        row_inputs(row)
+
+
+def test_row_inputs_are_what_the_batch_and_the_prompt_carry(processor):
+    rows = [
+        scene(command="Right", ego_velocity=[7.25, -0.5], ego_acceleration=-1.25),
+        scene(command="straight"),
+    ]
+    batch, inputs = collator(processor).collate(rows)
+    assert inputs[0] == RowInputs("turn right", (7.25, -0.5), (-1.25, 0.0))
+    assert inputs[1].command == "go straight" and inputs[1].command_index == 1
+    assert batch["command_index"].tolist() == [2, 1]
+    torch.testing.assert_close(batch["velocity"], torch.tensor([[7.25, -0.5], [5.2, 0.1]]))
+    torch.testing.assert_close(batch["acceleration"], torch.tensor([[-1.25, 0.0], [0.3, 0.0]]))
+    text = processor.tokenizer.decode(batch["input_ids"][0])
+    assert "Command: turn right. Ego: 7.2 m/s, accel -1.2 m/s^2." in text  # the checked, canonical inputs
+    assert collator(processor).prompt_text(rows[0]).count("Command: turn right. Ego: 7.2 m/s") == 1

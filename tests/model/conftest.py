@@ -73,8 +73,8 @@ def make_batch(
             {
                 "image": random_image(image_seed * 100 + b),
                 "command": commands[(seed + b) % len(commands)],
-                "velocity": [float(rng.uniform(2.0, 10.0)), 0.0],
-                "acceleration": [float(rng.uniform(-1.0, 1.0)), 0.0],
+                "ego_velocity": [float(rng.uniform(2.0, 10.0)), 0.0],
+                "ego_acceleration": [float(rng.uniform(-1.0, 1.0)), 0.0],
                 "instruction": "Yield to pedestrians crossing the road." if b % 2 else None,
             }
         )

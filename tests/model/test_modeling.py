@@ -313,3 +313,18 @@ def test_the_residual_term_uses_the_models_own_residual_scale(tiny_base):
     torch.testing.assert_close(out.loss_dict["res"], expected)
     # The scale matters here: the identity scale gives another value.
     assert not torch.isclose(out.loss_dict["res"], kinematic_residual_loss(*args, torch.ones(8), turn))
+
+
+def test_the_output_carries_the_decoders_field(tiny_base):
+    model = ReadVLAForPlanning.from_base(tiny_base, small_config()).eval()
+    batch = make_batch(model.processor, model.config, batch_size=2, targets=False)
+    with torch.no_grad():
+        out = model(**batch)
+        decoded = model.field_decoder(out.risk_hidden_states)
+    assert model.risk_field(out) is out.field
+    assert out.field.weight is out.field_weight and out.field.sigma_y is out.field_sigma_y
+    # sigma_x and sigma_y are the decoder's own channels, not one copied into the other.
+    assert not torch.equal(out.field.sigma_x, out.field.sigma_y)
+    for name in ("weight", "sigma_x", "sigma_y"):
+        assert torch.equal(getattr(out.field, name), getattr(decoded, name)), name
+    torch.testing.assert_close(out.field.sample_grid(), decoded.sample_grid())

@@ -141,9 +141,7 @@ def main() -> None:
         train, statistics = load_scenes(tmp / "data", "train")
         base = make_tiny_base(tmp / "tiny_base")
         model = tiny_planner(base, preset, statistics)
-        collator = ReadVLACollator(
-            model.processor, model.config.num_risk_tokens, model.config.num_queries
-        )
+        collator = ReadVLACollator(model.processor, model.config.num_risk_tokens, model.config.num_queries)
         image = train[0]["image"]
         loader = make_loader(train, collator, batch_size, args.workers)
         collation = collated_per_second(loader, args.batches, batch_size)

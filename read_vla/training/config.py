@@ -80,9 +80,7 @@ class ModelConfig:
     """The backbone to start from and the READ model's settings."""
 
     base: str = "Qwen/Qwen3-VL-2B-Instruct"  # local Qwen3-VL directory or hub name of the backbone
-    build_tiny_base: bool = (
-        False  # when `base` is a missing local path, write a tiny random one (debug, tiny)
-    )
+    build_tiny_base: bool = False  # when `base` is a missing local path, write a tiny random one there
     config: dict = field(default_factory=dict)  # ReadVLAConfig fields (checked against it)
 
     def __post_init__(self) -> None:

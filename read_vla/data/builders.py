@@ -163,17 +163,17 @@ def _write_metadata(result: Path, statistics: DatasetStatistics, build_info: dic
     (result / BUILD_FILE).write_text(json.dumps(build_info, indent=2) + "\n")
 
 
-def worker_context():
+def worker_context(preload: str = __name__):
     """The ``multiprocessing`` context of the builders' workers: forkserver, or spawn where it is missing.
 
     Never fork: the builders run inside processes that have loaded torch (the training
     recipe builds its data in-process, tests run under pytest), and a forked child inherits
-    their threads' locks half-held. Workers start from a fresh interpreter with this module
-    preloaded (forkserver), so nothing but the task travels.
+    their threads' locks half-held. Workers start from a fresh interpreter with the module
+    ``preload`` imported once (forkserver), so nothing but the task travels.
     """
     if "forkserver" in multiprocessing.get_all_start_methods():
         context = multiprocessing.get_context("forkserver")
-        context.set_forkserver_preload([__name__])
+        context.set_forkserver_preload([preload])
         return context
     return multiprocessing.get_context("spawn")
 

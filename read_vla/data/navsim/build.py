@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import gc
 import json
-import multiprocessing
 import os
 import shutil
 from collections import Counter
@@ -36,6 +35,7 @@ from read_vla.data.builders import (
     _write_metadata,
     _write_rejects,
     hashed_split,
+    worker_context,
 )
 from read_vla.data.records import SPLITS
 from read_vla.data.schema import SCHEMA_VERSION, encode_row, scene_features
@@ -186,12 +186,8 @@ def _log_failed(summary: dict, error: NavsimDataError, settings: dict, parts: Pa
 
 
 def _pool(num_proc: int, settings: dict):
-    """Worker processes started fresh (forkserver, or spawn where it is missing): no forked map caches or locks."""
-    if "forkserver" in multiprocessing.get_all_start_methods():
-        context = multiprocessing.get_context("forkserver")
-        context.set_forkserver_preload(["read_vla.data.navsim.rows"])  # imported once, not once per worker
-    else:
-        context = multiprocessing.get_context("spawn")
+    """Worker processes started fresh (``worker_context``): no forked map caches or locks."""
+    context = worker_context("read_vla.data.navsim.rows")  # imported once, not once per worker
     return context.Pool(num_proc, initializer=_init_worker, initargs=(settings,))
 
 

@@ -1,8 +1,23 @@
-"""The rule-based (hand-designed) risk field: the analytic control of the paper's Table 5.
+"""A rule-based (hand-designed) risk field: our stand-in for the dense control of Table 5.
 
-Classical driving-safety fields (and FlowDrive's risk potential, which the paper's
-"rule-based field" row uses as a dense target) prescribe risk with fixed kernels. This
-module builds one such field from the same inputs the learned field is supervised with:
+The paper's "rule-based field" row supervises the decoder densely with FlowDrive's analytic
+field (Jiang et al., 2025): a risk potential around agents plus a lane-attraction field that
+pulls towards lane centrelines, used there as a structured BEV prior. FlowDrive's code is not
+released, so this module does not reproduce it. It builds a classical driving-safety field in
+the same spirit (fixed kernels, hand-picked amplitudes and decays) from exactly the inputs the
+learned field is supervised with, and differs from FlowDrive's as follows:
+
+* no lane attraction: the schema carries no lane centrelines for every row (the synthetic
+  world and records have drivable polygons, NAVSIM rows a rasterised map), so the static
+  term is a repulsion from non-drivable cells instead of an attraction to lanes;
+* one agent kernel for every class (an anisotropic Gaussian stretched and shifted with the
+  agent's speed), not class-specific potentials;
+* sources combine as independent hazards (below), which keeps the value in ``[0, 1]`` like
+  the learned field, rather than summed potentials.
+
+``recipes/ablate.py``'s ``rule_based_target`` variant regresses these grid values
+(``rule_based_values``) with the same decoder (``ReadVLAConfig.field_weight_dense``); the
+README calls it a rule-based control, not FlowDrive's. The field:
 
 * **Agents.** Each valid agent box ``(x, y, heading, length, width)`` at slice ``k`` emits an
   anisotropic Gaussian repulsion in its own frame (``a`` along the heading, ``c`` across)::

@@ -310,10 +310,11 @@ class Ablation:
         return Run(owner, seed, self.out / "runs" / _safe(owner) / f"seed-{seed}")
 
     def training_runs(self) -> list[Run]:
-        """The (variant, seed) runs the selected rows need, each once, in suite order."""
+        """The (variant, seed) runs the selected rows need, each once: every variant of the
+        first seed in suite order, then the next seed (a whole table comes early)."""
         seen, runs = set(), []
-        for variant in self.variants:
-            for seed in self.seeds:
+        for seed in self.seeds:
+            for variant in self.variants:
                 run = self.run_for(variant, seed)
                 if (run.variant, seed) not in seen:
                     seen.add((run.variant, seed))
@@ -490,7 +491,20 @@ class Ablation:
             report["variants"][variant.name] = entry
         baselines = _baselines(self.run_for(VARIANTS["read"], self.seeds[0])) if reference else {}
         report["baselines"] = baselines
+        report["world"] = self.world()
         return report
+
+    def world(self) -> dict | None:
+        """How often the test scenes put a hazard within 2 m of the constant-velocity path."""
+        from read_vla.data.io import load_scenes
+        from read_vla.eval import scenes_from_dataset
+        from read_vla.eval.hazards import hazard_exposure
+
+        try:
+            dataset, _ = load_scenes(self.config.data.path, self.config.data.test_split)
+        except (KeyError, FileNotFoundError, NotADirectoryError, ValueError):
+            return None  # no data yet: nothing has run
+        return hazard_exposure(scenes_from_dataset(dataset, self.config.eval.test_scenes))
 
     def write_report(self) -> dict:
         report = self.collect()
@@ -626,6 +640,14 @@ def format_markdown(report: dict) -> str:
     ]
     if report["missing"]:
         lines += [f"Not finished yet: {', '.join(report['missing'])}.", ""]
+    world = report.get("world")
+    if world:
+        lines += [
+            f"The test scenes ({world['num_scenes']}): within {world['distance']:g} m of the "
+            f"constant-velocity path, {100 * world['agent']:.0f}% have an agent, {100 * world['edge']:.0f}% "
+            f"a road edge, {100 * world['either']:.0f}% either (read_vla.eval.hazards).",
+            "",
+        ]
     names = list(METRICS)
     header = "| variant | " + " | ".join(METRICS[m][1] for m in names) + " |"
     lines += ["## Ours", "", header, "| --- |" + " ---: |" * len(names)]

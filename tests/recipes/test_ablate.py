@@ -105,7 +105,10 @@ def test_quick_suite_trains_scores_and_reports_every_row(quick):
     }
     expected = np.mean([float(r["ade"]) - theirs[r["token"]] for r in rows if r["planner"] == "model"])
     assert no_field["paired"]["ade"]["diff"] == pytest.approx(expected, abs=1e-5)
+    world = report["world"]
+    assert world["num_scenes"] == 2 and world["distance"] == 2.0 and 0.0 <= world["either"] <= 1.0
     text = (out / "ablation.md").read_text()
+    assert "of the constant-velocity path" in text
     assert "| read |" in text and "| no_field | Table 1" in text and "Paired against read" in text
     assert (out / "ablation.png").stat().st_size > 0
 

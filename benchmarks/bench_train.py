@@ -7,10 +7,12 @@
    the preset's batch, beside how fast one process collates batches for it.
 2. Field on vs off, forward + backward of one small batch, on the tiny model and on the
    real Qwen3-VL-2B architecture (``--shape``, random weights, LoRA as the 2B preset):
-   - ``field on``: the planner's loss with beta = 1 (field decoder + the five constraints);
-   - ``beta = 0``: the same forward with the field weighted 0 (the matched control as it runs);
-   - ``no field``: backbone + trajectory head + planning losses only, no field decoder
-     and no field losses: the floor that the field's cost is measured against;
+   - ``field on``: the planner's loss with the preset's beta (field decoder + constraints):
+     the ``read`` variant of ``recipes/ablate.py``;
+   - ``beta = 0``: the same model with ``beta_field = 0``, which skips the decoder and the
+     field losses: the ``no_field`` control as it runs;
+   - ``no field``: backbone + trajectory head + planning losses written out by hand, no
+     field decoder and no field losses: the floor that the field's cost is measured against;
    - ``field part``: the field decoder and the five constraints alone, forward + backward
      from the risk hidden states. Its ratio to ``no field`` is the field's added cost,
      measured without the run-to-run noise of two whole backbone passes.
@@ -74,12 +76,10 @@ def tiny_planner(config_overrides: dict, base: Path, statistics):
     return ReadVLAForPlanning.from_base(str(base), config, statistics=stats_dict)
 
 
-def collator_for(processor, model, statistics):
+def collator_for(processor, model):
     from read_vla.data.collator import ReadVLACollator
 
-    return ReadVLACollator(
-        processor, model.config.num_risk_tokens, model.config.num_queries, statistics=statistics
-    )
+    return ReadVLACollator(processor, model.config.num_risk_tokens, model.config.num_queries)
 
 
 # ---------------------------------------------------------------------------- the three step variants
@@ -122,7 +122,7 @@ def step_field_only(model, batch, risk_states: torch.Tensor) -> None:
     targets = FieldTargets(
         trajectory=batch["trajectory"].float(),
         velocity=batch["velocity"].float(),
-        residual_scale=batch["residual_scale"].float(),
+        residual_scale=model.trajectory_head.residual_scale.float(),
         non_drivable=batch["non_drivable"],
         agent_occupancy=batch["agent_occupancy"],
     )
@@ -170,6 +170,10 @@ def print_costs(title: str, times: dict[str, float]) -> float:
     print(
         f"  the field adds {100 * overhead:.1f}% to a training step (field part alone / no field); "
         f"whole steps differ by {100 * (times['field on'] / floor - 1):+.1f}%"
+    )
+    print(
+        f"  ablation controls: no_field (beta = 0) step / read step = "
+        f"{times['beta = 0'] / times['field on']:.3f}x"
     )
     return overhead
 
@@ -240,7 +244,7 @@ def main(argv=None) -> int:
 
         # ---- 1. tiny preset throughput
         model = tiny_planner(config.model.config, base, statistics)
-        collator = collator_for(model.processor, model, statistics)
+        collator = collator_for(model.processor, model)
         batch = collator(rows[:batch_size])
         optimizer, _ = make_optimizer(model, config.optim)
 
@@ -278,7 +282,7 @@ def main(argv=None) -> int:
             big, processor = qwen3_vl_2b_planner(shape_path, full, statistics)
             print(f"\nbuilt the 2B-shape planner with random weights in {time.perf_counter() - start:.0f} s")
             big_batch = remap_vision_ids(
-                collator_for(processor, big, statistics)(rows[: args.batch_2b]),
+                collator_for(processor, big)(rows[: args.batch_2b]),
                 processor.tokenizer,
                 json.loads(shape_path.read_text()),
             )

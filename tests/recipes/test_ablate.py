@@ -160,3 +160,20 @@ def test_intervals_are_student_t():
     assert ablate.mean_interval([float("nan"), 1.0, 3.0]) == pytest.approx(
         (2.0, 12.706205 * math.sqrt(2) / math.sqrt(2))
     )
+
+
+def test_the_paper_head_preset_is_the_tiny_demo_without_the_heads_shortcut():
+    from read_vla.training.config import load_config
+
+    tiny = load_config(TINY)
+    paper = load_config(REPO / "recipes" / "configs" / "paper_head.yaml")
+    assert paper.preset == "paper_head" and paper.resolved_output_dir.name == "paper_head"
+    assert paper.model.config["head_uses_ego_state"] is False
+    assert paper.model.config["predict_residual"] is False
+    changed = {
+        k
+        for k in {**tiny.model.config, **paper.model.config}
+        if tiny.model.config.get(k) != paper.model.config.get(k)
+    }
+    assert changed == {"head_uses_ego_state", "predict_residual"}
+    assert paper.data == tiny.data and paper.train == tiny.train and paper.optim == tiny.optim

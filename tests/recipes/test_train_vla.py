@@ -207,9 +207,10 @@ def test_two_processes_and_accumulation_match_one_process(inputs, tmp_path):
     - dropout off: each process draws its own masks;
     - AdamW eps 1e-6: gradients that are zero up to rounding (conv biases before a GroupNorm)
       would otherwise become full-size steps of random sign; real gradients are far larger;
-    - the non-drivable and agent constraints off: they average over the masked cells of
-      the micro-batch, so a batch split differently weighs samples differently (the other
-      terms are per-sample means and split exactly).
+    All five field constraints stay on: ``ndr`` and ``agent`` are per-scene means, so a
+    batch split across processes or micro-batches weighs every scene alike (every scene of
+    this data has non-drivable and agent cells; a scene without any would count in its
+    micro-batch's mean but not in the whole batch's).
     """
     settings = [
         "--set",
@@ -219,7 +220,6 @@ def test_two_processes_and_accumulation_match_one_process(inputs, tmp_path):
         "--set",
         "optim.eps=1e-6",
     ]
-    settings += ["--set", "model.config.field_weight_ndr=0", "--set", "model.config.field_weight_agent=0"]
     settings += [
         "--set",
         "eval.final=false",

@@ -251,6 +251,21 @@ def test_two_processes_and_accumulation_match_one_process(inputs, tmp_path):
 
 
 @pytest.mark.slow
+def test_the_no_field_control_trains_on_two_processes(inputs, tmp_path):
+    """beta_field = 0 under DDP: the frozen decoder is no unused parameter, and no field is saved
+    among the trained weights or judged in the final evaluation."""
+    out = tmp_path / "run"
+    settings = ["--set", "train.max_steps=2", "--set", "train.per_device_batch_size=1"]
+    settings += ["--set", "model.config.beta_field=0", "--set", "logging.trackers=[]"]
+    launch(common_args(inputs, out, *settings), cwd=tmp_path, processes=2)
+    trained = trained_tensors(list_checkpoints(out / "checkpoints")[-1])
+    assert trained and not any(name.startswith("field_decoder.") for name in trained)
+    assert any(name.startswith("trajectory_head.") for name in trained)
+    results = json.loads((out / "eval_results.json").read_text())
+    assert "field" not in results and results["planners"]["model"]["num_scenes"] > 0
+
+
+@pytest.mark.slow
 def test_sigterm_saves_a_checkpoint_and_exits_cleanly(inputs, tmp_path):
     out = tmp_path / "run"
     args = common_args(inputs, out, "--set", "train.max_steps=200", "--set", "checkpoint.every_steps=0")

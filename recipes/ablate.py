@@ -533,16 +533,6 @@ def _read_json(path: Path):
         return None
 
 
-def _finite_or_null(value):
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _finite_or_null(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite_or_null(v) for v in value]
-    return value
-
-
 def _write_text(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(text)
@@ -550,7 +540,9 @@ def _write_text(path: Path, text: str) -> None:
 
 
 def _write_json(path: Path, data) -> None:
-    _write_text(Path(path), json.dumps(_finite_or_null(data), indent=2) + "\n")
+    from read_vla.eval import write_eval_results  # atomic, NaN as null
+
+    write_eval_results(data, path)
 
 
 def _run_metrics(run: Run, planner: str) -> tuple[dict, dict]:

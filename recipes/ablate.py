@@ -607,7 +607,13 @@ def _paired(seeds: dict, reference: dict, over_seeds: bool) -> dict:
         if not per_seed:
             continue
         mean, half = mean_interval(per_seed) if over_seeds else mean_interval(per_scene)
-        out[metric] = {"diff": mean, "ci95": half, "num_seeds": len(per_seed)}
+        out[metric] = {
+            "diff": mean,
+            "ci95": half,  # over seeds (two or more), else over scenes
+            "ci95_scenes": mean_interval(per_scene)[1],  # over every (seed, scene) pair
+            "per_seed": per_seed,
+            "num_seeds": len(per_seed),
+        }
     return out
 
 
@@ -653,8 +659,12 @@ def format_markdown(report: dict) -> str:
         "",
         "## Paired against read (same seed, same scenes): variant - read",
         "",
-        "| variant | " + " | ".join(METRICS[m][1] for m in PER_SCENE) + " |",
-        "| --- |" + " ---: |" * len(PER_SCENE),
+        f"Mean difference and 95% interval ({report['interval']}); the last column lists the PDMS "
+        "difference of each seed, and the interval over every (seed, scene) pair is in ablation.json "
+        "(`ci95_scenes`).",
+        "",
+        "| variant | " + " | ".join(METRICS[m][1] for m in PER_SCENE) + " | PDMS by seed |",
+        "| --- |" + " ---: |" * len(PER_SCENE) + " --- |",
     ]
     for name, entry in report["variants"].items():
         if not entry["paired"]:
@@ -663,6 +673,8 @@ def format_markdown(report: dict) -> str:
         for m in PER_SCENE:
             pair = entry["paired"].get(m)
             cells.append("n/a" if pair is None else _cell(pair["diff"], pair["ci95"], 4))
+        by_seed = entry["paired"].get("pdms", {}).get("per_seed", [])
+        cells.append(", ".join(f"{d:+.4f}" for d in by_seed) or "n/a")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines += [
         "",

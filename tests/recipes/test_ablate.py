@@ -97,6 +97,7 @@ def test_quick_suite_trains_scores_and_reports_every_row(quick):
         pair = report["variants"][variant]["paired"]["pdms"]
         assert pair["diff"] == pytest.approx(planners[planner]["pdms"] - planners["model"]["pdms"], abs=1e-5)
         assert report["variants"][variant]["mean"]["ade"] == pytest.approx(planners[planner]["ade"])
+        assert pair["per_seed"] == [pytest.approx(pair["diff"])] and pair["ci95_scenes"] == pair["ci95"]
     rows = _csv(out / "runs" / "no_field" / "seed-0" / "evaluate" / "scores.csv")
     theirs = {
         r["token"]: float(r["ade"])

@@ -300,6 +300,13 @@ class Ablation:
                     f"--variant {unknown[0]!r} is not in suite {args.suite!r}; it has {', '.join(names)}"
                 )
             names = args.variant
+        queries = self.model_settings.get("num_queries", defaults["num_queries"])
+        if "+field_select" in names and queries < 2:
+            print(
+                f"note: leaving out +field_select: the preset plans with num_queries = {queries}, so there is "
+                "nothing to choose from (pass --set model.config.num_queries=3 to include it)"
+            )
+            names = [n for n in names if n != "+field_select"]
         self.variants = [VARIANTS[n] for n in names]
         seeds = args.seeds if args.seeds is not None else self.suite.seeds
         self.seeds = [args.seed] if args.seed is not None else list(range(seeds))

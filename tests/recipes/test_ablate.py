@@ -130,7 +130,8 @@ def test_a_second_call_needs_resume_and_then_skips_finished_runs(quick, capsys):
 
 
 def test_variant_settings_follow_the_preset(capsys):
-    assert ablate.main(["--suite", "paper", "--config", str(TINY), "--out", "unused", "--list"]) == 0
+    argv = ["--suite", "paper", "--config", str(TINY), "--out", "unused", "--list"]
+    assert ablate.main([*argv, "--set", "model.config.num_queries=3"]) == 0
     lines = {line.split()[0]: line for line in capsys.readouterr().out.splitlines()}
     assert list(lines) == list(ablate.VARIANTS)
     # the tiny preset's sparsity weight (10) stands for the paper's 0.5
@@ -142,6 +143,16 @@ def test_variant_settings_follow_the_preset(capsys):
         all(f"field_weight_{t}=0.0" in rule for t in ablate.FIELD_TERMS) and "field_weight_dense=10" in rule
     )
     assert "field_weight_ndr=0.0" in lines["-ndr"] and "field_weight_agent" not in lines["-ndr"]
+
+
+def test_field_select_is_left_out_for_a_single_proposal(capsys):
+    argv = ["--suite", "quick", "--config", str(DEBUG), "--out", "unused", "--list"]
+    assert ablate.main([*argv, "--set", "model.config.num_queries=1"]) == 0
+    printed = capsys.readouterr().out
+    assert "leaving out +field_select: the preset plans with num_queries = 1" in printed
+    assert "+field_select " not in printed and "+refine " in printed
+    assert ablate.main([*argv, "--set", "model.config.num_queries=2"]) == 0
+    assert "+field_select " in capsys.readouterr().out
 
 
 def test_bad_arguments_fail_with_one_line(capsys, tmp_path):

@@ -170,7 +170,9 @@ def ridge_r2(train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, test_
     a, b = (train_x - mean) / std, (test_x - mean) / std
     offset = train_y.mean(0)
 
-    def solve(x, y, penalty):
+    def solve(x, y, penalty):  # weights (F, targets); the dual form when F exceeds the rows
+        if x.shape[1] > x.shape[0]:
+            return x.T @ np.linalg.solve(x @ x.T + penalty * np.eye(len(x)), y - offset)
         return np.linalg.solve(x.T @ x + penalty * np.eye(x.shape[1]), x.T @ (y - offset))
 
     folds = np.arange(len(a)) % 5
@@ -242,23 +244,33 @@ def probe_table(name: str, model, rows: dict, scene: dict, min_pixels: int | Non
         "train": model_states(model, train_rows, min_pixels),
         "test": model_states(model, rows["test"], min_pixels),
     }
-    sets = {
-        "command alone": (command["train"], command["test"]),
-        "command + image tokens": tuple(
-            np.concatenate([command[k], states[k][1]], 1) for k in ("train", "test")
-        ),
-        "command + risk states": tuple(
-            np.concatenate([command[k], states[k][0]], 1) for k in ("train", "test")
-        ),
-    }
+    # The command alone predicts the route's side well; the states are asked for the rest: each
+    # quantity less its mean under the row's command (fitted on the train rows).
+    counts = command["train"].sum(0) + 1e-9
+    means = (command["train"].T @ train_y) / counts[:, None]  # (commands, targets)
+    rest = {"train": train_y - command["train"] @ means, "test": test_y - command["test"] @ means}
     print(
         f"\nlinear probes of {name}: test R^2 ({len(train_rows)} train rows, {len(rows['test'])} test rows)"
     )
-    print("| features | " + " | ".join(targets) + " |")
-    print("| --- |" + " ---: |" * len(targets))
-    for label, (train_x, test_x) in sets.items():
-        r2 = ridge_r2(train_x, train_y, test_x, test_y)
-        print(f"| {label} | " + " | ".join(f"{v:.2f}" for v in r2) + " |")
+    print("| features | target | " + " | ".join(targets) + " |")
+    print("| --- | --- |" + " ---: |" * len(targets))
+    command_r2 = 1 - ((test_y - command["test"] @ means) ** 2).sum(0) / ((test_y - test_y.mean(0)) ** 2).sum(
+        0
+    )
+    print(
+        "| command alone (its per-command mean) | the quantity | "
+        + " | ".join(f"{v:.2f}" for v in command_r2)
+        + " |"
+    )
+    pixels = {  # the baseline: the camera image itself, 32 x 16 RGB
+        k: np.stack([np.asarray(r["image"].convert("RGB").resize((32, 16))).reshape(-1) / 255.0 for r in v])
+        for k, v in (("train", train_rows), ("test", rows["test"]))
+    }
+    features = {"camera pixels (32 x 16)": pixels, "image tokens": {k: v[1] for k, v in states.items()}}
+    features["risk states"] = {k: v[0] for k, v in states.items()}
+    for label, x in features.items():
+        r2 = ridge_r2(x["train"], rest["train"], x["test"], rest["test"])
+        print(f"| {label} | what the command leaves | " + " | ".join(f"{v:.2f}" for v in r2) + " |")
 
 
 def main() -> None:

@@ -107,3 +107,25 @@ def test_a_ridge_probe_recovers_a_linear_quantity_and_not_noise(bounds):
     r2 = bounds.ridge_r2(x[:400], y[:400], x[400:], y[400:])
     assert r2[0] > 0.99
     assert r2[1] < 0.05
+
+
+def test_the_ridge_probe_is_the_same_in_its_dual_form(bounds):
+    rng = np.random.default_rng(2)
+    x, y = rng.normal(size=(60, 80)), rng.normal(size=(60, 2))  # more features than rows: dual form
+    test_x, test_y = rng.normal(size=(30, 80)), rng.normal(size=(30, 2))
+    wide = bounds.ridge_r2(x, y, test_x, test_y)
+    # against the primal solution (F x F normal equations), the same penalty choice
+    mean, std = x.mean(0), x.std(0) + 1e-6
+    a, b = (x - mean) / std, (test_x - mean) / std
+    folds = np.arange(60) % 5
+    best = None
+    for p in bounds.PROBE_PENALTIES:
+        err = 0.0
+        for f in range(5):
+            t, v = folds != f, folds == f
+            w = np.linalg.solve(a[t].T @ a[t] + p * np.eye(80), a[t].T @ (y[t] - y.mean(0)))
+            err += ((a[v] @ w + y.mean(0) - y[v]) ** 2).sum()
+        best = (err, p) if best is None or err < best[0] else best
+    w = np.linalg.solve(a.T @ a + best[1] * np.eye(80), a.T @ (y - y.mean(0)))
+    r2 = 1 - ((b @ w + y.mean(0) - test_y) ** 2).sum(0) / ((test_y - test_y.mean(0)) ** 2).sum(0)
+    np.testing.assert_allclose(wide, r2, atol=1e-8)

@@ -141,6 +141,18 @@ def make_accelerator(config: TrainingConfig):
     )
 
 
+def set_cpu_threads(requested: int, accelerator) -> int | None:
+    """Set torch's intra-op threads on CPU (``train.cpu_threads``); the count, or None on GPU."""
+    if accelerator.device.type != "cpu":
+        return None
+    if requested == 0:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        local = int(os.environ.get("LOCAL_WORLD_SIZE", accelerator.num_processes))
+        requested = max(1, cores // max(1, local))
+    torch.set_num_threads(requested)
+    return requested
+
+
 def load_data(config: TrainingConfig):
     """``(train, validation, test, statistics)``; validation/test are ``None`` when unused."""
     from read_vla.data.io import load_scenes
@@ -582,6 +594,9 @@ def main(argv: list[str] | None = None) -> int:
 
     accelerator = make_accelerator(config)
     log = accelerator.print
+    threads = set_cpu_threads(config.train.cpu_threads, accelerator)
+    if threads is not None:
+        log(f"{threads} CPU threads per process (train.cpu_threads={config.train.cpu_threads})")
     if (
         accelerator.num_processes == 1
         and os.environ.get("MASTER_ADDR")

@@ -26,16 +26,19 @@ which is at most ``max C`` (attained at its own centre, a grid cell), times its 
 profile summed over all columns; the leading 2 takes the union of the two axes).
 ``truncation_radius`` returns the smallest ``r`` whose bound is at most ``tolerance``; the
 default ``tolerance = 5e-5`` (half the 1e-4 the tests demand) gives ``r = 13`` for grid
-sampling and ``r = 16`` for queries at ``sigma = 3 m`` on a 1 m grid. Exponents are capped at
-30 (see ``_MAX_EXPONENT``), which adds at most ``H W exp(-30) < 1e-9`` to either bound. Since
+sampling and ``r = 16`` for queries at ``sigma = 3 m`` on a 1 m grid. Grid profile terms whose
+exponent reaches 30 are dropped and query exponents are capped there (``_MAX_EXPONENT``), which
+changes either result by at most ``H W exp(-30) < 1e-9`` of the maximum. Since
 ``s`` is the widest sigma actually present (checked on construction), a field of narrow
 Gaussians gets a smaller radius for the same guarantee.
 
 Grid sampling is then one batched matrix product per source row: for source row ``i`` the
 ``(2r+1, W)`` matrix of weighted x-profiles times the ``(W, W)`` matrix of y-profiles gives
 the contribution to target rows ``i - r .. i + r``. Work is ``B T H (2r+1) W^2`` multiply-adds
-in BLAS. Slices are processed in chunks and the backward pass is analytic, recomputing each
-chunk's profiles, so memory stays near one chunk's profiles (a few MB) even in training.
+in BLAS. Slices are processed in chunks and the backward pass is analytic. It reuses the
+forward pass's profiles while they are small (up to ``_KEEP_PROFILE_BYTES``, 256 MB: a training
+batch of 8 scenes on the default grid keeps 119 MB) and otherwise recomputes them chunk by
+chunk, so memory stays near one chunk's profiles (a few MB) for large batches.
 """
 
 from __future__ import annotations
@@ -117,74 +120,83 @@ def _clamp_straight_through(tensor: torch.Tensor, low: float, high: float) -> to
 
 
 # ---------------------------------------------------------------------------- grid sampling
-# exp(-30) ~ 9e-14: arguments are capped there so the vectorised exp never enters its slow
-# underflow path and no denormal reaches the matrix product. A capped term exceeds its true
-# value by at most exp(-30) of its source's peak: H * W * exp(-30) < 1e-9 of the maximum in
-# all, which the bound in the module docstring absorbs.
+# exp(-30) ~ 9e-14: a profile term whose exponent reaches 30 is set to exactly 0, so no
+# denormal reaches the matrix products and the derivative of a dropped term is 0 with it.
+# Each dropped term is below exp(-30) of its source's peak: H * W * exp(-30) < 1e-9 of the
+# maximum in all, which the bound in the module docstring absorbs.
 _MAX_EXPONENT = 30.0
+_FLOOR = math.exp(-_MAX_EXPONENT)
+# Query windows cap their exponents at 30 instead (their terms are not fed to BLAS).
 # Weights below this are treated as exactly 0 (their products would be denormal).
 _TINY_WEIGHT = 1e-20
 # Target size of one chunk's (n, H, W, W) y-profile tensor.
 _CHUNK_BYTES = 3e6
+# Profiles up to this size are kept from the forward pass for the backward pass instead of
+# being recomputed (their exponentials are most of the work); larger batches recompute.
+_KEEP_PROFILE_BYTES = 256e6
 
 
-def _row_terms(weight, sigma_x, radius: int, resolution: float):
-    """Small factors of one chunk: ``scale = w / (2 pi sx sy)`` is applied by the caller."""
-    dtype, device = weight.dtype, weight.device
-    row_offsets = (torch.arange(-radius, radius + 1, device=device, dtype=dtype) * resolution) ** 2  # (D,)
-    arg_x = row_offsets * (0.5 / sigma_x**2).unsqueeze(-1)  # (n, H, W, D)
-    px = torch.exp(-arg_x.clamp(max=_MAX_EXPONENT))
-    return row_offsets, arg_x, px
+def _profile(squared_offsets: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+    """``exp(-offsets / (2 sigma^2))`` for every source, ``(n, H, W, len(offsets))``; 0 past the cut."""
+    arg = squared_offsets * (0.5 / sigma**2).unsqueeze(-1)
+    # The cap keeps exp on its fast path (far below it, exp is ~10x slower); capped terms
+    # (exactly exp(-30), give or take the last bits) become 0.
+    return torch.nn.functional.threshold_(arg.clamp_(max=_MAX_EXPONENT).neg_().exp_(), _FLOOR * 1.001, 0.0)
 
 
-def _col_terms(sigma_y, resolution: float):
-    """The ``(n, H, W_src, W_dst)`` y-profiles and the squared column offsets ``(W, W)``."""
-    W = sigma_y.shape[-1]
-    cols = torch.arange(W, device=sigma_y.device, dtype=sigma_y.dtype) * resolution
-    col_offsets = (cols[None, :] - cols[:, None]) ** 2  # (W, W): [j, q] = (y_q - y_j)^2
-    arg_y = col_offsets * (0.5 / sigma_y**2).unsqueeze(-1)  # (n, H, W, W)
-    py = arg_y.clamp(max=_MAX_EXPONENT).neg_().exp_()
-    return col_offsets, arg_y, py
+def _offsets(length: int, radius: int | None, resolution: float, like: torch.Tensor) -> torch.Tensor:
+    """Squared row offsets ``(2r+1,)`` (``radius`` given) or column offsets ``(W, W)`` in m^2."""
+    if radius is not None:
+        return (torch.arange(-radius, radius + 1, device=like.device, dtype=like.dtype) * resolution) ** 2
+    cols = torch.arange(length, device=like.device, dtype=like.dtype) * resolution
+    return (cols[None, :] - cols[:, None]) ** 2  # [j, q] = (y_q - y_j)^2
 
 
-def _chunk_forward(weight, sigma_x, sigma_y, radius: int, resolution: float) -> torch.Tensor:
-    """Field at every cell centre for a chunk of slices: params and result ``(n, H, W)``."""
+def _shift_add(out: torch.Tensor, radius: int) -> torch.Tensor:
+    """``(n, H, D, W)`` shares of source row ``i`` at offset ``d`` summed into target rows ``i + d - r``."""
+    n, H, D, W = out.shape
+    cols = out.permute(0, 2, 1, 3).reshape(n, D, H * W)  # kernel index d, block (i, q)
+    summed = torch.nn.functional.fold(cols, output_size=(H + 2 * radius, W), kernel_size=(D, 1))
+    return summed[:, 0, radius : radius + H]
+
+
+def _chunk_forward(weight, sigma_x, sigma_y, radius: int, resolution: float):
+    """Field at every cell centre for a chunk of slices, ``(n, H, W)``, and the profiles used."""
     n, H, W = weight.shape
-    D = 2 * radius + 1
     weight = weight * (weight > _TINY_WEIGHT)
     # Both normalisers depend on the source cell only, so they go into the small factor.
     scale = weight / (2.0 * math.pi * sigma_x * sigma_y)  # (n, H, W)
-    _, _, px = _row_terms(weight, sigma_x, radius, resolution)  # (n, H, W, D)
+    px = _profile(_offsets(H, radius, resolution, weight), sigma_x)  # (n, H, W, D)
+    py = _profile(_offsets(W, None, resolution, weight), sigma_y)  # (n, H, W_src, W_dst)
     a = (scale.unsqueeze(-1) * px).transpose(2, 3)  # (n, H, D, W): [source row i, offset d, source col j]
-    _, _, py = _col_terms(sigma_y, resolution)  # (n, H, W_src, W_dst)
     out = torch.matmul(a, py)  # (n, H, D, W_dst): source row i's share of target row i + d - r
-    # Shift-add: target row p collects source row p - (d - r) at offset d.
-    padded = out.new_zeros(n, H + 2 * radius, W)
-    for d in range(D):
-        padded[:, d : d + H] += out[:, :, d]
-    return padded[:, radius : radius + H]
+    return _shift_add(out, radius), px, py
 
 
-def _chunk_backward(weight, sigma_x, sigma_y, grad, radius: int, resolution: float):
-    """Analytic gradients of ``_chunk_forward`` with respect to its three inputs, ``(n, H, W)`` each."""
+def _chunk_backward(weight, sigma_x, sigma_y, grad, radius: int, resolution: float, px=None, py=None):
+    """Analytic gradients of ``_chunk_forward`` with respect to its three inputs, ``(n, H, W)`` each.
+
+    ``px`` and ``py`` are the forward pass's profiles when it kept them; otherwise they are
+    recomputed."""
+    n, H, W = weight.shape
     D = 2 * radius + 1
-    keep = weight > _TINY_WEIGHT
-    w0 = weight * keep
+    w0 = weight * (weight > _TINY_WEIGHT)
     norm = 1.0 / (2.0 * math.pi * sigma_x * sigma_y)
     scale = w0 * norm  # (n, H, W)
-    row_offsets, arg_x, px = _row_terms(weight, sigma_x, radius, resolution)  # (n, H, W, D)
-    col_offsets, arg_y, py = _col_terms(sigma_y, resolution)  # (n, H, W, W)
-    # d out / d arg is -value where the exponent is not capped, 0 where it is.
+    row_offsets = _offsets(H, radius, resolution, weight)
+    col_offsets = _offsets(W, None, resolution, weight)
+    if px is None:
+        px = _profile(row_offsets, sigma_x)
+        py = _profile(col_offsets, sigma_y)
+    # A dropped term (exponent past the cut) is 0 and so is its derivative: d term / d arg = -term.
     g_out = torch.nn.functional.pad(grad, (0, 0, radius, radius)).unfold(1, D, 1)  # (n, H, W_dst, D)
     g_out = g_out.transpose(2, 3)  # (n, H, D, W_dst): [i, d, q] = grad[i + d - r, q]
     g_a = torch.matmul(g_out, py.transpose(-1, -2))  # (n, H, D, W_src)
-    m = py.mul_(col_offsets).masked_fill_(arg_y >= _MAX_EXPONENT, 0.0)  # py * (y_q - y_j)^2, in place
-    g_m = torch.matmul(g_out, m.transpose(-1, -2))  # (n, H, D, W_src)
+    g_m = torch.matmul(g_out, (py * col_offsets).transpose(-1, -2))  # (n, H, D, W_src)
     a = scale.unsqueeze(-2) * px.transpose(2, 3)  # (n, H, D, W)
     g_inv_y = -(a * g_m).sum(dim=2)  # (n, H, W): d/d(1 / (2 sy^2))
     g_scale = (g_a * px.transpose(2, 3)).sum(dim=2)  # (n, H, W)
-    dpx = px * row_offsets * (arg_x < _MAX_EXPONENT)  # (n, H, W, D)
-    g_inv_x = -(g_a.transpose(2, 3) * dpx).sum(dim=-1) * scale  # (n, H, W)
+    g_inv_x = -(g_a.transpose(2, 3) * (px * row_offsets)).sum(dim=-1) * scale  # (n, H, W)
     g_weight = g_scale * norm  # Eq. (2) is linear in w: d/dw = G, also where w is 0
     g_sigma_x = -g_scale * scale / sigma_x - g_inv_x / sigma_x**3
     g_sigma_y = -g_scale * scale / sigma_y - g_inv_y / sigma_y**3
@@ -192,32 +204,40 @@ def _chunk_backward(weight, sigma_x, sigma_y, grad, radius: int, resolution: flo
 
 
 class _SampleGrid(torch.autograd.Function):
-    """Grid sampling with an analytic backward that recomputes the profiles chunk by chunk.
+    """Grid sampling with an analytic backward, chunk by chunk.
 
-    Only the three parameter tensors are kept for backward, so memory stays at one chunk's
-    profiles whether or not gradients are needed. Double backward is not supported.
+    The profiles are kept for backward when they are small (``_KEEP_PROFILE_BYTES``; a tiny
+    training batch) and recomputed chunk by chunk otherwise, so memory stays at one chunk's
+    profiles for large batches whether or not gradients are needed. Double backward is not
+    supported.
     """
 
     @staticmethod
     def forward(ctx, weight, sigma_x, sigma_y, radius: int, resolution: float, chunk: int):
-        ctx.save_for_backward(weight, sigma_x, sigma_y)
+        S, H, W = weight.shape
+        profile_bytes = S * H * W * (W + 2 * radius + 1) * weight.element_size()
+        keep = any(ctx.needs_input_grad[:3]) and profile_bytes <= _KEEP_PROFILE_BYTES
         ctx.radius, ctx.resolution, ctx.chunk = radius, resolution, chunk
-        parts = [
-            _chunk_forward(
+        parts, profiles = [], []
+        for s in range(0, S, chunk):
+            field, px, py = _chunk_forward(
                 weight[s : s + chunk], sigma_x[s : s + chunk], sigma_y[s : s + chunk], radius, resolution
             )
-            for s in range(0, weight.shape[0], chunk)
-        ]
+            parts.append(field)
+            if keep:
+                profiles += [px, py]
+        ctx.save_for_backward(weight, sigma_x, sigma_y, *profiles)
         return torch.cat(parts, dim=0)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad):
-        weight, sigma_x, sigma_y = ctx.saved_tensors
+        weight, sigma_x, sigma_y, *profiles = ctx.saved_tensors
         grad = grad.contiguous()
         grads = [torch.empty_like(weight), torch.empty_like(sigma_x), torch.empty_like(sigma_y)]
         c = ctx.chunk
-        for s in range(0, weight.shape[0], c):
+        for k, s in enumerate(range(0, weight.shape[0], c)):
+            px, py = (profiles[2 * k], profiles[2 * k + 1]) if profiles else (None, None)
             parts = _chunk_backward(
                 weight[s : s + c],
                 sigma_x[s : s + c],
@@ -225,6 +245,8 @@ class _SampleGrid(torch.autograd.Function):
                 grad[s : s + c],
                 ctx.radius,
                 ctx.resolution,
+                px,
+                py,
             )
             for out, part in zip(grads, parts):
                 out[s : s + c] = part

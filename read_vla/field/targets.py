@@ -10,6 +10,7 @@ themselves.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -38,8 +39,13 @@ def points_in_boxes(points: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
     Returns:
         ``(N, P)`` bool.
     """
-    dx = points[None, :, 0] - boxes[:, None, 0]  # (N, P)
-    dy = points[None, :, 1] - boxes[:, None, 1]
+    return _inside(points[None, :, 0], points[None, :, 1], boxes)
+
+
+def _inside(x: torch.Tensor, y: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
+    """``(N, P)`` bool: points ``(x, y)``, each ``(N or 1, P)``, inside box ``n`` of ``boxes (N, 5)``."""
+    dx = x - boxes[:, None, 0]  # (N, P)
+    dy = y - boxes[:, None, 1]
     cos, sin = torch.cos(boxes[:, None, 2]), torch.sin(boxes[:, None, 2])
     along = dx * cos + dy * sin
     across = -dx * sin + dy * cos
@@ -86,20 +92,35 @@ def rasterize_boxes(boxes, grid: FieldGrid, valid=None, include_center_cell: boo
     if (used[:, 3:] < 0).any():
         raise ValueError("boxes have a negative length or width (columns 3 and 4)")
     H, W = grid.height, grid.width
-    out = torch.zeros(T, H * W, dtype=torch.bool)
-    if N == 0:
+    out = torch.zeros(T * H * W, dtype=torch.bool)
+    slices, index = valid_t.nonzero(as_tuple=True)
+    if slices.numel() == 0:
         return out.reshape(T, H, W)
+    b = boxes[slices, index]  # (M, 5): every valid box, of slice `slices`
     centers = grid.cell_centers().reshape(-1, 2)  # (HW, 2)
-    for t in range(T):
-        keep = valid_t[t]
-        if not keep.any():
-            continue
-        b = boxes[t][keep]
-        out[t] = points_in_boxes(centers, b).any(dim=0)  # (n, HW) -> (HW,)
-        if include_center_cell:
-            on_grid = grid.contains(b[:, :2])
-            cells = grid.world_to_cell(b[on_grid, :2])
-            out[t, cells[:, 0] * W + cells[:, 1]] = True
+    # Only the cells around each box can hold its centre points: a centre inside the box lies
+    # within half the box's diagonal of the box's centre, so within `reach` cells of the cell
+    # nearest to it (rounding adds half a cell; one more keeps float error out).
+    reach = math.ceil(float((0.5 * torch.hypot(b[:, 3], b[:, 4])).max()) / grid.resolution + 1.0)
+    if (2 * reach + 1) ** 2 < H * W:
+        offsets = torch.arange(-reach, reach + 1)
+        nearest = torch.round(grid.world_to_continuous(b[:, :2])).long()  # (M, 2), may lie off the grid
+        rows = nearest[:, 0, None] + offsets  # (M, D)
+        cols = nearest[:, 1, None] + offsets
+        on_grid = (((rows >= 0) & (rows < H))[:, :, None] & ((cols >= 0) & (cols < W))[:, None, :]).flatten(1)
+        cells = (rows.clamp(0, H - 1)[:, :, None] * W + cols.clamp(0, W - 1)[:, None, :]).flatten(
+            1
+        )  # (M, D*D)
+    else:  # boxes as large as the grid: test every cell
+        cells = torch.arange(H * W).expand(b.shape[0], -1)
+        on_grid = torch.ones_like(cells, dtype=torch.bool)
+    points = centers[cells]  # (M, K, 2)
+    hit = _inside(points[..., 0], points[..., 1], b) & on_grid
+    out[(slices[:, None] * (H * W) + cells)[hit]] = True
+    if include_center_cell:
+        on = grid.contains(b[:, :2])
+        own = grid.world_to_cell(b[on, :2])
+        out[slices[on] * (H * W) + own[:, 0] * W + own[:, 1]] = True
     return out.reshape(T, H, W)
 
 

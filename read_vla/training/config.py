@@ -161,6 +161,10 @@ class TrainConfig:
     mixed_precision: str | None = None  # "no", "fp16" or "bf16"; null: the accelerate launch setting
     log_every_steps: int = 10  # optimizer steps between tracker logs
     exit_after_steps: int | None = None  # stop (with a checkpoint) after this many steps of this run
+    # Threads of each training process on CPU. 0: the cores this process may run on, shared
+    # among this machine's training processes. `accelerate launch` without a CPU config sets
+    # OMP_NUM_THREADS=1, which leaves all but one core idle; N pins exactly N threads.
+    cpu_threads: int = 0
 
     def __post_init__(self) -> None:
         _require(
@@ -195,6 +199,7 @@ class TrainConfig:
         _require(
             self.log_every_steps >= 1, "train.log_every_steps", f"must be >= 1, got {self.log_every_steps}"
         )
+        _require(self.cpu_threads >= 0, "train.cpu_threads", f"must be >= 0, got {self.cpu_threads}")
         _require(
             self.exit_after_steps is None or self.exit_after_steps >= 1,
             "train.exit_after_steps",

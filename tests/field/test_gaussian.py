@@ -178,6 +178,33 @@ def test_gradients_match_finite_differences():
     assert torch.autograd.gradcheck(windowed, (pts, *inputs))
 
 
+def test_backward_recomputing_profiles_matches_backward_keeping_them(monkeypatch):
+    # Small batches keep the forward pass's profiles for backward; large ones recompute them.
+    from read_vla.field import gaussian
+
+    grid = FieldGrid(x_max=7.0, y_min=-2.0, y_max=2.0, num_slices=2)
+    weight, sx, sy = random_params(grid, batch=1, sigma_min=0.4, sigma_max=1.9, seed=6, dtype=torch.float64)
+    probe = torch.randn(1, 2, grid.height, grid.width, dtype=torch.float64)
+
+    def grads():
+        params = [t.clone().requires_grad_() for t in (weight, sx, sy)]
+        field = GaussianRiskField(grid, *params, sigma_max=2.0, tolerance=4.0)
+        (field.sample_grid(chunk_slices=1) * probe).sum().backward()
+        return [p.grad for p in params]
+
+    kept = grads()
+    monkeypatch.setattr(gaussian, "_KEEP_PROFILE_BYTES", 0)
+    recomputed = grads()
+    for a, b in zip(kept, recomputed):
+        assert torch.equal(a, b)
+    params = [t.clone().requires_grad_() for t in (weight, sx, sy)]
+
+    def grid_values(w, a, b):
+        return GaussianRiskField(grid, w, a, b, sigma_max=2.0, tolerance=4.0).sample_grid(chunk_slices=1)
+
+    assert torch.autograd.gradcheck(grid_values, params)
+
+
 def test_weight_gradient_at_zero_weight_is_the_gaussian():
     # Eq. (2) is linear in w, so d R / d w = G even where w = 0.
     grid = FieldGrid(x_max=10.0, y_min=-4.0, y_max=4.0, num_slices=1)

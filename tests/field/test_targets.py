@@ -12,6 +12,7 @@ from read_vla.field import (
     rasterize_polygons,
     residual_scales,
 )
+from read_vla.field.targets import points_in_boxes
 
 
 def box_corners(x, y, heading, length, width):
@@ -53,6 +54,33 @@ def test_invalid_boxes_are_ignored_and_slices_independent():
     assert mask[0, 9:11, 31:33].all() and not mask[0, 29:31].any()
     assert mask[1, 29:31, 36:38].all() and not mask[1, 9:11].any()
     assert rasterize_boxes(torch.zeros(3, 0, 5), grid).shape == (3, 80, 64)
+
+
+def test_windowed_rasterisation_equals_testing_every_cell():
+    # Boxes of every size and heading, on, across and off the grid's edge, including one larger
+    # than the grid (the every-cell path) and a bus straddling the corner.
+    grid = FieldGrid()
+    gen = torch.Generator().manual_seed(3)
+    T, N = 4, 40
+    xy = torch.rand(T, N, 2, generator=gen) * torch.tensor([100.0, 84.0]) - torch.tensor([30.0, 42.0])
+    heading = (torch.rand(T, N, 1, generator=gen) - 0.5) * 2 * math.pi
+    size = torch.rand(T, N, 2, generator=gen) * torch.tensor([14.0, 3.0]) + 0.3
+    boxes = torch.cat([xy, heading, size], dim=-1)
+    boxes[0, 0] = torch.tensor([grid.x_max, grid.y_max, 0.7, 12.0, 2.6])
+    boxes[1, 0] = torch.tensor([20.0, 0.0, 0.3, 150.0, 4.0])
+    valid = torch.rand(T, N, generator=gen) > 0.2
+    valid[:2, 0] = True
+    centers = grid.cell_centers().reshape(-1, 2)
+    for with_centre in (False, True):
+        fast = rasterize_boxes(boxes, grid, valid=valid, include_center_cell=with_centre)
+        for t in range(T):
+            b = boxes[t][valid[t]]
+            slow = points_in_boxes(centers, b).any(dim=0).reshape(grid.height, grid.width)
+            if with_centre:
+                cells = grid.world_to_cell(b[grid.contains(b[:, :2]), :2])
+                slow[cells[:, 0], cells[:, 1]] = True
+            assert torch.equal(fast[t], slow)
+    assert rasterize_boxes(boxes[1:2, :1], grid).sum() >= 4 * 80
 
 
 def test_small_agents_keep_the_cell_of_their_centre():

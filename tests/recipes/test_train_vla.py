@@ -392,3 +392,36 @@ def test_accelerate_configs_are_valid():
     fsdp = load_config_from_file(str(REPO / "recipes" / "accelerate" / "fsdp.yaml")).fsdp_config
     for name in fsdp["fsdp_transformer_layer_cls_to_wrap"].split(","):
         assert hasattr(modeling_qwen3_vl, name), name
+
+
+# ---------------------------------------------------------------------------- CPU threads
+class _FakeAccelerator:
+    def __init__(self, device: str, num_processes: int = 1) -> None:
+        self.device = torch.device(device)
+        self.num_processes = num_processes
+
+
+def test_cpu_threads_default_to_this_process_share_of_its_cores(recipe, monkeypatch):
+    # `accelerate launch` without a CPU config exports OMP_NUM_THREADS=1; 0 uses the cores.
+    before = torch.get_num_threads()
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(6)), raising=False)
+    monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
+    try:
+        assert recipe.set_cpu_threads(0, _FakeAccelerator("cpu")) == 6
+        assert torch.get_num_threads() == 6
+        monkeypatch.setenv("LOCAL_WORLD_SIZE", "4")
+        assert recipe.set_cpu_threads(0, _FakeAccelerator("cpu", num_processes=4)) == 1
+        assert recipe.set_cpu_threads(3, _FakeAccelerator("cpu")) == 3
+        assert torch.get_num_threads() == 3
+        torch.set_num_threads(2)
+        assert recipe.set_cpu_threads(0, _FakeAccelerator("meta")) is None
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_negative_cpu_threads_are_refused():
+    from read_vla.training.config import ConfigError, TrainConfig
+
+    with pytest.raises(ConfigError, match=r"train.cpu_threads.*must be >= 0, got -1"):
+        TrainConfig(max_steps=1, epochs=None, cpu_threads=-1)

@@ -2,7 +2,7 @@
 # On a fresh machine with no GPU and no network it writes a tiny random Qwen3-VL
 # (outputs/tiny_base, ~0.3 M parameters) and 2000 sampled synthetic scenes, intersection-heavy
 # and with counterfactual groups (outputs/data/synthetic_tiny_v2, about 2700 rows), trains for
-# 1000 steps (about 4 epochs), evaluates on the held-out test rows against the
+# 400 steps (about 1.2 epochs), evaluates on the held-out test rows against the
 # constant-velocity and constant-acceleration baselines, checks whether the model reads its
 # image and command and what its field marks (eval_results.json: sensitivity, field,
 # command following), and exports outputs/tiny/model for `read-vla infer`.
@@ -15,9 +15,9 @@ data:
   val_fraction: 0.1
   test_fraction: 0.1
   build_num_proc: 2         # the build is scene-parallel: both cores of the demo machine
-  # 512 x 256 pixels for the 256 x 128 camera: 128 image tokens of 16 x 16 camera pixels
-  # instead of 32 tokens of 32 x 32 (saved with the model's processor, so inference matches).
-  min_pixels: 131072
+  # The processor's own budget: 32 image tokens of 32 x 32 camera pixels. 128 tokens of 16 x 16
+  # (`data.min_pixels=131072`) changed none of the input checks and cost 16% more per step.
+  min_pixels: null
   synthetic:                # a world where the command and the image decide the plan within 4 s
     layout_weights: [0.1, 0.1, 0.4, 0.4]   # straight, curve, T junction, four-way
     near_junction_prob: 0.6                # intersection scenes at the junction's mouth
@@ -62,11 +62,11 @@ schedule:
   name: cosine
   warmup_ratio: 0.05
 train:
-  # 800 steps (~0.6 s each on 2 idle cores) keep the one-command demo, install included,
-  # under 12 minutes; 1000 steps took 13 min 16 s.
-  max_steps: 800
+  # 400 steps keep the one-command demo, install included, near 12 minutes on 2 idle cores
+  # (README, Results: 0.7-1.0 s a step on the machine measured; 800 steps took 18 min 50 s).
+  max_steps: 400
   epochs: null
-  per_device_batch_size: 8  # one process on 2 cores: 8 scenes a step, ~0.3 s each
+  per_device_batch_size: 8  # one process on 2 cores: 8 scenes a step
   gradient_accumulation_steps: 1
   log_every_steps: 50
 checkpoint:

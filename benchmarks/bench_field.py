@@ -5,7 +5,9 @@
 Prints, for a batch on the default 80 x 64 grid with 8 slices and sigma drawn in
 [0.25, 3] m: time and peak memory of ``sample_grid`` and of querying 64 points per sample,
 fast path against ``dense_field`` evaluated in the same float32 precision, and their ratios;
-then the forward+backward time of the field plus all five constraints.
+then the forward+backward time of the field plus all five constraints, with the forward pass's
+Gaussian profiles kept for backward (a training batch) against recomputing them (larger
+batches).
 
 Peak memory is the rise of the process's resident high-water mark (``VmHWM``, reset before
 each measurement through ``/proc/self/clear_refs``), so it counts every allocation.
@@ -27,6 +29,7 @@ from read_vla.field import (
     GaussianRiskField,
     dense_field,
     field_loss,
+    gaussian,
 )
 from read_vla.field.targets import rasterize_boxes
 
@@ -121,10 +124,21 @@ def main() -> None:
         total.backward()
 
     t_step, m_step = measure(step, args.repeats)
+    # Baseline: the backward pass recomputing every chunk's profiles (what larger batches do).
+    keep = gaussian._KEEP_PROFILE_BYTES
+    gaussian._KEEP_PROFILE_BYTES = 0
+    try:
+        t_recompute, m_recompute = measure(step, args.repeats)
+    finally:
+        gaussian._KEEP_PROFILE_BYTES = keep
     target = 0.250
     print(
         f"\nfield + five losses, forward+backward, batch {B}: {t_step * 1e3:.1f} ms, peak {m_step:.1f} MB "
         f"(target {target * 1e3:.0f} ms: {t_step / target:.2f}x of it)"
+    )
+    print(
+        f"  the same with the profiles recomputed in backward: {t_recompute * 1e3:.1f} ms, peak "
+        f"{m_recompute:.1f} MB; keeping them is {t_recompute / t_step:.2f}x faster"
     )
 
 

@@ -178,7 +178,7 @@ def _chunk_backward(weight, sigma_x, sigma_y, grad, radius: int, resolution: flo
 
     ``px`` and ``py`` are the forward pass's profiles when it kept them; otherwise they are
     recomputed."""
-    n, H, W = weight.shape
+    _, H, W = weight.shape
     D = 2 * radius + 1
     w0 = weight * (weight > _TINY_WEIGHT)
     norm = 1.0 / (2.0 * math.pi * sigma_x * sigma_y)

@@ -108,9 +108,8 @@ def rasterize_boxes(boxes, grid: FieldGrid, valid=None, include_center_cell: boo
         rows = nearest[:, 0, None] + offsets  # (M, D)
         cols = nearest[:, 1, None] + offsets
         on_grid = (((rows >= 0) & (rows < H))[:, :, None] & ((cols >= 0) & (cols < W))[:, None, :]).flatten(1)
-        cells = (rows.clamp(0, H - 1)[:, :, None] * W + cols.clamp(0, W - 1)[:, None, :]).flatten(
-            1
-        )  # (M, D*D)
+        cells = rows.clamp(0, H - 1)[:, :, None] * W + cols.clamp(0, W - 1)[:, None, :]
+        cells = cells.flatten(1)  # (M, D*D) flat cell indices
     else:  # boxes as large as the grid: test every cell
         cells = torch.arange(H * W).expand(b.shape[0], -1)
         on_grid = torch.ones_like(cells, dtype=torch.bool)

@@ -2,7 +2,7 @@
 # On a fresh machine with no GPU and no network it writes a tiny random Qwen3-VL
 # (outputs/tiny_base, ~0.3 M parameters) and 2000 sampled synthetic scenes, intersection-heavy
 # and with counterfactual groups (outputs/data/synthetic_tiny_v2, about 2700 rows), trains for
-# 400 steps (about 1.2 epochs), evaluates on the held-out test rows against the
+# 400 steps (about 1.5 epochs), evaluates on the held-out test rows against the
 # constant-velocity and constant-acceleration baselines, checks whether the model reads its
 # image and command and what its field marks (eval_results.json: sensitivity, field,
 # command following), and exports outputs/tiny/model for `read-vla infer`.
@@ -62,8 +62,9 @@ schedule:
   name: cosine
   warmup_ratio: 0.05
 train:
-  # 400 steps keep the one-command demo, install included, near 12 minutes on 2 idle cores
-  # (README, Results: 0.7-1.0 s a step on the machine measured; 800 steps took 18 min 50 s).
+  # 400 steps keep the one-command demo, install included, under 12 minutes on 2 idle cores
+  # (README, Results: 11 min 32 s, 0.7-0.9 s a step on the machine measured; 800 steps took
+  # 18 min 50 s).
   max_steps: 400
   epochs: null
   per_device_batch_size: 8  # one process on 2 cores: 8 scenes a step

@@ -6,6 +6,8 @@ into ``--out``::
 
     eval_results.json   means per planner (the score, every sub-score, ADE, FDE, rates, time)
     scores.csv          one row per scene and planner
+    trajectories/<planner>.json         every planner's poses by scene token, the format
+                                        ``read-vla refine --trajectories`` reads
     plots/subscores.png                 sub-score bars per planner
     plots/terminal_risk_survival.png    P(terminal risk > r) along each planner's trajectories
     plots/worst/NN_<token>.png          the worst-scored scenes: field, proposals, before/after
@@ -55,7 +57,7 @@ def add_evaluate(sub) -> None:
         action="store_true",
         help="also score every planner refined on the model's field (rule-based field without --model)",
     )
-    p.add_argument("--rho", type=float, default=None, help="refinement threshold on mean risk (default 0.1)")
+    _add_threshold(p)
     p.add_argument(
         "--field-select",
         type=float,
@@ -98,7 +100,7 @@ def add_refine(sub) -> None:
         action="store_true",
         help="use the hand-designed field (read_vla.field.rule_based)",
     )
-    p.add_argument("--rho", type=float, default=None, help="refinement threshold on mean risk (default 0.1)")
+    _add_threshold(p)
     p.add_argument("--version", choices=("v1", "v2"), default="v1", help="score reported before/after")
     p.add_argument("--num-proc", type=int, default=1, help="processes of the PDM scorer (default 1)")
     p.add_argument("--batch-size", type=int, default=8, help="scenes per forward pass (default 8)")
@@ -109,6 +111,21 @@ def add_refine(sub) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
+def _add_threshold(p) -> None:
+    threshold = p.add_mutually_exclusive_group()
+    threshold.add_argument(
+        "--rho", type=float, default=None, help="refine plans whose mean risk exceeds this (default 0.1)"
+    )
+    threshold.add_argument(
+        "--rho-quantile",
+        type=float,
+        default=None,
+        metavar="Q",
+        help="refine plans whose mean risk exceeds the Q-quantile of their scene's own field "
+        "(a threshold relative to the field's scale, for learned fields whose floor is not 0)",
+    )
+
+
 # ---------------------------------------------------------------------------- checks
 def _positive(value, name: str, allow_none: bool = False, minimum: int = 1) -> None:
     if value is None and allow_none:
@@ -117,15 +134,23 @@ def _positive(value, name: str, allow_none: bool = False, minimum: int = 1) -> N
         raise CLIError(f"{name} must be an integer >= {minimum}, got {value}")
 
 
-def _refine_config(rho):
+def _refine_config(rho, rho_quantile=None):
     from read_vla.refine import RefineConfig
 
-    if rho is None:
-        return RefineConfig()
+    flag = "--rho-quantile" if rho_quantile is not None else "--rho"
+    settings = {"rho": rho} if rho is not None else {}
+    if rho_quantile is not None:
+        settings["rho_quantile"] = rho_quantile
     try:
-        return RefineConfig(rho=rho)
+        return RefineConfig(**settings)
     except ValueError as error:
-        raise CLIError(f"--rho: {error}") from None
+        raise CLIError(f"{flag}: {error}") from None
+
+
+def _threshold_text(refine) -> str:
+    if refine.rho_quantile is not None:
+        return f"mean risk > the {refine.rho_quantile:g}-quantile of the scene's field"
+    return f"mean risk > rho = {refine.rho:g}"
 
 
 def _check_model(path, flag: str = "--model") -> Path | None:
@@ -496,7 +521,7 @@ def _write_plots(report, folder: Path, refine) -> list[Path]:
         written.append(
             plot_risk_survival(
                 risks,
-                rho=refine.rho if refine is not None else None,
+                rho=refine.rho if refine is not None and refine.rho_quantile is None else None,
                 highlight="model" if "model" in risks else None,
                 title=f"Terminal risk on the {field} ({len(report.tokens)} scenes)",
                 out=folder / "terminal_risk_survival.png",
@@ -524,6 +549,7 @@ def run_evaluate(args) -> None:
 
     from read_vla.eval import scenes_from_dataset
     from read_vla.eval.report import PlannerRun, score_planners
+    from read_vla.eval.trajectory_files import write_trajectory_file
     from read_vla.files import temporary_dir
 
     out = Path(args.out)
@@ -541,7 +567,7 @@ def run_evaluate(args) -> None:
             raise CLIError(f"--field-select: the margin must lie in [0, 1], got {args.field_select}")
     if model is None and not names:
         raise CLIError("nothing to score: give --model or at least one planner in --baselines")
-    refine = _refine_config(args.rho) if (args.refine or args.num_worst) else None
+    refine = _refine_config(args.rho, args.rho_quantile) if (args.refine or args.num_worst) else None
     progress = not args.quiet
 
     dataset = _load_split(args.data, args.split)
@@ -608,9 +634,13 @@ def run_evaluate(args) -> None:
         }
         if args.refine:
             metadata["refinement_field"] = source.name
-            metadata["rho"] = refine.rho
+            metadata["rho"] = refine.rho if refine.rho_quantile is None else None
+            metadata["rho_quantile"] = refine.rho_quantile
         report.write_json(work / "eval_results.json", **metadata)
         report.write_csv(work / "scores.csv")
+        for run in ordered:
+            poses = dict(zip(report.tokens, run.trajectories))
+            write_trajectory_file(work / "trajectories" / f"{run.name}.json", poses)
         _write_plots(report, work / "plots", refine if args.refine else None)
         primary = "model" if model is not None else names[0]
         if args.num_worst and source is not None and not getattr(source, "has_field", True):
@@ -630,7 +660,7 @@ def run_evaluate(args) -> None:
         score = report.score
         print(
             f"refined {base}: {score.upper()} {pair[f'{score}_before']:.3f} -> {pair[f'{score}_after']:.3f} "
-            f"({pair['refined_scenes']} of {len(scenes)} trajectories above rho = {refine.rho:g})"
+            f"({pair['refined_scenes']} of {len(scenes)} trajectories with {_threshold_text(refine)})"
         )
     if "expert" in report.per_scene:
         expert = float(np.nanmean(report.per_scene["expert"][report.score]))
@@ -661,7 +691,7 @@ def run_refine(args) -> None:
         raise CLIError(str(error)) from None
     _positive(args.num_proc, "--num-proc")
     _positive(args.batch_size, "--batch-size")
-    refine = _refine_config(args.rho)
+    refine = _refine_config(args.rho, args.rho_quantile)
     model = _check_model(args.field_model, "--field-model")
     progress = not args.quiet
 
@@ -707,7 +737,7 @@ def run_refine(args) -> None:
     print(report.table())
     moved = int(sum(not np.array_equal(a, b) for a, b in zip(after.trajectories, plans)))
     print(
-        f"refined {int(after.refined.sum())} of {len(tokens)} trajectories (mean risk > rho = {refine.rho:g}; "
+        f"refined {int(after.refined.sum())} of {len(tokens)} trajectories ({_threshold_text(refine)}; "
         f"{moved} moved) on {field_name}: {score.upper()} {before_score:.3f} -> {after_score:.3f}"
     )
     print(f"wrote {out}")

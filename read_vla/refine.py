@@ -25,6 +25,14 @@ of its neighbours). ``L_traj`` is a weighted sum of six terms, all per trajector
 * ``progress``: squared shortfall of the final pose's progress along the initial
   trajectory's direction (origin to initial final pose) below the initial progress.
 
+The threshold is absolute (``rho``, for fields whose safe cells sit near 0, like the
+rule-based one) or, with ``rho_quantile = q``, relative to each scene's own field: a
+trajectory is refined when its mean risk exceeds the ``q``-quantile of its scene's field
+over every cell and slice. A learned field need not reach 0 on drivable cells (a field
+that has not learned the scene spreads its prior over every road cell), and an absolute
+``rho`` below that floor refines every plan; a quantile refines the plans that run through
+the scene's riskier part whatever the field's scale.
+
 Headings follow motion only where there is motion: refinement turns pose ``k`` away from
 its initial heading by at most ``max_curvature * s_k``, with ``s_k`` the distance driven up
 to it (the shorter of the initial and the refined path), so a vehicle that stands keeps
@@ -45,7 +53,14 @@ import torch
 
 from read_vla.field.grid import FieldGrid
 
-__all__ = ["RefineConfig", "RefineResult", "refine_trajectories", "trajectory_regulariser", "trajectory_risk"]
+__all__ = [
+    "RefineConfig",
+    "RefineResult",
+    "field_quantile",
+    "refine_trajectories",
+    "trajectory_regulariser",
+    "trajectory_risk",
+]
 
 
 # ---------------------------------------------------------------------------- configuration
@@ -54,6 +69,7 @@ class RefineConfig:
     """Constants of the refinement (defaults: risk values in [0, 1], NAVSIM's 8 x 0.5 s poses)."""
 
     rho: float = 0.1  # refine only trajectories whose initial mean risk is above this
+    rho_quantile: float | None = None  # if set, the threshold is this quantile of the scene's field
     steps: int = 100  # Adam steps
     lr: float = 0.05  # Adam learning rate (m/s^2 of second difference, radians), cosine-decayed to 0
     lambda_risk: float = 1.0  # weight of L_risk, the mean risk along the trajectory
@@ -75,8 +91,12 @@ class RefineConfig:
     def __post_init__(self) -> None:
         for item in fields(self):
             value = getattr(self, item.name)
+            if value is None and item.name == "rho_quantile":
+                continue
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"RefineConfig.{item.name} must be a finite number, got {value!r}")
+        if self.rho_quantile is not None and not 0.0 <= self.rho_quantile <= 1.0:
+            raise ValueError(f"RefineConfig.rho_quantile must lie in [0, 1], got {self.rho_quantile}")
         for name in ("steps", "chunk_poses"):
             value = getattr(self, name)
             minimum = 0 if name == "steps" else 1
@@ -100,13 +120,17 @@ class RefineResult:
         risk_before: ``(*L,)`` float32 mean risk of the input trajectories.
         risk_after: ``(*L,)`` float32 mean risk of the returned trajectories (``== risk_before``
             where not refined).
-        refined: ``(*L,)`` bool, True where ``risk_before > rho`` and the trajectory was optimised.
+        refined: ``(*L,)`` bool, True where ``risk_before > threshold`` and the trajectory was
+            optimised.
+        threshold: ``(B,)`` float32, the threshold of every field sample: ``rho``, or the
+            ``rho_quantile``-quantile of that sample's field.
     """
 
     trajectories: torch.Tensor
     risk_before: torch.Tensor
     risk_after: torch.Tensor
     refined: torch.Tensor
+    threshold: torch.Tensor
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -134,6 +158,35 @@ def trajectory_risk(field, positions: torch.Tensor) -> torch.Tensor:
             f"expected {(B, M * K)}"
         )
     return values.to(torch.float32).reshape(B, M, K)
+
+
+def field_quantile(field, q: float) -> torch.Tensor:
+    """``(B,)`` float32: the ``q``-quantile of every field sample's values over all its cells
+    and slices.
+
+    Args:
+        field: an object with ``sample_grid() -> (B, T, H, W)`` (e.g. ``GaussianRiskField``),
+            or with a ``grid`` (``FieldGrid``) and ``query``, queried at every cell centre.
+        q: the quantile, in [0, 1] (linear interpolation between cell values).
+    """
+    with torch.no_grad():
+        if hasattr(field, "sample_grid"):
+            values = field.sample_grid()
+        elif isinstance(getattr(field, "grid", None), FieldGrid) and _field_batch(field) is not None:
+            grid, B = field.grid, _field_batch(field)
+            device = getattr(field, "device", None)
+            centres = grid.cell_centers(device=device).reshape(1, -1, 2)  # (1, N, 2), N = H * W
+            T, N = grid.num_slices, centres.shape[1]
+            points = centres.repeat(1, T, 1).expand(B, T * N, 2)
+            slices = torch.arange(T, device=device).repeat_interleave(N).expand(B, T * N)
+            values = field.query(points, slices)
+        else:
+            raise TypeError(
+                f"rho_quantile needs the whole field: {type(field).__name__} has neither sample_grid() "
+                "nor a FieldGrid grid with batch_size; pass an absolute rho instead"
+            )
+        values = values.to(torch.float32).reshape(values.shape[0], -1)
+        return torch.quantile(values, q, dim=1)
 
 
 def _default_times(field, K: int, device) -> torch.Tensor:
@@ -349,7 +402,8 @@ def refine_trajectories(
     config: RefineConfig | None = None,
     times: torch.Tensor | None = None,
 ) -> RefineResult:
-    """Refine the trajectories whose mean risk on ``field`` exceeds ``config.rho`` (Eq. refine).
+    """Refine the trajectories whose mean risk on ``field`` exceeds the threshold (Eq. refine):
+    ``config.rho``, or the ``config.rho_quantile``-quantile of each sample's field.
 
     Args:
         trajectories: ``(B, K, 3)`` poses ``(x, y, heading)`` in the ego frame, one per field
@@ -396,7 +450,15 @@ def refine_trajectories(
         risk_before = trajectory_risk(field, traj[..., :2]).mean(dim=-1)  # (B, M)
     if not torch.isfinite(risk_before).all():
         raise ValueError("field.query returned NaN or Inf along the trajectories")
-    refined = risk_before > config.rho
+    if config.rho_quantile is None:
+        threshold = torch.full((B,), float(config.rho), device=traj.device)
+    else:
+        threshold = field_quantile(field, config.rho_quantile).to(traj.device)
+        if threshold.shape != (B,) or not torch.isfinite(threshold).all():
+            raise ValueError(
+                f"the field's {config.rho_quantile:g}-quantile per sample is not finite of shape ({B},)"
+            )
+    refined = risk_before > threshold[:, None]
     out = trajectories.detach().clone()
     out4 = out[:, None] if single else out  # a view: writes land in out
     risk_after = risk_before.clone()
@@ -425,4 +487,4 @@ def refine_trajectories(
 
     if single:
         risk_before, risk_after, refined = risk_before[:, 0], risk_after[:, 0], refined[:, 0]
-    return RefineResult(out, risk_before, risk_after, refined)
+    return RefineResult(out, risk_before, risk_after, refined, threshold)

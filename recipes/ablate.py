@@ -14,7 +14,9 @@ demo) with the same data, steps, batch and seeds; only the variant's settings di
 the preset's test split (PDMS and its sub-scores, ADE/FDE, collision and off-road rates), and
 the recipe's own final evaluation adds the input checks (image sensitivity, command
 following, field AUROCs). Inference-time rows (``+refine``, ``+field_select``) reuse the
-``read`` checkpoints.
+``read`` checkpoints; ``--rho`` or ``--rho-quantile`` sets ``+refine``'s threshold (to rescore
+finished runs at another one, delete their ``runs/read/seed-<s>/evaluate/`` folders and pass
+``--resume``: nothing is retrained).
 
 Writes, under ``--out``:
 
@@ -408,6 +410,10 @@ class Ablation:
             argv += ["--limit", str(self.config.eval.test_scenes)]
         if refine:
             argv += ["--refine"]
+            if self.args.rho is not None:
+                argv += ["--rho", str(self.args.rho)]
+            if self.args.rho_quantile is not None:
+                argv += ["--rho-quantile", str(self.args.rho_quantile)]
         if select:
             argv += ["--field-select", str(self.args.select_margin)]
         started = time.perf_counter()
@@ -462,6 +468,7 @@ class Ablation:
             "settings": [*self.suite.settings, *RUN_SETTINGS, *self.user_settings],
             "seeds": self.seeds,
             "interval": "t over seeds" if len(self.seeds) > 1 else "t over scenes (one seed)",
+            "refine_threshold": _threshold(self.args),
             "missing": missing,
             "variants": {},
         }
@@ -521,6 +528,15 @@ class Ablation:
         if any(v["runs"] for v in report["variants"].values()):
             plot_ablation(report, self.out / "ablation.png")
         return report
+
+
+def _threshold(args: argparse.Namespace) -> str:
+    """The refinement threshold of ``+refine``, in words."""
+    if args.rho_quantile is not None:
+        return f"mean risk above the {args.rho_quantile:g}-quantile of the scene's field"
+    from read_vla.refine import RefineConfig
+
+    return f"mean risk above rho = {args.rho if args.rho is not None else RefineConfig().rho:g}"
 
 
 def _model_defaults() -> dict:
@@ -643,6 +659,8 @@ def format_markdown(report: dict) -> str:
         f"Compute: {report['compute_seconds'] / 60:.1f} min of training and scoring.",
         "",
     ]
+    if "+refine" in report["variants"] and report.get("refine_threshold"):
+        lines += [f"`+refine` refines the plans with {report['refine_threshold']}.", ""]
     if report["missing"]:
         lines += [f"Not finished yet: {', '.join(report['missing'])}.", ""]
     world = report.get("world")
@@ -764,7 +782,25 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--select-margin", type=float, default=0.1, help="score-probability margin of +field_select (0.1)"
     )
+    threshold = parser.add_mutually_exclusive_group()
+    threshold.add_argument(
+        "--rho",
+        type=float,
+        default=None,
+        help="+refine: refine above this mean risk (default read_vla.refine's, 0.1)",
+    )
+    threshold.add_argument(
+        "--rho-quantile",
+        type=float,
+        default=None,
+        metavar="Q",
+        help="+refine: refine above the Q-quantile of the scene's own field instead",
+    )
     args = parser.parse_args(argv)
+    if args.rho_quantile is not None and not 0.0 <= args.rho_quantile <= 1.0:
+        parser.error(f"--rho-quantile must lie in [0, 1], got {args.rho_quantile}")
+    if args.rho is not None and not math.isfinite(args.rho):
+        parser.error(f"--rho must be a finite number, got {args.rho}")
     for name in ("seeds", "num_proc"):
         value = getattr(args, name)
         if value is not None and value < 1:

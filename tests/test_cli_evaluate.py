@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from read_vla.cli import main
+from read_vla.eval.trajectory_files import read_trajectory_file
 from read_vla.files import current_umask
 
 
@@ -32,7 +33,11 @@ def test_baselines_with_rule_based_refinement(scene_data, tmp_path, capsys):
     names = ["constant_velocity", "constant_acceleration", "expert"]
     assert list(results["planners"]) == [n + s for n in names for s in ("", "+refine")]
     assert results["split"] == "test" and results["num_scenes"] == 3 and results["version"] == "v1"
-    assert results["refinement_field"] == "rule_based" and results["rho"] == 0.02
+    assert (
+        results["refinement_field"] == "rule_based"
+        and results["rho"] == 0.02
+        and results["rho_quantile"] is None
+    )
     expert = results["planners"]["expert"]
     assert expert["ade"] == 0.0 and expert["pdms"] > 0.9  # the logged drive is a sanity row
 
@@ -58,6 +63,19 @@ def test_baselines_with_rule_based_refinement(scene_data, tmp_path, capsys):
     assert (plots / "subscores.png").stat().st_size > 0
     assert (plots / "terminal_risk_survival.png").stat().st_size > 0
     assert len(list((plots / "worst").glob("01_*.png"))) == 1
+    # Every planner's poses are written in the format read-vla refine reads: refining the
+    # written constant-velocity plans again gives the evaluation's refined ones.
+    written = {p.stem for p in (out / "trajectories").glob("*.json")}
+    assert written == set(results["planners"])
+    cv = read_trajectory_file(out / "trajectories" / "constant_velocity.json").trajectories
+    assert list(cv) == [r["token"] for r in rows if r["planner"] == "constant_velocity"]
+    again = tmp_path / "again.json"
+    argv = ["refine", "--trajectories", str(out / "trajectories" / "constant_velocity.json")]
+    argv += ["--data", str(scene_data), "--rule-based-field", "--rho", "0.02", "--out", str(again), "--quiet"]
+    assert main(argv) == 0
+    refined = read_trajectory_file(out / "trajectories" / "constant_velocity+refine.json").trajectories
+    for token, poses in read_trajectory_file(again).trajectories.items():
+        np.testing.assert_allclose(poses, refined[token], atol=1e-5, rtol=0)
 
 
 def test_model_with_v2_and_overwrite(scene_data, tiny_planner, tmp_path, capsys):
@@ -103,6 +121,7 @@ def test_model_with_v2_and_overwrite(scene_data, tiny_planner, tmp_path, capsys)
         (["--limit", "0"], "--limit must be an integer >= 1, got 0"),
         (["--baselines", ""], "nothing to score: give --model"),
         (["--rho", "nan"], "--rho: RefineConfig.rho must be a finite number"),
+        (["--rho-quantile", "2"], "--rho-quantile: RefineConfig.rho_quantile must lie in [0, 1], got 2.0"),
     ],
 )
 def test_bad_input_fails_with_one_line(scene_data, tmp_path, capsys, extra, message):

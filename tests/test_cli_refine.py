@@ -64,6 +64,23 @@ def test_json_round_trip_on_the_rule_based_field(scene_data, planned, tmp_path, 
     assert "exists; pass --overwrite" in capsys.readouterr().err
 
 
+def test_quantile_threshold_refines_what_lies_above_the_scenes_field(scene_data, planned, tmp_path, capsys):
+    source = tmp_path / "plans.json"
+    source.write_text(json.dumps({token: poses.tolist() for token, poses in planned.items()}))
+    # No plan's mean risk exceeds its scene's field maximum: all are written back as they were.
+    out = tmp_path / "top.json"
+    assert _refine(scene_data, source, out, "--rule-based-field", "--rho-quantile", "1") == 0
+    printed = capsys.readouterr().out
+    assert "refined 0 of 3 trajectories (mean risk > the 1-quantile of the scene's field; 0 moved)" in printed
+    assert json.loads(out.read_text()) == {token: poses.tolist() for token, poses in planned.items()}
+    # --rho and --rho-quantile are one threshold, given one way.
+    with pytest.raises(SystemExit):
+        _refine(
+            scene_data, source, tmp_path / "x.json", "--rule-based-field", "--rho", "0", "--rho-quantile", "1"
+        )
+    assert "not allowed with argument" in capsys.readouterr().err
+
+
 def test_navsim_submission_keeps_its_layout(scene_data, planned, tiny_planner, tmp_path, capsys):
     source = write_submission(tmp_path / "submission.pkl", planned, team_name="team", two_stage=True)
     out = tmp_path / "refined.pkl"

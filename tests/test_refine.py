@@ -7,7 +7,13 @@ import torch
 
 from read_vla.field import FieldGrid
 from read_vla.field.rule_based import rule_based_field
-from read_vla.refine import RefineConfig, refine_trajectories, trajectory_regulariser, trajectory_risk
+from read_vla.refine import (
+    RefineConfig,
+    field_quantile,
+    refine_trajectories,
+    trajectory_regulariser,
+    trajectory_risk,
+)
 
 GRID = FieldGrid(x_max=40.0, y_min=-16.0, y_max=16.0)
 TIMES = GRID.slice_times()  # 0.5 .. 4.0 s
@@ -94,6 +100,47 @@ def test_mixed_batch_refines_only_trajectories_above_rho():
     # Each refined candidate ends as if refined alone.
     alone = refine_trajectories(candidates[0, 2][None], field[0])
     torch.testing.assert_close(result.trajectories[0, 2], alone.trajectories[0], atol=1e-5, rtol=0)
+
+
+class Affine:
+    """``offset + scale * field``, duck-typed with ``query``, ``grid`` and ``batch_size`` only
+    (no ``sample_grid``): a learned field whose drivable cells sit at a floor above 0."""
+
+    def __init__(self, field, offset, scale):
+        self.field, self.offset, self.scale = field, offset, scale
+        self.grid, self.batch_size = field.grid, field.batch_size
+
+    def query(self, points, slice_index):
+        return self.offset + self.scale * self.field.query(points, slice_index)
+
+
+def test_quantile_threshold_is_the_scenes_own_field_quantile():
+    field = blob_field([(20.0, 0.5), (10.0, -3.0)])
+    for q in (0.0, 0.5, 0.97, 1.0):
+        expected = torch.quantile(field.sample_grid().reshape(2, -1), q, dim=1)
+        torch.testing.assert_close(field_quantile(field, q), expected)
+        # Without sample_grid the cell centres are queried: the same values.
+        torch.testing.assert_close(field_quantile(Affine(field, 0.0, 1.0), q), expected, atol=1e-5, rtol=0)
+    candidates = torch.stack([straight(), straight(y=9.0)])[None].expand(2, -1, -1, -1)
+    result = refine_trajectories(candidates, field, RefineConfig(rho_quantile=0.97))
+    torch.testing.assert_close(result.threshold, field_quantile(field, 0.97))
+    assert result.refined.tolist() == [[True, False], [False, False]]
+    absolute = refine_trajectories(candidates, field, RefineConfig(rho=0.25))
+    assert torch.equal(absolute.threshold, torch.full((2,), 0.25))
+
+
+def test_quantile_threshold_does_not_depend_on_the_fields_floor_or_scale():
+    field = blob_field([(20.0, 0.5), None])
+    candidates = torch.stack([straight(), straight(y=9.0), straight(y=-0.5)])[None].expand(2, -1, -1, -1)
+    config = RefineConfig(rho_quantile=0.97, steps=0)
+    plain = refine_trajectories(candidates, field, config)
+    assert plain.refined.tolist() == [[True, False, True], [False, False, False]]
+    raised = Affine(field, offset=0.3, scale=0.5)
+    shifted = refine_trajectories(candidates, raised, config)
+    assert torch.equal(shifted.refined, plain.refined)
+    torch.testing.assert_close(shifted.threshold, 0.3 + 0.5 * plain.threshold, atol=1e-5, rtol=0)
+    # An absolute rho below the floor refines every plan, the clear ones too.
+    assert bool(refine_trajectories(candidates, raised, RefineConfig(rho=0.1, steps=0)).refined.all())
 
 
 class MovingBlob:
@@ -222,6 +269,10 @@ def test_bad_inputs_name_the_argument():
         RefineConfig(steps=-1)
     with pytest.raises(ValueError, match="RefineConfig.keep_weight must be >= 0"):
         RefineConfig(keep_weight=-0.1)
+    with pytest.raises(ValueError, match=r"RefineConfig.rho_quantile must lie in \[0, 1\], got 1.5"):
+        RefineConfig(rho_quantile=1.5)
+    with pytest.raises(TypeError, match="rho_quantile needs the whole field: MovingBlob has neither"):
+        refine_trajectories(straight()[None], MovingBlob(), RefineConfig(rho_quantile=0.9))
 
 
 def test_refinement_does_not_rotate_a_standing_vehicle():

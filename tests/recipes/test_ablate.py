@@ -7,6 +7,7 @@ import importlib.util
 import json
 import math
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -129,6 +130,33 @@ def test_a_second_call_needs_resume_and_then_skips_finished_runs(quick, capsys):
     assert record.read_text() == before
 
 
+@pytest.mark.slow
+def test_refine_threshold_rescoring_keeps_the_checkpoints(quick, tmp_path, capsys):
+    root, argv = quick
+    out = tmp_path / "out"
+    shutil.copytree(root / "out", out)
+    argv = [*argv[: argv.index("--out") + 1], str(out), *argv[argv.index("--out") + 2 :]]
+    weights = out / "runs" / "read" / "seed-0" / "model" / "heads.safetensors"
+    trained = weights.stat().st_mtime_ns
+    shutil.rmtree(out / "runs" / "read" / "seed-0" / "evaluate")
+    capsys.readouterr()
+    assert ablate.main([*argv, "--resume", "--rho-quantile", "1"]) == 0
+    printed = capsys.readouterr().out
+    assert ": training (log:" not in printed and "read seed 0: scoring" in printed
+    assert "no_field seed 0: scoring" not in printed
+    assert weights.stat().st_mtime_ns == trained
+    scored = json.loads((out / "runs" / "read" / "seed-0" / "evaluate" / "eval_results.json").read_text())
+    assert scored["rho"] is None and scored["rho_quantile"] == 1.0
+    # No plan's mean risk lies above its scene's field maximum: refinement leaves every plan.
+    assert scored["refinement"]["model"]["refined_scenes"] == 0
+    assert scored["planners"]["model+refine"]["ade"] == scored["planners"]["model"]["ade"]
+    report = json.loads((out / "ablation.json").read_text())
+    assert report["refine_threshold"] == "mean risk above the 1-quantile of the scene's field"
+    assert (
+        "`+refine` refines the plans with mean risk above the 1-quantile" in (out / "ablation.md").read_text()
+    )
+
+
 def test_variant_settings_follow_the_preset(capsys):
     argv = ["--suite", "paper", "--config", str(TINY), "--out", "unused", "--list"]
     assert ablate.main([*argv, "--set", "model.config.num_queries=3"]) == 0
@@ -163,6 +191,9 @@ def test_bad_arguments_fail_with_one_line(capsys, tmp_path):
     with pytest.raises(SystemExit):
         ablate.parse_args(["--out", str(tmp_path), "--seeds", "0"])
     assert "--seeds must be >= 1, got 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        ablate.parse_args(["--out", str(tmp_path), "--rho-quantile", "2"])
+    assert "--rho-quantile must lie in [0, 1], got 2.0" in capsys.readouterr().err
 
 
 def test_intervals_are_student_t():

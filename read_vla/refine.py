@@ -456,7 +456,8 @@ def refine_trajectories(
         threshold = field_quantile(field, config.rho_quantile).to(traj.device)
         if threshold.shape != (B,) or not torch.isfinite(threshold).all():
             raise ValueError(
-                f"the field's {config.rho_quantile:g}-quantile per sample is not finite of shape ({B},)"
+                f"the field's {config.rho_quantile:g}-quantile must be {B} finite values, one per field "
+                f"sample; got shape {tuple(threshold.shape)} (NaN or Inf in the field?)"
             )
     refined = risk_before > threshold[:, None]
     out = trajectories.detach().clone()

@@ -56,7 +56,8 @@ FIELD_TERMS = ("ndr", "agent", "reg", "gt", "res")
 PAPER_REG = 0.5  # the paper's lambda_r, the value the preset's own sparsity weight stands for
 
 # Metric name -> (where it comes from, label in the tables). "evaluate": read-vla evaluate's
-# row of the planner; "recipe": the recipe's eval_results.json (input checks).
+# row of the planner; "scores": from its per-scene rows in scores.csv; "recipe": the
+# recipe's eval_results.json (input checks).
 METRICS = {
     "pdms": ("evaluate", "PDMS"),
     "no_at_fault_collisions": ("evaluate", "NC"),
@@ -72,6 +73,7 @@ METRICS = {
     "command_following": ("recipe", "cmd"),
     "auroc_non_drivable": ("recipe", "AUROC ndr"),
     "auroc_agent": ("recipe", "AUROC agent"),
+    "risk_failure_auroc": ("scores", "risk AUROC fail"),
 }
 # Per-scene columns of scores.csv for the paired differences.
 PER_SCENE = {
@@ -589,16 +591,27 @@ def _run_metrics(run: Run, planner: str) -> tuple[dict, dict]:
     metrics["auroc_non_drivable"] = quality.get("auroc_non_drivable")
     metrics["auroc_agent"] = quality.get("auroc_agent")
     per_scene: dict[str, list[float]] = {m: [] for m in PER_SCENE}
-    tokens = []
+    tokens, risk = [], []
+
+    def number(cell) -> float:
+        return float(cell) if cell not in ("", None) else float("nan")
+
     with open(run.evaluation / "scores.csv", newline="") as file:
         for row in csv.DictReader(file):
             if row["planner"] != planner:
                 continue
             tokens.append(row["token"])
+            risk.append(number(row.get("mean_risk")))
             for metric, column in PER_SCENE.items():
-                cell = row.get(column, "")
-                per_scene[metric].append(float(cell) if cell not in ("", None) else float("nan"))
+                per_scene[metric].append(number(row.get(column)))
     per_scene["token"] = tokens
+    # How well the field's risk along each plan ranks the plans that fail (None: no field).
+    metrics["risk_failure_auroc"] = None
+    if risk and not np.isnan(risk).all():
+        from read_vla.eval.report import risk_failure_auroc
+
+        value = risk_failure_auroc(risk, per_scene["collision_rate"], per_scene["offroad_rate"])
+        metrics["risk_failure_auroc"] = None if math.isnan(value) else value
     return metrics, per_scene
 
 

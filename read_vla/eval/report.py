@@ -3,8 +3,9 @@
 ``score_planners`` takes every planner's trajectories for the same scenes (a ``PlannerRun``
 each: the model, the baselines, the expert, any of them refined) and returns a
 ``ScoreReport``: per-scene values of every PDM sub-score, the PDMS (v1) or EPDMS (v2), ADE,
-FDE, open-loop collision and off-road, the terminal risk on a field when one was queried,
-and the planning time. The report writes ``eval_results.json`` (means per planner) and
+FDE, open-loop collision and off-road, the terminal and mean risk on a field when one was
+queried (with how well that risk ranks the plans that fail, ``risk_failure_auroc``), and the
+planning time. The report writes ``eval_results.json`` (means per planner) and
 ``scores.csv`` (one row per scene and planner) and prints one table.
 
 The benchmark figure is NAVSIM's: the mean over scenes of the per-scene score, never a
@@ -28,6 +29,7 @@ import numpy as np
 from read_vla.files import temporary_path
 
 from .evaluate import EvalScene, OpenLoopScorer, write_eval_results
+from .field_quality import auroc
 
 SCORE_NAMES = {"v1": "pdms", "v2": "epdms"}
 # NAVSIM's sub-scores in the order of its tables, with the abbreviations papers use.
@@ -54,6 +56,21 @@ def score_name(version: str) -> str:
     if version not in SCORE_NAMES:
         raise ValueError(f"version must be one of {', '.join(SCORE_NAMES)}, got {version!r}")
     return SCORE_NAMES[version]
+
+
+def risk_failure_auroc(mean_risk: np.ndarray, collision: np.ndarray, offroad: np.ndarray) -> float:
+    """How well a field's mean risk along each trajectory ranks the trajectories that fail.
+
+    The AUROC (``read_vla.eval.field_quality.auroc``) of ``mean_risk`` for an open-loop
+    failure, a collision or leaving the drivable area, over the scenes where all three are
+    defined: 0.5 when the field's risk says nothing of which plans fail, 1 when every failing
+    plan is riskier than every other. A field that refinement can improve plans on must
+    score well above 0.5 here. NaN when no plan fails or every plan does.
+    """
+    risk, collision, offroad = (np.asarray(a, dtype=np.float64) for a in (mean_risk, collision, offroad))
+    judged = ~(np.isnan(risk) | np.isnan(collision) | np.isnan(offroad))
+    failed = (collision[judged] > 0) | (offroad[judged] > 0)
+    return auroc(risk[judged], failed)
 
 
 @dataclass
@@ -112,6 +129,11 @@ class ScoreReport:
             out[name] = float(values[judged].mean()) if judged.any() else float("nan")
             if not judged.all():
                 out[f"{name}_num_scenes"] = int(judged.sum())
+        columns = self.per_scene[planner]
+        if "mean_risk" in columns and "collision" in columns and "offroad" in columns:
+            out["risk_failure_auroc"] = risk_failure_auroc(
+                columns["mean_risk"], columns["collision"], columns["offroad"]
+            )
         run = self.runs[planner]
         out["plan_time_ms"] = (
             float("nan") if run.plan_seconds is None else 1000.0 * run.plan_seconds / len(self.tokens)

@@ -7,7 +7,7 @@ import csv
 import numpy as np
 import pytest
 
-from read_vla.eval.report import PlannerRun, ScoreReport
+from read_vla.eval.report import PlannerRun, ScoreReport, risk_failure_auroc
 
 
 def _report():
@@ -33,6 +33,26 @@ def test_means_skip_unjudged_scenes_and_pairs_name_both_planners():
     pair = report.results()["refinement"]["a"]
     assert pair["refined_planner"] == "a+refine" and pair["refined_scenes"] == 2
     assert pair["pdms_before"] == 0.25 and pair["pdms_after"] == pytest.approx(0.4)
+
+
+def test_risk_failure_auroc_ranks_the_plans_that_fail():
+    risk = np.array([0.9, 0.1, 0.5, 0.2, np.nan, 0.3])
+    collision = np.array([1.0, 0.0, 0.0, 0.0, 1.0, 0.0])
+    offroad = np.array([0.0, 0.0, 1.0, 0.0, 0.0, np.nan])
+    # Judged: scenes 0-3 (4 has no risk, 5 no off-road); failures 0 and 2 (0.9, 0.5) above
+    # both others (0.1, 0.2): a perfect ranking.
+    assert risk_failure_auroc(risk, collision, offroad) == 1.0
+    # Swap one: the failing 0.5 now below a clean 0.6 -> 3 of the 4 pairs ordered.
+    assert risk_failure_auroc(np.array([0.9, 0.1, 0.5, 0.6]), collision[:4], offroad[:4]) == 0.75
+    # A field that is the same along every plan says nothing: ties count one half.
+    assert risk_failure_auroc(np.full(4, 0.3), collision[:4], offroad[:4]) == 0.5
+    assert np.isnan(risk_failure_auroc(risk[:4], np.zeros(4), np.zeros(4)))  # nothing fails
+    report = _report()
+    report.per_scene["a"].update(
+        mean_risk=np.array([0.2, 0.8, 0.4]), collision=np.array([0.0, 1.0, 0.0]), offroad=np.zeros(3)
+    )
+    assert report.means("a")["risk_failure_auroc"] == 1.0
+    assert "risk_failure_auroc" not in report.means("a+refine")  # no risk queried
 
 
 def test_worst_scenes_put_unjudged_first_then_lowest():

@@ -82,6 +82,8 @@ def test_quick_suite_trains_scores_and_reports_every_row(quick):
     recipe = json.loads((out / "runs" / "no_field" / "seed-0" / "eval_results.json").read_text())
     assert "field" not in recipe and "sensitivity" in recipe
     assert no_field["runs"]["0"]["auroc_non_drivable"] is None
+    assert no_field["runs"]["0"]["risk_failure_auroc"] is None  # no field, no risk along the plans
+    assert "risk_failure_auroc" in read["runs"]["0"]
     assert 0.0 <= read["runs"]["0"]["auroc_non_drivable"] <= 1.0
     config = json.loads((out / "runs" / "no_field" / "seed-0" / "model" / "config.json").read_text())
     assert config["beta_field"] == 0.0

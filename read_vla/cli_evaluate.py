@@ -740,4 +740,10 @@ def run_refine(args) -> None:
         f"refined {int(after.refined.sum())} of {len(tokens)} trajectories ({_threshold_text(refine)}; "
         f"{moved} moved) on {field_name}: {score.upper()} {before_score:.3f} -> {after_score:.3f}"
     )
+    warning = report.means("input").get("risk_failure_auroc", float("nan"))
+    if not np.isnan(warning):
+        print(
+            f"the field's mean risk ranks the input plans that collide or leave the road with AUROC "
+            f"{warning:.3f} (0.5: it says nothing of which plans fail)"
+        )
     print(f"wrote {out}")

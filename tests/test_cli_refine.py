@@ -73,6 +73,17 @@ def test_quantile_threshold_refines_what_lies_above_the_scenes_field(scene_data,
     printed = capsys.readouterr().out
     assert "refined 0 of 3 trajectories (mean risk > the 1-quantile of the scene's field; 0 moved)" in printed
     assert json.loads(out.read_text()) == {token: poses.tolist() for token, poses in planned.items()}
+    # Two expert drives and one swerve 20 m off to the left: the field ranks the failing plan first.
+    test, _ = load_scenes(scene_data, "test")
+    rows = test.select(range(3)).select_columns(["token", "trajectory"])
+    t = 0.5 * np.arange(1, 9)
+    swerve = np.stack([3.0 * t, 20.0 * (t / 4.0) ** 2, np.zeros(8)], axis=-1)
+    mixed = {row["token"]: (row["trajectory"] if i < 2 else swerve.tolist()) for i, row in enumerate(rows)}
+    source.write_text(json.dumps(mixed))
+    assert _refine(scene_data, source, tmp_path / "m.json", "--rule-based-field", "--rho-quantile", "1") == 0
+    printed = capsys.readouterr().out
+    assert "| input | 3 | " in printed and "| 0.333 |" in printed  # one of three plans leaves the road
+    assert "ranks the input plans that collide or leave the road with AUROC 1.000" in printed
     # --rho and --rho-quantile are one threshold, given one way.
     with pytest.raises(SystemExit):
         _refine(

@@ -42,9 +42,13 @@ def _refine(data, trajectories, out, *extra):
     )
 
 
+def _plans_file(path, planned):
+    path.write_text(json.dumps({token: poses.tolist() for token, poses in planned.items()}))
+    return path
+
+
 def test_json_round_trip_on_the_rule_based_field(scene_data, planned, tmp_path, capsys):
-    source = tmp_path / "plans.json"
-    source.write_text(json.dumps({token: poses.tolist() for token, poses in planned.items()}))
+    source = _plans_file(tmp_path / "plans.json", planned)
     out = tmp_path / "refined.json"
     assert _refine(scene_data, source, out, "--rule-based-field", "--rho", "0.0") == 0
     printed = capsys.readouterr().out
@@ -65,8 +69,7 @@ def test_json_round_trip_on_the_rule_based_field(scene_data, planned, tmp_path, 
 
 
 def test_quantile_threshold_refines_what_lies_above_the_scenes_field(scene_data, planned, tmp_path, capsys):
-    source = tmp_path / "plans.json"
-    source.write_text(json.dumps({token: poses.tolist() for token, poses in planned.items()}))
+    source = _plans_file(tmp_path / "plans.json", planned)
     # No plan's mean risk exceeds its scene's field maximum: all are written back as they were.
     out = tmp_path / "top.json"
     assert _refine(scene_data, source, out, "--rule-based-field", "--rho-quantile", "1") == 0

@@ -333,14 +333,17 @@ class Ablation:
         return runs
 
     def settings_for(self, run: Run) -> list[str]:
+        """The recipe's ``--set`` items of ``run``. The user's settings change the preset, so
+        each variant's own settings come after them (``--set model.config.beta_field=0.15``
+        moves ``read`` and keeps ``no_field`` at 0), and the suite's seed comes last."""
         variant = VARIANTS[run.variant]
         return [
             *self.suite.settings,
             *RUN_SETTINGS,
+            *self.user_settings,
             *variant.settings(self.model_settings),
             f"seed={run.seed}",
             f"model.config.init_seed={run.seed}",
-            *self.user_settings,
         ]
 
     def needs(self, run: Run) -> tuple[bool, bool]:
@@ -783,7 +786,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--report-only", action="store_true", help="write the tables from finished runs")
     parser.add_argument("--list", action="store_true", help="print the suite's variants and exit")
     parser.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE", help="recipe override for every run"
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="change the preset for every run (each variant's own settings and the seed still apply)",
     )
     parser.add_argument(
         "--launcher",

@@ -175,6 +175,31 @@ def test_variant_settings_follow_the_preset(capsys):
     assert "field_weight_ndr=0.0" in lines["-ndr"] and "field_weight_agent" not in lines["-ndr"]
 
 
+def test_user_settings_change_the_preset_and_each_variant_still_applies_its_own():
+    args = ablate.parse_args(
+        ["--suite", "paper", "--config", str(TINY), "--out", "unused"]
+        + [
+            "--set",
+            "model.config.beta_field=0.15",
+            "--set",
+            "model.config.field_weight_reg=4",
+            "--set",
+            "seed=7",
+        ]
+    )
+    ablation = ablate.Ablation(args)
+
+    def last(variant, key, seed=1):
+        items = ablation.settings_for(ablate.Run(variant, seed, ablation.out))
+        return [item.split("=", 1)[1] for item in items if item.split("=", 1)[0] == key][-1]
+
+    assert last("read", "model.config.beta_field") == "0.15"
+    assert last("no_field", "model.config.beta_field") == "0.0"  # the control stays a control
+    assert last("-reg", "model.config.field_weight_reg") == "0.0"
+    assert last("lambda_r=0.1", "model.config.field_weight_reg") == "0.8"  # 0.2x the preset's 4
+    assert last("read", "seed", seed=2) == "2" and last("read", "model.config.init_seed", seed=2) == "2"
+
+
 def test_field_select_is_left_out_for_a_single_proposal(capsys):
     argv = ["--suite", "quick", "--config", str(DEBUG), "--out", "unused", "--list"]
     assert ablate.main([*argv, "--set", "model.config.num_queries=1"]) == 0

@@ -436,6 +436,15 @@ class Ablation:
                 f"{self.out} already holds {len(done)} finished and {len(started)} unfinished runs of "
                 "this suite; pass --resume to continue them (finished runs are skipped)"
             )
+        wanted = _requested_threshold(self.args)
+        for run in done:
+            used = _used_threshold(run)
+            if self.needs(run)[0] and used is not None and used != wanted:
+                raise AblationError(
+                    f"{run.evaluation} was scored with {_threshold_text(used)}, not the asked-for "
+                    f"{_threshold_text(wanted)}; delete that folder and pass --resume to rescore it "
+                    "(nothing is retrained), or ask for the threshold it used"
+                )
         todo = [r for r in runs if not r.finished()]
         for n, run in enumerate(todo, 1):
             train_seconds = 0.0 if run.trained() else self.train(run, n, len(todo))
@@ -473,7 +482,7 @@ class Ablation:
             "settings": [*self.suite.settings, *RUN_SETTINGS, *self.user_settings],
             "seeds": self.seeds,
             "interval": "t over seeds" if len(self.seeds) > 1 else "t over scenes (one seed)",
-            "refine_threshold": _threshold(self.args),
+            "refine_threshold": self.refine_threshold(),
             "missing": missing,
             "variants": {},
         }
@@ -513,6 +522,20 @@ class Ablation:
         report["world"] = self.world()
         return report
 
+    def refine_threshold(self) -> str | None:
+        """The threshold ``+refine``'s finished evaluations used, in words (None: none yet)."""
+        if "+refine" not in {v.name for v in self.variants}:
+            return None
+        used = []
+        for seed in self.seeds:
+            run = self.run_for(VARIANTS["+refine"], seed)
+            threshold = _used_threshold(run) if run.finished() else None
+            if threshold is not None and threshold not in used:
+                used.append(threshold)
+        if not used:
+            return None
+        return " / ".join(_threshold_text(t) for t in used) + (" (differs by seed)" if len(used) > 1 else "")
+
     def world(self) -> dict | None:
         """How often the test scenes put a hazard within 2 m of the constant-velocity path."""
         from read_vla.data.io import load_scenes
@@ -535,13 +558,29 @@ class Ablation:
         return report
 
 
-def _threshold(args: argparse.Namespace) -> str:
-    """The refinement threshold of ``+refine``, in words."""
+def _requested_threshold(args: argparse.Namespace) -> tuple[float | None, float | None]:
+    """``(rho, rho_quantile)`` that ``+refine`` is asked to use (one of the two is None)."""
     if args.rho_quantile is not None:
-        return f"mean risk above the {args.rho_quantile:g}-quantile of the scene's field"
+        return None, float(args.rho_quantile)
     from read_vla.refine import RefineConfig
 
-    return f"mean risk above rho = {args.rho if args.rho is not None else RefineConfig().rho:g}"
+    return float(args.rho if args.rho is not None else RefineConfig().rho), None
+
+
+def _used_threshold(run: Run) -> tuple[float | None, float | None] | None:
+    """``(rho, rho_quantile)`` that ``run``'s evaluation refined with (None: it did not refine)."""
+    evaluation = _read_json(run.evaluation / "eval_results.json") or {}
+    if "refinement_field" not in evaluation:
+        return None
+    rho, quantile = evaluation.get("rho"), evaluation.get("rho_quantile")
+    return (None if rho is None else float(rho)), (None if quantile is None else float(quantile))
+
+
+def _threshold_text(threshold: tuple[float | None, float | None]) -> str:
+    rho, quantile = threshold
+    if quantile is not None:
+        return f"mean risk above the {quantile:g}-quantile of the scene's field"
+    return f"mean risk above rho = {rho:g}"
 
 
 def _model_defaults() -> dict:

@@ -140,8 +140,15 @@ def test_refine_threshold_rescoring_keeps_the_checkpoints(quick, tmp_path, capsy
     argv = [*argv[: argv.index("--out") + 1], str(out), *argv[argv.index("--out") + 2 :]]
     weights = out / "runs" / "read" / "seed-0" / "model" / "heads.safetensors"
     trained = weights.stat().st_mtime_ns
-    shutil.rmtree(out / "runs" / "read" / "seed-0" / "evaluate")
     capsys.readouterr()
+    # A finished evaluation at another threshold is not silently relabelled.
+    assert ablate.main([*argv, "--resume", "--rho-quantile", "1"]) == 2
+    err = capsys.readouterr().err
+    assert (
+        "was scored with mean risk above rho = 0.1, not the asked-for mean risk above the 1-quantile" in err
+    )
+    assert "delete that folder and pass --resume" in err
+    shutil.rmtree(out / "runs" / "read" / "seed-0" / "evaluate")
     assert ablate.main([*argv, "--resume", "--rho-quantile", "1"]) == 0
     printed = capsys.readouterr().out
     assert ": training (log:" not in printed and "read seed 0: scoring" in printed

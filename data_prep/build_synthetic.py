@@ -1,6 +1,11 @@
 """Build a dataset of procedural driving scenes (``read_vla.data.synthetic``), nothing downloaded.
 
     python data_prep/build_synthetic.py --num-scenes 2000 --seed 0 --out data/synthetic
+    python data_prep/build_synthetic.py --num-scenes 2000 --camera bev --out data/synthetic_bev
+
+``--camera bev`` replaces the front camera by a top-down raster of the field grid that draws
+the drivable area, the agents' current boxes and the ego (``read_vla.data.synthetic.topdown``):
+the same rows with the field's targets in the image, to check that a model can learn them.
 
 Train, validation and test use disjoint scene seeds (``read_vla.data.builders.scene_seed``).
 The output folder appears only when the build succeeds, and an existing one is replaced
@@ -22,6 +27,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         "--val-fraction", type=float, default=0.1, help="share of scenes for validation (0.1)"
     )
     parser.add_argument("--test-fraction", type=float, default=0.1, help="share of scenes for test (0.1)")
+    parser.add_argument(
+        "--camera",
+        choices=("camera", "bev"),
+        default="camera",
+        help="front camera (default) or top-down raster",
+    )
     parser.add_argument("--num-proc", type=int, default=1, help="worker processes (default 1)")
     parser.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
     parser.add_argument("--format", choices=("arrow", "parquet"), default="arrow", help="storage format")
@@ -32,6 +43,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 def main(argv=None) -> int:
     args = parse_args(argv)
     from read_vla.data.builders import build_synthetic
+    from read_vla.data.synthetic import SyntheticConfig
 
     try:
         report = build_synthetic(
@@ -40,6 +52,7 @@ def main(argv=None) -> int:
             seed=args.seed,
             val_fraction=args.val_fraction,
             test_fraction=args.test_fraction,
+            config=SyntheticConfig(image=args.camera),
             num_proc=args.num_proc,
             overwrite=args.overwrite,
             format=args.format,

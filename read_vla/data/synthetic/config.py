@@ -9,6 +9,8 @@ from read_vla.field.grid import FieldGrid
 
 from .camera import CameraConfig
 
+IMAGE_KINDS = ("camera", "bev")  # what SyntheticConfig.image may draw
+
 
 @dataclass(frozen=True)
 class SyntheticConfig:
@@ -17,6 +19,11 @@ class SyntheticConfig:
     camera: CameraConfig = field(default_factory=CameraConfig)  # front camera intrinsics and mounting
     grid: FieldGrid = field(default_factory=FieldGrid)  # BEV grid of the non_drivable raster
     supersample: int = 2  # render at this many times the resolution, then average (anti-aliasing)
+    # "camera": the front camera's view; "bev": a top-down raster of the field grid that draws
+    # the drivable area, the agents' current boxes and the ego (read_vla.data.synthetic.topdown),
+    # the check that a model can learn the field when its image holds the answer.
+    image: str = "camera"
+    bev_pixels_per_metre: float = 2.5  # resolution of the "bev" image (160 x 200 pixels)
 
     # ------------------------------------------------------------------ layouts
     layout_weights: tuple[float, ...] = (0.25, 0.25, 0.25, 0.25)  # straight, curve, t_junction, four_way
@@ -71,6 +78,12 @@ class SyntheticConfig:
             )
         if not isinstance(self.grid, FieldGrid):
             raise ValueError(f"SyntheticConfig.grid must be a FieldGrid, got {type(self.grid).__name__}")
+        if self.image not in IMAGE_KINDS:
+            raise ValueError(f"SyntheticConfig.image must be one of {IMAGE_KINDS}, got {self.image!r}")
+        if not 0.5 <= self.bev_pixels_per_metre <= 10:
+            raise ValueError(
+                f"SyntheticConfig.bev_pixels_per_metre must lie in [0.5, 10], got {self.bev_pixels_per_metre}"
+            )
         if not isinstance(self.supersample, int) or not 1 <= self.supersample <= 4:
             raise ValueError(
                 f"SyntheticConfig.supersample must be an integer in [1, 4], got {self.supersample!r}"

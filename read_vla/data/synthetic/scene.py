@@ -16,6 +16,7 @@ from .expert import SIM_DT, history_arc_lengths
 from .geometry import poses_to_frame, rasterize_polygons_fast, strip_polygon, to_frame
 from .render import Renderer
 from .scenery import build_view
+from .topdown import render_top_down
 from .world import World, sample_world
 
 ROUTE_BEHIND = 30.0  # metres of route kept behind the ego
@@ -188,7 +189,10 @@ def make_scene_group(seed: int, config: SyntheticConfig | None = None) -> list[d
     token = f"synthetic-{int(seed)}"
     row = world_to_row(world, config, token=token)
     command = _command(world, config, rng)
-    image = _renderer(config).render(build_view(world, rng))
+    if config.image == "bev":
+        image = render_top_down(row, config.grid, config.bev_pixels_per_metre)
+    else:
+        image = _renderer(config).render(build_view(world, rng))
     if not world.branches:
         row["command"] = command
         return [{"token": row.pop("token"), "image": image, **row}]

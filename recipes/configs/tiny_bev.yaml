@@ -1,0 +1,15 @@
+# tiny_bev: the tiny demo on a top-down raster instead of the front camera, the check that the
+# image path can learn. The rows (scenes, experts, masks, agents, commands) are the tiny
+# preset's; only the image differs: the field grid seen from above at 2.5 px/m, drivable area
+# grey on green, the agents' current boxes red, the ego blue, a red light's stop zone magenta
+# (read_vla.data.synthetic.topdown). The field's non-drivable target and the agents' positions
+# now are drawn in the pixels, so a planner that does not learn them from this image has a
+# defect in its image path, not a hard input.
+#   accelerate launch recipes/train_vla.py --config recipes/configs/tiny_bev.yaml
+#   python benchmarks/bench_image_path.py --camera bev --model outputs/tiny_bev/model
+extends: tiny.yaml
+preset: tiny_bev
+data:
+  path: outputs/data/synthetic_tiny_bev
+  synthetic:
+    image: bev

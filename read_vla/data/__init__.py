@@ -1,4 +1,4 @@
-"""Datasets of prompt + image + trajectory: schema, builders, the synthetic world, the collator.
+"""Datasets of prompt + image + trajectory: schema, builders, the synthetic world, the collators, driving QA.
 
 The model never tokenises: prompts, image sizing and field targets are built here. Names
 are imported lazily so ``import read_vla.data`` stays light.
@@ -22,6 +22,9 @@ _EXPORTS = {
     "write_statistics": "read_vla.data.io",
     "build_synthetic": "read_vla.data.builders",
     "build_from_records": "read_vla.data.builders",
+    "build_driving_qa": "read_vla.data.qa_builder",
+    "load_driving_qa": "read_vla.data.qa_builder",
+    "driving_qa": "read_vla.data.driving_qa",
     "RecordError": "read_vla.data.records",
     "record_to_row": "read_vla.data.records",
     "ReadVLACollator": "read_vla.data.collator",

@@ -163,6 +163,8 @@ class Path:
 def polyline_path(points) -> Path | None:
     """``points (P, 2)`` resampled every ``PATH_STEP`` metres from the first, or ``None`` when too short."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    if not np.isfinite(points).all():
+        raise ValueError("the route or a lane centreline holds non-finite coordinates")
     if len(points) < 2:
         return None
     step = np.hypot(*np.diff(points, axis=0).T)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from collections import Counter
 
@@ -223,3 +224,111 @@ def test_answers_agree_with_the_synthetic_world_that_drew_the_scene():
         seen.update(got.keys())
     assert seen["exits"] >= 10
     assert set(GATED_KINDS) <= set(seen) and set(seen) <= set(QUESTION_KINDS) | {"exits"}
+
+
+# ---------------------------------------------------------------------------- the builder
+@pytest.fixture(scope="module")
+def grouped_scenes(tmp_path_factory):
+    """A small synthetic scene dataset with counterfactual groups (intersections only)."""
+    from read_vla.data.builders import build_synthetic
+    from read_vla.data.synthetic import SyntheticConfig
+
+    root = tmp_path_factory.mktemp("qa_scenes") / "scenes"
+    config = SyntheticConfig(layout_weights=(0.0, 0.0, 0.5, 0.5), counterfactual_prob=1.0)
+    build_synthetic(root, 16, val_fraction=0.2, test_fraction=0.2, config=config, progress=False)
+    return root
+
+
+def test_the_builder_round_trips_each_scene_s_questions(grouped_scenes, tmp_path):
+    import datasets
+
+    from read_vla.data.io import load_scenes
+    from read_vla.data.qa_builder import build_driving_qa, load_driving_qa
+
+    report = build_driving_qa(grouped_scenes, tmp_path / "qa", max_answer_ratio=None, progress=False)
+    qa = load_driving_qa(tmp_path / "qa")
+    scenes, _ = load_scenes(grouped_scenes)
+    assert set(qa) == set(scenes) == set(report.split_sizes)
+    for split in qa:
+        by_token = {row["token"]: row for row in scenes[split]}
+        groups = [by_token[token]["group_id"] for token in qa[split]["token"]]
+        assert len([g for g in groups if g]) == len({g for g in groups if g})  # one row per group
+        assert any(g for g in groups) or split != "train"
+        raw = scenes[split].cast_column("image", datasets.Image(decode=False))
+        images = dict(zip(raw["token"], raw["image"]))
+        for row in qa[split].cast_column("image", datasets.Image(decode=False)):
+            expected = driving_qa(by_token[row["token"]])
+            assert row["kinds"] == [p.kind for p in expected]
+            assert row["answers"] == [p.answer for p in expected]
+            assert row["questions"] == [QUESTIONS[k] for k in row["kinds"]]
+            assert row["image"]["bytes"] == images[row["token"]]["bytes"]  # stored as is
+    counts = json.loads((tmp_path / "qa" / "qa_build.json").read_text())["answer_counts"]
+    assert counts == report.answer_counts
+    assert sum(counts["train"]["traffic_light"].values()) == report.split_sizes["train"]
+
+
+def test_the_builder_balances_and_is_deterministic(grouped_scenes, tmp_path):
+    from read_vla.data.qa_builder import build_driving_qa, load_driving_qa
+
+    a = build_driving_qa(grouped_scenes, tmp_path / "a", max_answer_ratio=1.0, seed=3, progress=False)
+    b = build_driving_qa(grouped_scenes, tmp_path / "b", max_answer_ratio=1.0, seed=3, progress=False)
+    assert a.answer_counts == b.answer_counts
+    assert (
+        load_driving_qa(tmp_path / "a", "train")["answers"]
+        == load_driving_qa(tmp_path / "b", "train")["answers"]
+    )
+    for kinds in a.answer_counts.values():
+        for answers_ in kinds.values():
+            assert len(set(answers_.values())) == 1  # ratio 1: every answer of a kind equally often
+
+
+def test_the_builder_refuses_an_existing_output_and_bad_input(grouped_scenes, tmp_path):
+    from read_vla.data.qa_builder import build_driving_qa, load_driving_qa
+
+    (tmp_path / "taken").mkdir()
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        build_driving_qa(grouped_scenes, tmp_path / "taken", progress=False)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        build_driving_qa(tmp_path / "missing", tmp_path / "out", progress=False)
+    with pytest.raises(ValueError, match="unknown question kind"):
+        build_driving_qa(grouped_scenes, tmp_path / "out", kinds=["weather"], progress=False)
+    with pytest.raises(FileNotFoundError, match="build_driving_qa.py"):
+        load_driving_qa(grouped_scenes)  # a scene dataset is not a QA dataset
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_row_with_a_broken_route_is_named_and_nothing_is_written(grouped_scenes, tmp_path):
+    import shutil
+
+    from read_vla.data.io import load_scenes
+    from read_vla.data.qa_builder import build_driving_qa
+
+    splits, _ = load_scenes(grouped_scenes)
+    token = splits["train"][2]["token"]
+    splits["train"] = splits["train"].map(
+        lambda row, i: {"route": [[float("nan"), 0.0]] * 3 if i == 2 else row["route"]},
+        with_indices=True,
+        features=splits["train"].features,
+    )
+    broken = tmp_path / "broken"
+    splits.save_to_disk(str(broken))
+    shutil.copy(grouped_scenes / "statistics.json", broken / "statistics.json")
+    with pytest.raises(ValueError, match=rf"split 'train', row 2, token '{token}'.*route"):
+        build_driving_qa(broken, tmp_path / "qa", progress=False)
+    assert not (tmp_path / "qa").exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["broken"]  # no temporary folder left either
+
+
+def test_the_command_line_builds_and_reports(grouped_scenes, tmp_path, capsys):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "data_prep" / "build_driving_qa.py"
+    spec = importlib.util.spec_from_file_location("build_driving_qa", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    out = tmp_path / "qa"
+    assert module.main(["--scenes", str(grouped_scenes), "--out", str(out), "--no-progress"]) == 0
+    assert "wrote driving QA" in capsys.readouterr().out
+    assert module.main(["--scenes", str(grouped_scenes), "--out", str(out), "--no-progress"]) == 2
+    assert "exists; pass --overwrite" in capsys.readouterr().err

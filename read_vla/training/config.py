@@ -489,20 +489,27 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
     return out
 
 
-def config_from_dict(data: dict, source: str = "mapping") -> TrainingConfig:
-    """Validate a plain mapping into a ``TrainingConfig`` (``source`` appears in errors)."""
-    return _build(TrainingConfig, data, "", source)
+def config_from_dict(data: dict, source: str = "mapping", schema: type = TrainingConfig) -> TrainingConfig:
+    """Validate a plain mapping into a ``TrainingConfig`` (``source`` appears in errors).
+
+    ``schema`` is the configuration class to build: ``TrainingConfig`` or a subclass with its
+    own sections (the driving-QA stage's ``QATrainingConfig``).
+    """
+    return _build(schema, data, "", source)
 
 
-def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> TrainingConfig:
+def load_config(
+    path: str | Path | None = None, overrides: list[str] | None = None, schema: type = TrainingConfig
+) -> TrainingConfig:
     """Read a YAML preset (or start from defaults), apply ``--set`` overrides and validate.
 
     Args:
         path: YAML file; ``None`` starts from the dataclass defaults.
         overrides: ``key=value`` strings with dotted keys, applied in order.
+        schema: the configuration class (``TrainingConfig`` or a subclass).
 
     Returns:
-        The validated ``TrainingConfig``.
+        The validated configuration, an instance of ``schema``.
 
     Raises:
         ConfigError: naming the file or the dotted key that is wrong.
@@ -512,7 +519,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     if overrides:
         data = apply_overrides(data, overrides)
         source += " with --set overrides"
-    return config_from_dict(data, source)
+    return config_from_dict(data, source, schema)
 
 
 def flatten(data: dict, prefix: str = "") -> dict[str, Any]:

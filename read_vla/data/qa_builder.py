@@ -256,3 +256,48 @@ def load_driving_qa(path, split: str | None = None):
     if split not in splits:
         raise KeyError(f"{path} has no split {split!r}; it has {', '.join(splits)}")
     return splits[split]
+
+
+class QAPairs:
+    """The questions of a driving-QA split as a flat, map-style dataset: one item per question.
+
+    Item ``i`` is ``{"token", "image", "question", "answer", "kind"}`` (the image decoded by
+    ``datasets``). Usable as a ``torch.utils.data.DataLoader`` dataset.
+
+    Args:
+        dataset: one split of :func:`load_driving_qa`.
+        kinds: keep only these kinds (``None`` or empty: all).
+        limit: keep only the first ``limit`` questions (``None``: all).
+    """
+
+    def __init__(self, dataset, kinds: list[str] | None = None, limit: int | None = None):
+        self.dataset = dataset
+        index = [
+            (row, position)
+            for row, row_kinds in enumerate(dataset["kinds"])
+            for position, kind in enumerate(row_kinds)
+            if not kinds or kind in kinds
+        ]
+        self.index = index if limit is None else index[:limit]
+        self._text = dataset.select_columns(["token", "questions", "answers", "kinds"])[:]
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    @property
+    def kinds(self) -> list[str]:
+        return [self._text["kinds"][row][position] for row, position in self.index]
+
+    @property
+    def answers(self) -> list[str]:
+        return [self._text["answers"][row][position] for row, position in self.index]
+
+    def __getitem__(self, item: int) -> dict:
+        row, position = self.index[item]
+        return {
+            "token": self._text["token"][row],
+            "image": self.dataset[row]["image"],
+            "question": self._text["questions"][row][position],
+            "answer": self._text["answers"][row][position],
+            "kind": self._text["kinds"][row][position],
+        }

@@ -251,6 +251,7 @@ def generate_answers(model, pairs, collator, accelerator, config: QATrainingConf
     from read_vla.training.runtime import shard_rows, to_device
 
     mine = shard_rows(len(pairs), accelerator.num_processes, accelerator.process_index)
+    model = accelerator.unwrap_model(model)  # DDP's wrapper has no generate; the module computes the same
     tokenizer = collator.processor.tokenizer
     size = config.eval.batch_size
     replies = []

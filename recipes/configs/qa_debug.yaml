@@ -33,7 +33,7 @@ checkpoint:
 eval:
   test_questions: 8
   batch_size: 8
-  max_new_tokens: 6
+  max_new_tokens: 10
   num_examples: 2
 logging:
   trackers: [tensorboard]

@@ -211,23 +211,20 @@ def test_existing_run_needs_resume(recipe, no_model, inputs, tmp_path, capsys):
 
 
 # ---------------------------------------------------------------------------- runs
-def launch(script: Path, args: list[str], cwd: Path) -> subprocess.CompletedProcess:
-    """``accelerate launch`` a recipe on CPU, one process, one thread."""
-    flags = [
-        "--cpu",
-        "--num_processes",
-        "1",
-        "--num_machines",
-        "1",
-        "--mixed_precision",
-        "no",
-        "--dynamo_backend",
-        "no",
-    ]
+def launch(script: Path, args: list[str], cwd: Path, processes: int = 1) -> subprocess.CompletedProcess:
+    """``accelerate launch`` a recipe on CPU with ``processes`` gloo processes, one thread each."""
+    env = dict(os.environ, **ONE_THREAD)
+    flags = ["--num_processes", str(processes), "--num_machines", "1", "--mixed_precision", "no"]
+    flags += ["--dynamo_backend", "no"]
+    if processes == 1:
+        flags = ["--cpu", *flags]
+    else:  # torchrun-started processes on CPU (accelerate's --cpu alone starts several only under MPI)
+        env["ACCELERATE_USE_CPU"] = "true"
+        flags = ["--multi_gpu", *flags, "--main_process_port", str(free_port())]
     result = subprocess.run(
         [str(ACCELERATE), "launch", *flags, str(script), *args],
         cwd=cwd,
-        env=dict(os.environ, **ONE_THREAD),
+        env=env,
         capture_output=True,
         text=True,
         timeout=300,
@@ -236,6 +233,14 @@ def launch(script: Path, args: list[str], cwd: Path) -> subprocess.CompletedProc
         f"exit {result.returncode}\n{result.stdout[-4000:]}\n{result.stderr[-4000:]}"
     )
     return result
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -307,6 +312,17 @@ def test_a_stopped_run_resumes_to_the_same_weights(inputs, straight, tmp_path):
     b = load_file(str(out / "checkpoints" / "step-00000004" / "model.safetensors"))
     assert a.keys() == b.keys()
     assert max((a[k] - b[k]).abs().max().item() for k in a) < 1e-6
+
+
+@pytest.mark.slow
+def test_two_processes_train_evaluate_during_the_run_and_score_every_question(inputs, straight, tmp_path):
+    out = tmp_path / "run"
+    extra = ["--set", "train.max_steps=2", "--set", "eval.every_steps=1", "--set", "eval.num_questions=5"]
+    result = launch(RECIPE, common_args(inputs, out, *extra), cwd=tmp_path, processes=2)
+    assert "validation at step 1:" in result.stdout
+    two, one = (json.loads((run / "eval_results.json").read_text()) for run in (out, straight))
+    assert two["num_questions"] == one["num_questions"] == 8  # the shards' padding is dropped again
+    assert [e["question"] for e in two["examples"]] == [e["question"] for e in one["examples"]]
 
 
 @pytest.mark.slow

@@ -382,11 +382,18 @@ def main(argv: list[str] | None = None) -> int:
 
     # ---- data
     splits = load_driving_qa(config.data.path)
-    for name in {config.data.train_split} | ({config.data.test_split} if config.eval.final else set()):
-        if name not in splits:
-            raise SystemExit(
-                f"train_qa: error: {config.data.path} has no split {name!r} (it has {', '.join(splits)})"
-            )
+    if config.data.train_split not in splits:
+        where = f"{config.data.path} has no split {config.data.train_split!r} (it has {', '.join(splits)})"
+        raise SystemExit(f"train_qa: error: {where}; set data.train_split")
+    if config.eval.final and config.data.test_split not in splits:
+        # As in the READ stage: a build without a test split is scored on validation, or not at all.
+        fallback = "validation" if config.data.test_split == "test" and "validation" in splits else None
+        log(
+            f"note: {config.data.path} has no {config.data.test_split!r} split; "
+            + (f"the final evaluation runs on {fallback!r}" if fallback else "skipping the final evaluation")
+        )
+        config.data.test_split = fallback or config.data.test_split
+        config.eval.final = fallback is not None
     kinds = config.data.kinds or None
     train_pairs = QAPairs(splits[config.data.train_split], kinds)
     majority = majority_answers(train_pairs.kinds, train_pairs.answers)
@@ -506,7 +513,7 @@ def main(argv: list[str] | None = None) -> int:
                     results, output_dir / "eval_results.json", split=config.data.test_split, step=step
                 )
                 log(
-                    f"test split ({results['num_questions']} questions), written to {path}:\n{format_qa_table(results)}"
+                    f"{config.data.test_split} split ({results['num_questions']} questions), written to {path}:\n{format_qa_table(results)}"
                 )
             accelerator.log(
                 {f"test/{k}/accuracy": v["accuracy"] for k, v in results["kinds"].items()}, step=step

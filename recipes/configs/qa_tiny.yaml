@@ -1,4 +1,4 @@
-# qa_tiny: stage 1 (driving QA) on CPU in a few minutes, `accelerate launch recipes/train_qa.py`.
+# qa_tiny: stage 1 (driving QA) on CPU in about ten minutes, `accelerate launch recipes/train_qa.py`.
 # Writes a tiny random Qwen3-VL (outputs/tiny_base, shared with the READ presets) if missing,
 # 1000 synthetic scenes with more curves than the READ demo's world (outputs/data/synthetic_qa)
 # and their driving questions (outputs/data/driving_qa_tiny), trains the whole tiny model on
@@ -31,7 +31,9 @@ schedule:
   name: cosine
   warmup_ratio: 0.05
 train:
-  max_steps: 300
+  # 300 steps answered every kind with its commonest answer; 1500 read the side space (0.93
+  # against 0.46) and the junction's distance (0.68 against 0.30) from the image (README).
+  max_steps: 1500
   epochs: null
   per_device_batch_size: 16
   gradient_accumulation_steps: 1

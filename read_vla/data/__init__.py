@@ -24,7 +24,6 @@ _EXPORTS = {
     "build_from_records": "read_vla.data.builders",
     "build_driving_qa": "read_vla.data.qa_builder",
     "load_driving_qa": "read_vla.data.qa_builder",
-    "driving_qa": "read_vla.data.driving_qa",
     "RecordError": "read_vla.data.records",
     "record_to_row": "read_vla.data.records",
     "ReadVLACollator": "read_vla.data.collator",

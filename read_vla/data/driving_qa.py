@@ -42,6 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from read_vla.data.schema import NUM_AGENT_SLICES
 from read_vla.geometry import as_polygon, points_in_any
 
 # ---------------------------------------------------------------------------- thresholds
@@ -198,11 +199,12 @@ def _polygons(row: Mapping, name: str) -> list[np.ndarray]:
 
 def junction_entry(path: Path, intersections: Sequence[np.ndarray]) -> tuple[float, np.ndarray] | None:
     """Arc length where the path first enters an intersection, and that intersection's polygon."""
-    for index, point in enumerate(path.points):
-        for polygon in intersections:
-            if points_in_any(point[None], [polygon])[0]:
-                return float(path.arc[index]), polygon
-    return None
+    first = None
+    for polygon in intersections:
+        inside = points_in_any(path.points, [polygon])  # (P,)
+        if inside.any() and (first is None or int(np.argmax(inside)) < first[0]):
+            first = (int(np.argmax(inside)), polygon)
+    return None if first is None else (float(path.arc[first[0]]), first[1])
 
 
 # ---------------------------------------------------------------------------- facts
@@ -266,7 +268,7 @@ def junction_exits(row: Mapping, polygon: np.ndarray, approach_heading: float) -
 def lead_distance(row: Mapping, path: Path) -> float | None:
     """Arc length to the nearest vehicle ahead whose centre is within ``LANE_HALF_WIDTH`` of the path."""
     agents = row.get("agents") or {}
-    boxes = np.asarray(agents.get("boxes", []), dtype=np.float64).reshape(-1, 9, 5)
+    boxes = np.asarray(agents.get("boxes", []), dtype=np.float64).reshape(-1, NUM_AGENT_SLICES, 5)
     if not len(boxes):
         return None
     valid = np.asarray(agents.get("valid", np.ones(boxes.shape[:2])), dtype=bool).reshape(len(boxes), -1)
@@ -280,7 +282,7 @@ def pedestrian_near_path(row: Mapping, path: Path) -> bool:
     """Whether a pedestrian's centre comes within ``PEDESTRIAN_PATH_DISTANCE`` of the path's first
     ``PEDESTRIAN_RANGE`` metres at any observed slice (now or the next 4 s)."""
     agents = row.get("agents") or {}
-    boxes = np.asarray(agents.get("boxes", []), dtype=np.float64).reshape(-1, 9, 5)
+    boxes = np.asarray(agents.get("boxes", []), dtype=np.float64).reshape(-1, NUM_AGENT_SLICES, 5)
     walking = np.array([kind == "pedestrian" for kind in agents.get("type", [])], dtype=bool)
     if not walking.any():
         return False

@@ -141,7 +141,7 @@ def _bin(value: float, edges: Sequence[float], labels: Sequence[str]) -> str:
 
 # ---------------------------------------------------------------------------- the path
 @dataclass(frozen=True)
-class Path:
+class PathAhead:
     """The route ahead resampled every ``PATH_STEP`` metres from its point nearest the ego."""
 
     points: np.ndarray  # (P, 2) ego frame
@@ -161,7 +161,7 @@ class Path:
         return self.arc[nearest], distance[np.arange(len(points)), nearest]
 
 
-def polyline_path(points) -> Path | None:
+def polyline_path(points) -> PathAhead | None:
     """``points (P, 2)`` resampled every ``PATH_STEP`` metres from the first, or ``None`` when too short."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     if not np.isfinite(points).all():
@@ -179,10 +179,10 @@ def polyline_path(points) -> Path | None:
     resampled = np.stack(
         [np.interp(samples, arc, points[:, 0]), np.interp(samples, arc, points[:, 1])], axis=1
     )
-    return Path(resampled, samples)
+    return PathAhead(resampled, samples)
 
 
-def route_path(route) -> Path | None:
+def route_path(route) -> PathAhead | None:
     """The path of a row's ``route`` ``(P, 2)`` from its point nearest the ego, or ``None`` when unknown."""
     whole = polyline_path(route)
     if whole is None:
@@ -190,14 +190,14 @@ def route_path(route) -> Path | None:
     start = int(np.argmin(np.hypot(whole.points[:, 0], whole.points[:, 1])))
     if start >= len(whole.points) - 1:
         return None  # the route ends at the ego
-    return Path(whole.points[start:], whole.arc[start:] - whole.arc[start])
+    return PathAhead(whole.points[start:], whole.arc[start:] - whole.arc[start])
 
 
 def _polygons(row: Mapping, name: str) -> list[np.ndarray]:
     return [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in (row.get(name) or []) if len(p) >= 3]
 
 
-def junction_entry(path: Path, intersections: Sequence[np.ndarray]) -> tuple[float, np.ndarray] | None:
+def junction_entry(path: PathAhead, intersections: Sequence[np.ndarray]) -> tuple[float, np.ndarray] | None:
     """Arc length where the path first enters an intersection, and that intersection's polygon."""
     first = None
     for polygon in intersections:
@@ -208,7 +208,7 @@ def junction_entry(path: Path, intersections: Sequence[np.ndarray]) -> tuple[flo
 
 
 # ---------------------------------------------------------------------------- facts
-def road_bend(path: Path, end: float) -> tuple[str, float] | None:
+def road_bend(path: PathAhead, end: float) -> tuple[str, float] | None:
     """Direction of the road ahead up to ``end`` metres and where its bend starts.
 
     Returns:
@@ -265,7 +265,7 @@ def junction_exits(row: Mapping, polygon: np.ndarray, approach_heading: float) -
     return _join([turn for turn in TURNS if turn in ways])
 
 
-def lead_distance(row: Mapping, path: Path) -> float | None:
+def lead_distance(row: Mapping, path: PathAhead) -> float | None:
     """Arc length to the nearest vehicle ahead whose centre is within ``LANE_HALF_WIDTH`` of the path."""
     agents = row.get("agents") or {}
     boxes = np.asarray(agents.get("boxes", []), dtype=np.float64).reshape(-1, NUM_AGENT_SLICES, 5)
@@ -278,7 +278,7 @@ def lead_distance(row: Mapping, path: Path) -> float | None:
     return float(s[ahead].min()) if ahead.any() else None
 
 
-def pedestrian_near_path(row: Mapping, path: Path) -> bool:
+def pedestrian_near_path(row: Mapping, path: PathAhead) -> bool:
     """Whether a pedestrian's centre comes within ``PEDESTRIAN_PATH_DISTANCE`` of the path's first
     ``PEDESTRIAN_RANGE`` metres at any observed slice (now or the next 4 s)."""
     agents = row.get("agents") or {}
@@ -294,7 +294,7 @@ def pedestrian_near_path(row: Mapping, path: Path) -> bool:
     return bool(((s <= PEDESTRIAN_RANGE) & (lateral < PEDESTRIAN_PATH_DISTANCE)).any())
 
 
-def red_light_ahead(row: Mapping, path: Path) -> bool:
+def red_light_ahead(row: Mapping, path: PathAhead) -> bool:
     """Whether the path's first ``LIGHT_RANGE`` metres pass through a red light's stop zone."""
     zones = _polygons(row, "red_lights")
     if not zones:

@@ -62,12 +62,27 @@ def plan_to_reference(plans: np.ndarray, num_steps: int = C.NUM_STEPS) -> np.nda
 
 
 # ---------------------------------------------------------------------------- LQR profile fit
+def _penalty_rows(rows: int) -> np.ndarray:
+    """``(rows, rows + 1)`` regulariser of the acceleration fit, as NAVSIM builds it.
+
+    batch_lqr_utils.py ``_make_banded_difference_matrix`` means a difference matrix but sets
+    the ``+1`` band first and then the ``-1`` diagonal by assignment, which overwrites every
+    ``+1`` except the last row's: the "jerk" penalty is on the accelerations themselves
+    (``-a_j``) and on the last difference only. The tracker's velocity fit, and with it every
+    simulated plan that brakes or accelerates, depends on it, so it is kept as it is.
+    """
+    band = np.zeros((rows, rows + 1))
+    band[:, 1:] = np.eye(rows)
+    band[:, :-1] = -np.eye(rows)
+    return band
+
+
 def _fit_profiles(poses: np.ndarray, dt: float, tracker: C.TrackerConfig) -> tuple[np.ndarray, np.ndarray]:
     """Velocity and curvature profiles ``(N, T - 1)`` of reference poses ``(N, T, 3)``.
 
     batch_lqr_utils.py ``get_velocity_curvature_profiles_with_derivatives_from_poses``: two
     regularised least-squares fits, initial velocity + accelerations from the xy displacements
-    (jerk penalty), then initial curvature + curvature rates from the heading displacements
+    (``_penalty_rows``), then initial curvature + curvature rates from the heading displacements
     (curvature-rate penalty).
     """
     N, T, _ = poses.shape
@@ -86,10 +101,7 @@ def _fit_profiles(poses: np.ndarray, dt: float, tracker: C.TrackerConfig) -> tup
     A[..., 0] = column * dt
     upper = np.repeat(np.triu(np.ones((M, M), dtype=bool), k=1), 2, axis=0)
     A[:, upper] = 0.0
-    band = np.zeros((M - 2, M - 1))
-    band[:, 1:] += np.eye(M - 2)
-    band[:, :-1] -= np.eye(M - 2)
-    R = np.concatenate([np.zeros((M - 2, 1)), band], axis=1)  # (M - 2, M): jerk of the accelerations
+    R = np.concatenate([np.zeros((M - 2, 1)), _penalty_rows(M - 2)], axis=1)  # (M - 2, M)
     At = A.transpose(0, 2, 1)
     # NAVSIM takes the pseudo-inverse; the regularised normal matrix is positive definite,
     # so solving it gives the same least-squares solution at a fraction of the cost.

@@ -143,11 +143,17 @@ def scene_map(map_: NuPlanMap, frame: dict, options: RowOptions, grid: FieldGrid
     intersections = []
     for index in map_.near_polygons("intersections", x, y, radius):
         intersections.extend(_ego_polygons(map_.drivable_parts("intersections", index), origin))
-    red_lights = []  # every red connector of the frame, near or not: a scorer checks whichever the ego enters
+    # The red connectors of the frame on the route, near or not: NAVSIM's PDM observation keeps a
+    # red light only when its lane connector belongs to a route roadblock (pdm_observation.py
+    # ``_get_traffic_light_geometries``); the crossing traffic's red lights are no stop zones.
+    red_lights = []
     for light in frame.get("traffic_lights") or ():
         connector, is_red = light
-        polygon = map_.connector_polygon(int(connector))
-        if bool(is_red) and polygon is not None and len(polygon) >= 3:
+        index = map_.connector_index.get(int(connector))
+        if not bool(is_red) or index is None or map_.elements[index].roadblock not in on_route:
+            continue
+        polygon = map_.elements[index].polygon
+        if len(polygon) >= 3:
             red_lights.append(to_ego_points(origin, polygon).astype(np.float32))
     centres = grid.cell_centers(dtype=torch.float64).numpy().reshape(-1, 2)  # the rasteriser's cell centres
     non_drivable = ~map_.drivable_mask(to_global_points(origin, centres))

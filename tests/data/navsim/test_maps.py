@@ -63,8 +63,10 @@ def test_a_centreline_stored_backwards_is_turned_around():
     np.testing.assert_array_equal(connector.centerline, right[1])
 
 
-def test_red_lights_are_the_red_connectors_polygons(nuplan_map):
-    red, green = LEFT_TURN, 30010  # both leave lane 20013 and share its stop polygon
+def test_red_lights_are_the_red_on_route_connectors_polygons(nuplan_map):
+    # 30009 and 30010 both leave lane 20013 and share its stop polygon; 30017 (red) is the
+    # north arm's, off the route: NAVSIM's PDM observation drops it.
+    red, green = LEFT_TURN, 30010
     frame = _frame_on(
         nuplan_map,
         APPROACH_LANE,
@@ -79,10 +81,9 @@ def test_red_lights_are_the_red_connectors_polygons(nuplan_map):
             2 * np.arctan2(frame["ego2global_rotation"][3], frame["ego2global_rotation"][0]),
         ]
     )
-    expected = [to_ego_points(origin, nuplan_map.connector_polygon(fid)) for fid in (red, 30017)]
-    assert len(fields["red_lights"]) == 2
-    for got, want in zip(fields["red_lights"], expected):
-        np.testing.assert_allclose(got, want, atol=1e-3)
+    expected = to_ego_points(origin, nuplan_map.connector_polygon(red))
+    assert len(fields["red_lights"]) == 1
+    np.testing.assert_allclose(fields["red_lights"][0], expected, atol=1e-3)
     # The intersection is ahead of the ego: its polygon covers a point 15 m ahead.
     assert any(shapely.Polygon(p).covers(shapely.Point(15.0, 0.0)) for p in fields["intersections"])
 

@@ -296,6 +296,31 @@ def junction_cases() -> dict[str, dict]:
             lights=lights(frames=20, ours_red_until=8),
             scored=(3, 5, 7, 9),
         ),
+        "junction_green_soon": junction_case(
+            "junction_green_soon",
+            STRAIGHT,
+            ["40007", "50006", "40012"],
+            "forward",
+            "Our light red until 8 s, the ego at a steady 8 m/s reaches the stop line just after it "
+            "turns green: red at t = 0 of frames 13 and 15, green when the ego gets there.",
+            s0=40.0,
+            v0=8.0,
+            accel=[[12.0, 0.0]],
+            frames=26,
+            lights=lights(frames=26, ours_red_until=15),
+            scored=(13, 15),
+        )
+        | {
+            "human_penalty_filter": False,
+            # Rows keep one light state per scene (t = 0), red for the whole 4 s; NAVSIM replays
+            # the logged states at 0.1 s, so it sees green by the time the ego arrives.
+            "known_deviations": [
+                f"v2 frame {f} {plan} {key}"
+                for f in (13, 15)
+                for plan in ("logged", "constant_velocity")
+                for key in ("traffic_light_compliance", "score")
+            ],
+        },
         "junction_queue": junction_case(
             "junction_queue",
             STRAIGHT_OUTER,
@@ -319,7 +344,8 @@ def main() -> None:
         path = OUT / f"{name}.json"
         if path.exists():
             old = json.loads(path.read_text())
-            if old.get("log") == case["log"] and old.get("scored") == case["scored"]:
+            same = all(old.get(k) == case.get(k) for k in ("log", "scored", "human_penalty_filter"))
+            if same:
                 case["official"] = old.get("official", {})
         path.write_text(json.dumps(case, indent=1) + "\n")
         print(path.relative_to(REPO))

@@ -132,10 +132,14 @@ def score_case_file(path: Path, sample: Path, version: str, workdir: Path) -> No
     sampling = TrajectorySampling(num_poses=40, interval_length=0.1)
     simulator = PDMSimulator(sampling)
 
+    # v2: default_scoring's pdm_scorer.yaml turns the human-penalty filter on (a case may turn
+    # it off); v1.1 has none.
+    human_filter = bool(case.get("human_penalty_filter", True))
+
     def scorer_factory():
-        # v2: default_scoring's pdm_scorer.yaml turns the human-penalty filter on; v1.1 has none.
         return PDMScorer(
-            sampling, PDMScorerConfig(human_penalty_filter=True) if version == "v2" else PDMScorerConfig()
+            sampling,
+            PDMScorerConfig(human_penalty_filter=human_filter) if version == "v2" else PDMScorerConfig(),
         )
 
     root = workdir

@@ -24,6 +24,7 @@ model); heavy imports happen inside the functions so ``read-vla --help`` stays f
 
 from __future__ import annotations
 
+import argparse
 import shutil
 import time
 from dataclasses import dataclass
@@ -43,7 +44,9 @@ def add_evaluate(sub) -> None:
         help="score the model and baselines with NAVSIM's PDM score; write eval_results.json, scores.csv, plots",
     )
     p.add_argument("--data", required=True, help="scene dataset folder a data_prep builder wrote")
-    p.add_argument("--split", default="test", help="split to score (default test)")
+    p.add_argument(
+        "--split", default=None, help="split to score (default: test, or the dataset's only split)"
+    )
     p.add_argument(
         "--model", default=None, help="planner checkpoint directory (omit to score baselines only)"
     )
@@ -66,7 +69,7 @@ def add_evaluate(sub) -> None:
         help="also score model+field_select: the lowest-risk proposal among those whose score "
         "probability is within MARGIN of the best's (read_vla.selection; needs --model)",
     )
-    p.add_argument("--version", choices=("v1", "v2"), default="v1", help="v1: PDMS (default); v2: EPDMS")
+    _add_pdm_version(p, "v1: PDMS (default); v2: EPDMS")
     p.add_argument(
         "--no-human-filter",
         action="store_true",
@@ -92,7 +95,9 @@ def add_refine(sub) -> None:
     )
     p.add_argument("--trajectories", required=True, help=".json {token: 8 x [x, y, heading]} or NAVSIM .pkl")
     p.add_argument("--data", required=True, help="scene dataset folder holding the trajectories' scenes")
-    p.add_argument("--split", default="test", help="split holding the scenes (default test)")
+    p.add_argument(
+        "--split", default=None, help="split holding the scenes (default: test, or the dataset's only split)"
+    )
     source = p.add_mutually_exclusive_group(required=True)
     source.add_argument("--field-model", default=None, help="planner checkpoint whose learned field is used")
     source.add_argument(
@@ -101,7 +106,7 @@ def add_refine(sub) -> None:
         help="use the hand-designed field (read_vla.field.rule_based)",
     )
     _add_threshold(p)
-    p.add_argument("--version", choices=("v1", "v2"), default="v1", help="score reported before/after")
+    _add_pdm_version(p, "the PDM score reported before and after: v1 PDMS (default), v2 EPDMS")
     p.add_argument("--num-proc", type=int, default=1, help="processes of the PDM scorer (default 1)")
     p.add_argument("--batch-size", type=int, default=8, help="scenes per forward pass (default 8)")
     p.add_argument("--device", default="cpu", help="torch device of --field-model (default cpu)")
@@ -109,6 +114,21 @@ def add_refine(sub) -> None:
     p.add_argument("--out", required=True, help="file to write (.json or .pkl, any of the two)")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+class _RenamedVersion(argparse.Action):
+    """``--version`` of a subcommand: renamed, because ``read-vla --version`` is the program's."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        parser.error(
+            "--version is now --pdm-version (v1 or v2, the PDM score); "
+            "read-vla --version prints the program's version"
+        )
+
+
+def _add_pdm_version(p, help_text: str) -> None:
+    p.add_argument("--pdm-version", dest="version", choices=("v1", "v2"), default="v1", help=help_text)
+    p.add_argument("--version", nargs="?", action=_RenamedVersion, help=argparse.SUPPRESS)
 
 
 def _add_threshold(p) -> None:
@@ -162,18 +182,29 @@ def _check_model(path, flag: str = "--model") -> Path | None:
     return path
 
 
-def _load_split(data, split: str):
+def _load_split(data, split: str | None):
+    """``(dataset, split name)``; without ``split``: ``test``, or the dataset's only split."""
     from read_vla.data.io import load_scenes
 
     try:
-        dataset, _ = load_scenes(data, split)
+        if split is None:
+            splits, _ = load_scenes(data)
+            if "test" in splits:
+                split = "test"
+            elif len(splits) == 1:
+                split = next(iter(splits))
+            else:
+                raise CLIError(f"{data} has no split 'test'; it has {', '.join(splits)}: pass --split NAME")
+            dataset = splits[split]
+        else:
+            dataset, _ = load_scenes(data, split)
     except KeyError as error:  # the message names the splits there are
         raise CLIError(str(error.args[0]) if error.args else str(error)) from None
     except (FileNotFoundError, NotADirectoryError, ValueError) as error:
         raise CLIError(str(error).splitlines()[0]) from None
     if len(dataset) == 0:
         raise CLIError(f"split {split!r} of {data} is empty")
-    return dataset
+    return dataset, split
 
 
 def _baseline_names(text: str) -> list[str]:
@@ -570,7 +601,7 @@ def run_evaluate(args) -> None:
     refine = _refine_config(args.rho, args.rho_quantile) if (args.refine or args.num_worst) else None
     progress = not args.quiet
 
-    dataset = _load_split(args.data, args.split)
+    dataset, args.split = _load_split(args.data, args.split)
     if args.limit is not None and args.limit < len(dataset):
         dataset = dataset.select(range(args.limit))
     scenes = scenes_from_dataset(dataset)
@@ -695,7 +726,7 @@ def run_refine(args) -> None:
     model = _check_model(args.field_model, "--field-model")
     progress = not args.quiet
 
-    dataset = _load_split(args.data, args.split)
+    dataset, args.split = _load_split(args.data, args.split)
     index = {str(token): i for i, token in enumerate(dataset.select_columns(["token"])["token"])}
     tokens = list(source_file.trajectories)
     unknown = [t for t in tokens if t not in index]

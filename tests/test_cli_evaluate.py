@@ -89,7 +89,7 @@ def test_model_with_v2_and_overwrite(scene_data, tiny_planner, tmp_path, capsys)
         "constant_velocity",
         "--limit",
         "2",
-        "--version",
+        "--pdm-version",
         "v2",
     ]
     assert _evaluate(scene_data, out, *args, "--num-worst", "1") == 2
@@ -128,6 +128,19 @@ def test_bad_input_fails_with_one_line(scene_data, tmp_path, capsys, extra, mess
     assert _evaluate(scene_data, tmp_path / "out", *extra) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("read-vla evaluate: error: ") and message in err[0]
+    assert not (tmp_path / "out").exists()
+
+
+def test_version_of_a_subcommand_is_refused_with_its_new_name(scene_data, tmp_path, capsys):
+    for command in ("evaluate", "refine"):
+        with pytest.raises(SystemExit) as exit_info:
+            main([command, "--data", str(scene_data), "--out", str(tmp_path / "out"), "--version", "v2"])
+        assert exit_info.value.code == 2
+        err = capsys.readouterr().err.strip().splitlines()[-1]
+        assert err == (
+            f"read-vla {command}: error: --version is now --pdm-version (v1 or v2, the PDM score); "
+            "read-vla --version prints the program's version"
+        )
     assert not (tmp_path / "out").exists()
 
 

@@ -125,6 +125,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="share of training logs (hashed by name) put in validation instead (default: 0.0)",
     )
     parser.add_argument(
+        "--test-fraction",
+        type=float,
+        default=0.0,
+        help="share of training logs (hashed by name) put in test instead (default: 0.0)",
+    )
+    parser.add_argument(
         "--image-size",
         type=_image_size,
         default=(512, 288),
@@ -208,6 +214,7 @@ def main(argv=None) -> int:
                 ),
                 output_split=args.output_split,
                 val_fraction=args.val_fraction,
+                test_fraction=args.test_fraction,
                 num_proc=args.num_proc,
                 shard=parse_shard(args.shard) if args.shard else None,
                 skip_invalid=args.skip_invalid,

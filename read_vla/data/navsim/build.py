@@ -13,7 +13,8 @@ one dataset.
 Nothing half-written appears at ``OUT``: each finished log is kept as an Arrow part in
 ``.<OUT name>.partial/`` beside it (written under a temporary name and renamed), a rerun
 with the same settings skips the finished logs, and ``OUT`` appears, through the staging
-and rename of ``read_vla.data.builders``, only once every log is done.
+and rename of ``read_vla.data.builders``, only once every log is done. A build that stops
+before finishing any log (a wrong ``--maps-root``, say) leaves no ``.partial`` folder.
 """
 
 from __future__ import annotations
@@ -231,6 +232,7 @@ def build_navsim(
     row_options=None,
     output_split: str | None = None,
     val_fraction: float = 0.0,
+    test_fraction: float = 0.0,
     num_proc: int = 1,
     shard: tuple[int, int] | None = None,
     skip_invalid: bool = False,
@@ -250,6 +252,7 @@ def build_navsim(
         output_split: our split the scenes go to (default ``test`` for test logs, else ``train``).
         val_fraction: with ``output_split="train"``, the share of logs (hashed by name) that
             goes to ``validation`` instead.
+        test_fraction: likewise, the share of logs that goes to ``test``.
         num_proc: worker processes, one log at a time each.
         shard: ``(i, n)``: build only logs ``i, i + n, ...`` of the sorted list.
         skip_invalid: skip bad logs and scenes (listed in ``rejects.jsonl``) instead of stopping.
@@ -273,10 +276,15 @@ def build_navsim(
     output_split = output_split or default_output_split(split)
     if output_split not in SPLITS:
         raise ValueError(f"output_split must be one of {', '.join(SPLITS)}, got {output_split!r}")
-    if not 0.0 <= val_fraction < 1.0:
-        raise ValueError(f"val_fraction must lie in [0, 1), got {val_fraction}")
-    if val_fraction and output_split != "train":
-        raise ValueError("val_fraction splits training logs; it needs output_split='train'")
+    for name, value in (("val_fraction", val_fraction), ("test_fraction", test_fraction)):
+        if not 0.0 <= value < 1.0:
+            raise ValueError(f"{name} must lie in [0, 1), got {value}")
+        if value and output_split != "train":
+            raise ValueError(f"{name} splits training logs; it needs output_split='train'")
+    if val_fraction + test_fraction >= 1.0:
+        raise ValueError(
+            f"val_fraction + test_fraction must leave logs to train on, got {val_fraction} + {test_fraction}"
+        )
     if not isinstance(num_proc, int) or num_proc < 1:
         raise ValueError(f"num_proc must be a positive integer, got {num_proc!r}")
     if format not in FORMATS:
@@ -331,7 +339,13 @@ def build_navsim(
     settings.update(work=str(work), skip_invalid=bool(skip_invalid))  # a rerun may add --skip-invalid
     parts = work / PARTS_DIR
     todo = [f for f in files if not (parts / f"{f.stem}.json").is_file()]
-    _run_logs(todo, settings, num_proc, len(files), progress, work)
+    try:
+        _run_logs(todo, settings, num_proc, len(files), progress, work)
+    except BaseException:
+        # Finished logs stay for a rerun to resume; a build that finished none leaves nothing.
+        if not any(parts.glob("*.json")):
+            shutil.rmtree(work, ignore_errors=True)
+        raise
     summaries = [json.loads((parts / f"{f.stem}.json").read_text()) for f in files]
     if missing_rejects and (shard is None or shard[0] == 0):  # listed once, by the first shard
         summaries.append({"log": None, "file": None, "scenes": 0, "tokens": [], "rejects": missing_rejects})
@@ -341,7 +355,7 @@ def build_navsim(
         summaries,
         scene_filter,
         output_split,
-        val_fraction,
+        (val_fraction, test_fraction),
         format,
         progress,
         info={
@@ -349,6 +363,7 @@ def build_navsim(
             **{k: v for k, v in settings.items() if k != "work"},
             "output_split": output_split,
             "val_fraction": val_fraction,
+            "test_fraction": test_fraction,
             "num_logs": len(files),
             "missing_log_names": missing_logs,
             "format": format,
@@ -387,10 +402,15 @@ def _run_logs(
             for summary in results:
                 if summary.get("error"):
                     error = summary["error"]
+                    finished = any((work / PARTS_DIR).glob("*.json"))
+                    kept = (
+                        f"; the logs finished so far are kept in {work} and a rerun resumes after them"
+                        if finished
+                        else ""
+                    )
                     raise NavsimDataError(
                         error["file"],
-                        f"{error['reason']} (pass --skip-invalid to skip it; the logs finished so far are kept "
-                        f"in {work} and a rerun resumes after them)",
+                        f"{error['reason']} (pass --skip-invalid to skip it{kept})",
                         token=error["token"],
                         kind=error["kind"],
                     )
@@ -408,7 +428,7 @@ def _assemble(
     summaries: list[dict],
     scene_filter: SceneFilter,
     output_split: str,
-    val_fraction: float,
+    fractions: tuple[float, float],
     format: str,
     progress: bool,
     info: dict,
@@ -435,8 +455,8 @@ def _assemble(
                 )
             tokens[token] = summary["log"]
         split = output_split
-        if output_split == "train" and val_fraction:
-            split = hashed_split(summary["log"], val_fraction, 0.0)
+        if output_split == "train" and any(fractions):
+            split = hashed_split(summary["log"], *fractions)
         table = Dataset.from_file(str(work / PARTS_DIR / f"{summary['log']}.arrow")).data.table
         if remaining is not None:
             table = table.slice(0, remaining)

@@ -129,6 +129,38 @@ def test_resume_skips_finished_logs(sample, monkeypatch):
     assert not work.exists()
 
 
+def test_a_build_that_finishes_no_log_leaves_nothing_behind(sample, capsys):
+    out = sample.parent / "out"
+    assert run(sample, out, "--maps-root", str(sample.parent)) == 2
+    line = one_error_line(capsys)
+    assert "nuPlan map version file is missing" in line
+    assert line.endswith("(pass --skip-invalid to skip it)")
+    assert sorted(p.name for p in sample.parent.iterdir()) == ["navsim"]
+
+
+def test_test_fraction_sends_hashed_logs_to_test(sample):
+    from read_vla.data.builders import hashed_split
+
+    add_log(sample, read_frames(sample))
+    out = sample.parent / "out"
+    assert run(sample, out, "--test-fraction", "0.5", "--val-fraction", "0.2") == 0
+    info = json.loads((out / "build.json").read_text())
+    expected = {}
+    for name in (LOG, SECOND_LOG):
+        split = hashed_split(name, 0.2, 0.5)
+        expected[split] = expected.get(split, 0) + SCENES_PER_LOG
+    built = pytest.importorskip("datasets").load_from_disk(str(out))
+    assert {split: len(built[split]) for split in built} == expected
+    assert info["test_fraction"] == 0.5 and info["val_fraction"] == 0.2
+
+
+def test_fractions_must_leave_logs_to_train_on(sample, capsys):
+    assert run(sample, sample.parent / "out", "--test-fraction", "0.6", "--val-fraction", "0.4") == 2
+    assert one_error_line(capsys) == (
+        "build_navsim: error: val_fraction + test_fraction must leave logs to train on, got 0.4 + 0.6"
+    )
+
+
 def navsim_build_options(width, height):
     from read_vla.data.navsim import RowOptions
 

@@ -5,18 +5,22 @@ Modules: ``simulation`` (interpolation to 0.1 s, batch LQR tracker, kinematic bi
 sub-score), ``score`` (aggregation, ``score_scene``, ``score_dataset``), ``config`` (every
 constant with the official file it comes from).
 
-Deviations from the official scorer (navsim v2.2 line; v1 rules from the v1.1 tag):
+Deviations from the official scorer (navsim v2.2 line; v1 rules from the v1.1 tag), measured
+against both on the cases of ``tests/eval/pdm/official/`` (``dev/pdm_official/``):
 
+- Light states: a row keeps its current frame's lights, red for the whole 4 s (NAVSIM replays
+  the logged states at 0.1 s): a plan reaching a light after it turns green fails TLC here.
+  The human-penalty filter forgives it when the logged drive does the same.
 - Agents are non-reactive (NAVSIM's default ``LogReplayTrafficAgents``); the reactive IDM
   traffic policy is not ported.
 - No map API: the map is the row's polygons. Drivable area = ``drivable_area`` (the data
   builder decides what counts: NAVSIM counts roadblocks, intersections, car parks); lanes and
-  lane connectors = ``lanes`` with ``on_route``; the route centreline is ``route`` as given
-  (NAVSIM searches the lane graph from the starting lane with Dijkstra); without a route the
-  expert's poses extended 100 m straight stand in. PDM-Closed's speed limit is that of the
-  on-route lane under the rear axle (``speed_limit`` 0 = unknown -> 15 m/s fallback).
-- Red lights are the row's ``red_lights`` zones, red for the whole 4 s (NAVSIM replays the
-  light states at 0.1 s); PDM-Closed stops for any zone its corridor meets.
+  lane connectors = ``lanes`` with ``on_route``; red lights = ``red_lights`` (the builder keeps
+  the route's red connectors, as NAVSIM's observation does); the route centreline is
+  ``route`` as given (NAVSIM searches the lane graph from the starting lane with Dijkstra);
+  without a route the expert's poses extended 100 m straight stand in. PDM-Closed's speed
+  limit is that of the on-route lane under the rear axle (``speed_limit`` 0 = unknown ->
+  15 m/s fallback); PDM-Closed stops for any red zone its corridor meets.
 - Agents have no track ids across scenes; a track's velocity when first seen is the row's
   t = 0 velocity, or the slice-to-slice velocity for tracks appearing later; box sizes are
   those of the first slice seen.
@@ -28,13 +32,15 @@ Deviations from the official scorer (navsim v2.2 line; v1 rules from the v1.1 ta
   interpolated from them and carry the current velocity and acceleration (NAVSIM uses the
   logged ones) with zero yaw rate (as NAVSIM's history ego states). NAVSIM gets 15 states
   when the logged history spans a little over 1.5 s (timestamp jitter); we always take 14.
-- v1 follows the v1.1 tag: comfort with rear-axle accelerations and whole-horizon windows,
-  EP masked by NC * DAC, no DDC or TLC in the product (DDC had weight 0).
 - Scenes without drivable-area polygons are not judged: every value is NaN.
 - The human-penalty filter applies to v1 as well when asked (NAVSIM v1 had none): pass
   ``human_penalty_filter=False`` for NAVSIM v1's numbers.
 - Collision and TTC overlap tests use the separating-axis theorem on the boxes (touching
   counts, as shapely's ``intersects``); map tests use shapely's strict ``contains``.
+
+Kept as NAVSIM has it: v1 is the v1.1 tag's (comfort with rear-axle accelerations and
+whole-horizon windows, EP masked by NC * DAC, no DDC or TLC in the product); the tracker's
+velocity fit uses NAVSIM's regulariser as built (``simulation._penalty_rows``).
 """
 
 from .score import (

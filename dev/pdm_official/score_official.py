@@ -12,6 +12,14 @@ stored rounded to 6 decimals, beside the PDM-Closed raw progress.
 
     /work/venv-navsim2/bin/python dev/pdm_official/score_official.py --sample /work/shared/navsim_sample
     /work/venv-navsim1/bin/python dev/pdm_official/score_official.py --sample /work/shared/navsim_sample
+
+The environments (Python 3.11; the devkits' full requirements pin packages that do not
+install there, so only what the scorer path imports):
+
+    python -m venv VENV
+    VENV/bin/pip install -r dev/pdm_official/requirements.txt   # + pytorch-lightning for v2.2
+    VENV/bin/pip install --no-deps -e NUPLAN_DEVKIT             # tag nuplan-devkit-v1.2
+    VENV/bin/pip install --no-deps -e NAVSIM                    # tag v2.2 or v1.1
 """
 
 from __future__ import annotations

@@ -100,7 +100,7 @@ def _profile(motion: dict, times: np.ndarray, dt: float = 0.005) -> tuple[np.nda
             actual[k - 1] = -v[k - 1] / dt
         v[k] = v_next
         s[k] = s[k - 1] + 0.5 * (v[k - 1] + v[k]) * dt
-    actual[v <= 0.0] = np.minimum(actual[v <= 0.0], 0.0) * 0.0
+    actual[v <= 0.0] = 0.0  # standing still
     index = np.round(times / dt).astype(int)
     return s[index], v[index], actual[index]
 

@@ -8,7 +8,9 @@ a copy of the NAVSIM sample's maps, loads each scored frame with navsim's ``Scen
 builds its metric cache with navsim's ``MetricCacheProcessor`` (PDM-Closed on the real map,
 interpolated agents and lights) and scores every plan with navsim's ``pdm_score``
 (non-reactive log replay for v2, the human-penalty filter on, as the defaults). Values are
-stored rounded to 6 decimals, beside the PDM-Closed raw progress.
+stored rounded to 6 decimals, beside the PDM-Closed raw progress. For v2 the logged plan also
+gets EC against the logged plan of the frame 0.5 s earlier (as ``run_pdm_score_one_stage.py``
+pairs adjacent frames) and the final score with it; other plans are scored without EC.
 
     /work/venv-navsim2/bin/python dev/pdm_official/score_official.py --sample /work/shared/navsim_sample
     /work/venv-navsim1/bin/python dev/pdm_official/score_official.py --sample /work/shared/navsim_sample
@@ -42,6 +44,7 @@ sys.path.insert(0, str(REPO / "tests" / "eval" / "pdm"))
 import official_logs  # noqa: E402
 
 MAP_VERSION = "nuplan-maps-v1.0"
+FIRST_SCENE_FRAME = 3  # a scene needs 3 history frames before its current one
 
 
 def navsim_version() -> str:
@@ -128,6 +131,36 @@ def _pdm_closed_progress(metric_cache, simulator, scorer_factory, version):
     return float(scorer._progress_raw[0])
 
 
+def _logged_states(loader, frames, index, root, sampling, simulator):
+    """Simulated states of the logged plan scored at frame ``index`` (non-reactive, v2)."""
+    from navsim.common.dataclasses import Trajectory
+    from navsim.evaluate.pdm_score import pdm_score
+    from navsim.planning.scenario_builder.navsim_scenario import NavSimScenario
+    from navsim.planning.simulation.planner.pdm_planner.scoring.pdm_scorer import PDMScorer, PDMScorerConfig
+    from navsim.traffic_agents_policies.log_replay_traffic_agents import LogReplayTrafficAgents
+    from nuplan.planning.simulation.trajectory.trajectory_sampling import TrajectorySampling
+
+    scene = loader.get_scene_from_token(frames[index]["token"])
+    cache = _metric_cache_v2(NavSimScenario(scene, str(root / "maps"), MAP_VERSION))
+    poses = official_logs.plan_poses(frames, index, {"logged": True})
+    trajectory = Trajectory(poses.astype(np.float32), TrajectorySampling(num_poses=8, interval_length=0.5))
+    scorer = PDMScorer(sampling, PDMScorerConfig(human_penalty_filter=True))
+    _, states = pdm_score(cache, trajectory, sampling, simulator, scorer, LogReplayTrafficAgents(sampling))
+    return states
+
+
+def _two_frame_comfort(current: np.ndarray, previous: np.ndarray) -> float:
+    """scene_aggregator.py ``_compute_two_frame_comfort`` for frames 0.5 s apart."""
+    from navsim.planning.simulation.planner.pdm_planner.scoring.pdm_comfort_metrics import (
+        ego_is_two_frame_extended_comfort,
+    )
+
+    overlap = 5  # round(0.5 s / 0.1 s)
+    current, previous = current[:-overlap], previous[overlap:]
+    times = np.arange(len(current)) * 0.1
+    return float(ego_is_two_frame_extended_comfort(current[None], previous[None], times)[0])
+
+
 def score_case_file(path: Path, sample: Path, version: str, workdir: Path) -> None:
     from navsim.common.dataclasses import Trajectory
     from navsim.evaluate.pdm_score import pdm_score
@@ -180,11 +213,17 @@ def score_case_file(path: Path, sample: Path, version: str, workdir: Path) -> No
                     LogReplayTrafficAgents,
                 )
 
-                row, _ = pdm_score(
+                row, states = pdm_score(
                     cache, trajectory, sampling, simulator, scorer, LogReplayTrafficAgents(sampling)
                 )
                 row = row.copy()
                 row["two_frame_extended_comfort"] = np.nan
+                if name == "logged" and index - 1 >= FIRST_SCENE_FRAME:
+                    # EC as run_pdm_score_one_stage.py gets it: the logged plan of the frame 0.5 s
+                    # earlier, both simulated, compared by scene_aggregator.py's rule.
+                    row["two_frame_extended_comfort"] = _two_frame_comfort(
+                        states, _logged_states(loader, frames, index - 1, root, sampling, simulator)
+                    )
                 final = compute_final_scores(row).iloc[0]
                 keys = (
                     "no_at_fault_collisions",
@@ -195,9 +234,12 @@ def score_case_file(path: Path, sample: Path, version: str, workdir: Path) -> No
                     "time_to_collision_within_bound",
                     "lane_keeping",
                     "history_comfort",
+                    "two_frame_extended_comfort",
                     "score",
                 )
                 values = {k: _round(final[k]) for k in keys}
+                if values["two_frame_extended_comfort"] is None:
+                    del values["two_frame_extended_comfort"]
             else:
                 from dataclasses import asdict
 

@@ -1,8 +1,8 @@
 """Our PDM score against the official navsim code on logs made for it (``official/*.json``).
 
 Each case file holds a log spec written through the NAVSIM sample's map (``official_logs.py``),
-the frames scored and their plans, and what navsim v1.1 (PDMS) and v2.2 (EPDMS, without EC)
-gave for them (``dev/pdm_official/score_official.py``). The log is built into rows with our
+the frames scored and their plans, and what navsim v1.1 (PDMS) and v2.2 (EPDMS; EC for the
+logged plan where the log has a scene 0.5 s earlier, other plans without it) gave for them (``dev/pdm_official/score_official.py``). The log is built into rows with our
 NAVSIM builder and scored with our port: binary sub-scores must agree exactly, EP and the
 score within 0.01, except where a case lists a known deviation.
 """
@@ -22,6 +22,7 @@ from . import official_logs
 CASES = sorted((Path(__file__).resolve().parent / "official").glob("*.json"))
 SAMPLE = Path(__file__).resolve().parents[2] / "data" / "navsim" / "sample"
 CONTINUOUS = ("ego_progress", "score")
+FIRST_SCENE_FRAME = 3  # a scene needs 3 history frames before its current one
 TOLERANCE = 0.01
 
 
@@ -50,7 +51,12 @@ def port_values(case: dict, workdir: Path) -> dict:
             for name, plan in scored["plans"].items():
                 poses = official_logs.plan_poses(frames, index, plan)
                 human_filter = version == "v2" and case.get("human_penalty_filter", True)
-                values[name] = scene.score(poses, human_penalty_filter=human_filter)
+                previous = None
+                if version == "v2" and name == "logged" and index - 1 >= FIRST_SCENE_FRAME:
+                    # EC against the logged plan 0.5 s earlier, as the official values have it.
+                    before = PreparedScene(_decoded(by_token[frames[index - 1]["token"]]), version)
+                    previous = (official_logs.plan_poses(frames, index - 1, plan), before)
+                values[name] = scene.score(poses, human_penalty_filter=human_filter, previous=previous)
             out[version][str(index)] = values
     return out
 

@@ -29,6 +29,7 @@ TOLERANCE = 0.01
 def port_values(case: dict, workdir: Path) -> dict:
     """``{version: {frame: {plan: sub-scores}}}`` of our port on ``case``'s log."""
     datasets = pytest.importorskip("datasets")
+    from read_vla.data.navsim import RowOptions
     from read_vla.data.navsim.build import build_navsim
     from read_vla.eval.pdm.score import PreparedScene, _decoded
 
@@ -37,7 +38,8 @@ def port_values(case: dict, workdir: Path) -> dict:
     shutil.copytree(SAMPLE / "sensor_blobs", root / "sensor_blobs")
     official_logs.write_log(case["log"], SAMPLE, root)
     frames = official_logs.log_frames(case["log"], SAMPLE)
-    build_navsim(root, "mini", SAMPLE / "maps", workdir / "built", progress=False)
+    options = RowOptions(image_size=(64, 36))  # the scorer never reads the image
+    build_navsim(root, "mini", SAMPLE / "maps", workdir / "built", row_options=options, progress=False)
     rows = datasets.load_from_disk(str(workdir / "built"))["train"]
     rows = rows.select_columns([c for c in rows.column_names if c != "image"])
     by_token = {row["token"]: row for row in rows}

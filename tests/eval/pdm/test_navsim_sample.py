@@ -3,7 +3,7 @@
 ``/work/shared/navsim_sample/expected.json`` holds what navsim's own ``pdm_score`` (v2.2 line,
 non-reactive agents, run_pdm_score_one_stage's EC and final score) gave on frames 5, 11 and 18.
 The sample is built with our NAVSIM builder; binary sub-scores must agree exactly, EP and
-the score within 0.03 (they agree to about 2e-4).
+the score within 0.03 (they agree to 4e-7).
 """
 
 from __future__ import annotations
@@ -61,7 +61,8 @@ def test_human_trajectory_scores_as_navsim_scores_it(built):
             assert ours[key] == official[key], (token, key)
         assert ours["ego_progress"] == pytest.approx(official["ego_progress"], abs=0.03)
         assert ours["score"] == pytest.approx(official["score"], abs=0.03)
-        assert ours["score"] == pytest.approx(official["score"], abs=2e-3)  # as close as it is today
+        assert ours["ego_progress"] == pytest.approx(official["ego_progress"], abs=1e-5)  # as close as today
+        assert ours["score"] == pytest.approx(official["score"], abs=1e-5)
 
 
 def test_pdm_closed_matches_the_official_reference(built):

@@ -2,15 +2,19 @@
 
     python data_prep/build_navsim.py --data-root ROOT --split SPLIT --maps-root MAPS --out DIR \\
         [--num-history 4] [--num-future 8] [--frame-interval 1] [--tokens FILE] [--num-proc N] \\
-        [--shard I/N] [--skip-invalid] [--overwrite]
+        [--output-split test] [--val-fraction F] [--test-fraction F] [--shard I/N] [--skip-invalid] \\
+        [--overwrite]
     python data_prep/build_navsim.py --merge DIR [DIR ...] --out DIR      # join shards or splits
 
 ROOT holds navsim_logs/SPLIT/*.pkl and sensor_blobs/SPLIT/ (NAVSIM's OPENSCENE_DATA_ROOT),
 MAPS the nuPlan maps (NUPLAN_MAPS_ROOT); both default to those environment variables.
 Scenes are chosen as NAVSIM's SceneFilter chooses them; --tokens takes a token list (one
 per line, or JSON) or NAVSIM's scene-filter YAML (navtrain.yaml, navtest.yaml), whose frame
-counts, interval, route filter and log names apply unless given here. Finished logs are kept
-beside OUT, so an interrupted build resumes; OUT appears only when every log is done.
+counts, interval, route filter and log names apply unless given here. Scenes go to test when
+SPLIT names test logs, else to train (--output-split picks another; --val-fraction and
+--test-fraction send a hashed share of the logs to validation and test). Finished logs are
+kept beside OUT, so an interrupted build resumes; OUT appears only when every log is done,
+and a build that finishes no log leaves nothing behind.
 """
 
 from __future__ import annotations

@@ -223,18 +223,29 @@ class PreparedScene:
     def simulate(self, references: np.ndarray) -> np.ndarray:
         return simulate(references, self.start)
 
-    def _plan_reference(self) -> None:
-        """PDM-Closed's proposals and the logged trajectory, simulated in one batch."""
+    def _plan_reference(self, plan: np.ndarray | None = None) -> np.ndarray | None:
+        """PDM-Closed's proposals and the logged trajectory (and ``plan``), simulated in one batch.
+
+        Each row of the batch is simulated on its own, so adding ``plan`` changes nothing but
+        the number of tracker calls; returns its ``(41, 11)`` states when given.
+        """
         forecast = forecast_observation(self.row)
         proposals = idm_proposals(self.start, self.map, forecast)
-        human = plan_to_reference(np.asarray(self.row["trajectory"], dtype=np.float64)[None])
-        states = self.simulate(np.concatenate([proposals, human]))
+        P = len(proposals)
+        references = [
+            proposals,
+            plan_to_reference(np.asarray(self.row["trajectory"], dtype=np.float64)[None]),
+        ]
+        if plan is not None:
+            references.append(plan_to_reference(np.asarray(plan, dtype=np.float64)[None]))
+        states = self.simulate(np.concatenate(references))
         # PDM-Closed keeps its best proposal, scored against the constant-velocity forecast.
-        internal = evaluate_states(states[:-1], self.map, forecast, self.version, None, self.cfg)["score"]
+        internal = evaluate_states(states[:P], self.map, forecast, self.version, None, self.cfg)["score"]
         best = int(np.argmax(internal))
         self._reference = proposals[best]
         self._reference_states = states[best]
-        self._human_states = states[-1]
+        self._human_states = states[P]
+        return states[P + 1] if plan is not None else None
 
     @property
     def pdm_closed_reference(self) -> np.ndarray:
@@ -274,7 +285,11 @@ class PreparedScene:
         keys = score_keys(self.version)
         if not self.judged:
             return dict.fromkeys(keys, math.nan)
-        states = np.stack([self.pdm_closed_states, self.plan_states(trajectory)])
+        if self._reference is None:  # first use: the plan joins PDM-Closed's batch
+            plan_states = self._plan_reference(trajectory)
+        else:
+            plan_states = self.plan_states(trajectory)
+        states = np.stack([self._reference_states, plan_states])
         result = evaluate_states(states, self.map, self.observation, self.version, self.history, self.cfg)
         values = {k: float(result[k][1]) for k in keys if k in result}
         if human_penalty_filter:

@@ -5,14 +5,18 @@ Gaussian centred on cell ``(i, j)`` with scales ``(sigma_x, sigma_y)``.
 
 Fast path and its truncation bounds
 -----------------------------------
-Grid sampling evaluates every Gaussian **exactly along y** (all ``W`` columns) and cuts it
-off along x at ``r`` rows from its centre. Write ``s = sigma_x,max / resolution`` for the
-widest x-scale present. Every source of row ``i`` contributes to target ``(p, q)`` at most
-``exp(-(p - i)^2 / (2 s^2))`` times what it contributes to ``(i, q)``, and the sources of row
-``i`` together contribute at most ``C(i, q) <= max C`` there (all terms are non-negative).
-Summing over the dropped rows ``|p - i| > r``:
+Grid sampling cuts every Gaussian off at ``rx`` rows and ``ry`` columns from its centre.
+Write ``s_x = sigma_x,max / resolution`` for the widest x-scale present. Every source of row
+``i`` contributes to target ``(p, q)`` at most ``exp(-(p - i)^2 / (2 s_x^2))`` times what it
+contributes to ``(i, q)``, and the sources of row ``i`` together contribute at most
+``C(i, q) <= max C`` there (all terms are non-negative). Summing over the dropped rows
+``|p - i| > rx``, and in the same way over the dropped columns ``|q - j| > ry`` (every source
+cut off is in one set or the other):
 
-    |C_fast - C| / max C  <=  E_grid(r) = 2 * sum_{n > r} exp(-n^2 / (2 s^2)).
+    |C_fast - C| / max C  <=  E_grid(rx; s_x) + E_grid(ry; s_y),
+    E_grid(r; s) = 2 * sum_{n > r} exp(-n^2 / (2 s^2)).
+
+Each radius is the smallest whose ``E_grid`` is at most half the tolerance.
 
 Point queries sum a square ``(2r+1)^2`` window of cells around the point's nearest cell.
 With ``s`` the widest sigma on either axis, the dropped cells lie at least ``r + 1/2`` cells
@@ -24,21 +28,24 @@ which is at most ``max C`` (attained at its own centre, a grid cell), times its 
 
 (the bracket bounds the decay summed over the dropped rows, the last factor the unit-peak
 profile summed over all columns; the leading 2 takes the union of the two axes).
-``truncation_radius`` returns the smallest ``r`` whose bound is at most ``tolerance``; the
-default ``tolerance = 5e-5`` (half the 1e-4 the tests demand) gives ``r = 13`` for grid
-sampling and ``r = 16`` for queries at ``sigma = 3 m`` on a 1 m grid. Grid profile terms whose
-exponent reaches 30 are dropped and query exponents are capped there (``_MAX_EXPONENT``), which
-changes either result by at most ``H W exp(-30) < 1e-9`` of the maximum. Since
-``s`` is the widest sigma actually present (checked on construction), a field of narrow
-Gaussians gets a smaller radius for the same guarantee.
+``truncation_radius`` returns the smallest ``r`` whose bound is at most a tolerance; the
+default ``tolerance = 5e-5`` (half the 1e-4 the tests demand) gives ``rx = ry = 14`` for grid
+sampling (``E_grid <= 2.5e-5`` on each axis) and ``r = 16`` for queries at ``sigma = 3 m`` on
+a 1 m grid. Grid profile terms whose exponent reaches 30 are dropped and query exponents are
+capped there (``_MAX_EXPONENT``), which changes either result by at most
+``H W exp(-30) < 1e-9`` of the maximum. Since each ``s`` is the widest sigma actually present
+(checked on construction), a field of narrow Gaussians gets smaller radii for the same
+guarantee.
 
-Grid sampling is then one batched matrix product per source row: for source row ``i`` the
-``(2r+1, W)`` matrix of weighted x-profiles times the ``(W, W)`` matrix of y-profiles gives
-the contribution to target rows ``i - r .. i + r``. Work is ``B T H (2r+1) W^2`` multiply-adds
-in BLAS. Slices are processed in chunks and the backward pass is analytic. It reuses the
-forward pass's profiles while they are small (up to ``_KEEP_PROFILE_BYTES``, 256 MB: a training
-batch of 8 scenes on the default grid keeps 119 MB) and otherwise recomputes them chunk by
-chunk, so memory stays near one chunk's profiles (a few MB) for large batches.
+Grid sampling is then a batched matrix product per block of ``Ib x Jb = 8 x 8`` sources
+(``_BLOCK``): the ``(Ib + 2 rx) x K`` matrix of the block's ``K = Ib Jb`` weighted x-profiles
+(each source's ``2 rx + 1`` values on a band, zeros elsewhere) times the ``K x (Jb + 2 ry)``
+matrix of its y-profiles gives the block's share of its target window; the windows of
+neighbouring blocks overlap and are summed. Work is ``B T H W (Ib + 2 rx)(Jb + 2 ry)``
+multiply-adds in BLAS (``(2r + 1) W`` per source before, with exact y-profiles). The backward
+pass is analytic: two products of the same size give the gradients of both bands. Slices are
+processed in chunks of a few MB on CPU, and the backward pass recomputes each chunk's
+profiles instead of keeping them, so memory stays at one chunk's buffers for any batch.
 """
 
 from __future__ import annotations
@@ -129,74 +136,186 @@ _FLOOR = math.exp(-_MAX_EXPONENT)
 # Query windows cap their exponents at 30 instead (their terms are not fed to BLAS).
 # Weights below this are treated as exactly 0 (their products would be denormal).
 _TINY_WEIGHT = 1e-20
-# Target size of one chunk's (n, H, W, W) y-profile tensor.
-_CHUNK_BYTES = 3e6
-# Profiles up to this size are kept from the forward pass for the backward pass instead of
-# being recomputed (their exponentials are most of the work); larger batches recompute.
-_KEEP_PROFILE_BYTES = 256e6
+# Sources per block of the grid's matrix products, (rows Ib, columns Jb). A block's product
+# is (Ib + 2 rx) x (Ib Jb) times (Ib Jb) x (Jb + 2 ry): 8 x 8 blocks contract over 64 sources,
+# enough for BLAS to run near its speed, and compute (8 + 2r)^2 target cells per source
+# instead of the (2r + 1) W of a whole source row. On CPU 8 x 8 measured as fast as any of
+# 4 x 8, 4 x 16, 8 x 16 and 16 x 4 (the products are a third of the time, see bench_field).
+_BLOCK = (8, 8)
+# Target size of one chunk's profiles and block matrices (CPU: a few MB, so that they stay
+# in cache and the allocator reuses them chunk after chunk; GPU: few, large launches).
+_CHUNK_BYTES = {"cpu": 16e6, "other": 256e6}
 
 
-def _profile(squared_offsets: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
-    """``exp(-offsets / (2 sigma^2))`` for every source, ``(n, H, W, len(offsets))``; 0 past the cut."""
-    arg = squared_offsets * (0.5 / sigma**2).unsqueeze(-1)
+def _profile(alpha: torch.Tensor, radius: int, resolution: float, out: torch.Tensor) -> torch.Tensor:
+    """``exp(-alpha (d res)^2)`` at offsets ``d = -r .. r`` into ``out`` ``alpha.shape + (2r+1,)``; 0 past the cut.
+
+    ``alpha = 1 / (2 sigma^2)``. All ``2r + 1`` offsets are exponentiated: on contiguous rows
+    that measured faster than exponentiating half of them and mirroring the other half.
+    """
+    offsets = torch.arange(-radius, radius + 1, device=alpha.device, dtype=alpha.dtype) * resolution
+    arg = torch.mul(alpha.unsqueeze(-1), -(offsets**2), out=out)
     # The cap keeps exp on its fast path (far below it, exp is ~10x slower); capped terms
     # (exactly exp(-30), give or take the last bits) become 0.
-    return torch.nn.functional.threshold_(arg.clamp_(max=_MAX_EXPONENT).neg_().exp_(), _FLOOR * 1.001, 0.0)
+    return torch.nn.functional.threshold_(arg.clamp_(min=-_MAX_EXPONENT).exp_(), _FLOOR * 1.001, 0.0)
 
 
-def _offsets(length: int, radius: int | None, resolution: float, like: torch.Tensor) -> torch.Tensor:
-    """Squared row offsets ``(2r+1,)`` (``radius`` given) or column offsets ``(W, W)`` in m^2."""
-    if radius is not None:
-        return (torch.arange(-radius, radius + 1, device=like.device, dtype=like.dtype) * resolution) ** 2
-    cols = torch.arange(length, device=like.device, dtype=like.dtype) * resolution
-    return (cols[None, :] - cols[:, None]) ** 2  # [j, q] = (y_q - y_j)^2
+def _squared_offsets(radius: int, resolution: float, like: torch.Tensor) -> torch.Tensor:
+    """``(2r+1,)`` squared offsets ``(d res)^2`` for ``d = -r .. r``, in m^2."""
+    return (torch.arange(-radius, radius + 1, device=like.device, dtype=like.dtype) * resolution) ** 2
 
 
-def _shift_add(out: torch.Tensor, radius: int) -> torch.Tensor:
-    """``(n, H, D, W)`` shares of source row ``i`` at offset ``d`` summed into target rows ``i + d - r``."""
-    n, H, D, W = out.shape
-    cols = out.permute(0, 2, 1, 3).reshape(n, D, H * W)  # kernel index d, block (i, q)
-    summed = torch.nn.functional.fold(cols, output_size=(H + 2 * radius, W), kernel_size=(D, 1))
-    return summed[:, 0, radius : radius + H]
+def _band(blocks: torch.Tensor, length: int, axis: int) -> torch.Tensor:
+    """The ``(n, a, b, Ib, Jb, D)`` profile entries of ``(n, a, b, Ib Jb, width)`` block matrices.
+
+    Row ``s = (i', j')`` of block ``(a, b)`` belongs to the source ``i'`` rows and ``j'``
+    columns into the block; its ``D = length`` profile entries start at column ``i'`` for the
+    x-profiles (``axis = 0``: columns are target rows) or ``j'`` for the y-profiles
+    (``axis = 1``: target columns). A view: writing to it fills the band, reading it picks
+    the band of a product's gradient.
+    """
+    n, a, b, K, width = blocks.shape
+    Ib, Jb = _BLOCK
+    return blocks.as_strided(
+        (n, a, b, Ib, Jb, length),
+        (a * b * K * width, b * K * width, K * width, Jb * width + (axis == 0), width + (axis == 1), 1),
+        blocks.storage_offset(),
+    )
 
 
-def _chunk_forward(weight, sigma_x, sigma_y, radius: int, resolution: float):
-    """Field at every cell centre for a chunk of slices, ``(n, H, W)``, and the profiles used."""
-    n, H, W = weight.shape
+def _to_blocks(tensor: torch.Tensor, fill: float) -> torch.Tensor:
+    """``(n, H, W)`` as ``(n, a, b, Ib, Jb)`` blocks, padded with ``fill`` to whole blocks (contiguous)."""
+    n, H, W = tensor.shape
+    Ib, Jb = _BLOCK
+    a, b = -(-H // Ib), -(-W // Jb)
+    if (a * Ib, b * Jb) != (H, W):
+        tensor = torch.nn.functional.pad(tensor, (0, b * Jb - W, 0, a * Ib - H), value=fill)
+    return tensor.reshape(n, a, Ib, b, Jb).transpose(2, 3).contiguous()
+
+
+def _from_blocks(blocks: torch.Tensor, H: int, W: int) -> torch.Tensor:
+    """Inverse of ``_to_blocks``: ``(n, a, b, Ib, Jb)`` -> ``(n, H, W)``."""
+    n, a, b, Ib, Jb = blocks.shape
+    return blocks.transpose(2, 3).reshape(n, a * Ib, b * Jb)[:, :H, :W]
+
+
+def _windows(padded: torch.Tensor, radii: tuple[int, int]) -> torch.Tensor:
+    """Each block's ``(Ib + 2 rx, Jb + 2 ry)`` target window of the padded grid, ``(n, a, b, M, N)`` (a view).
+
+    Block ``(a, b)``'s window starts at padded row ``a Ib`` and column ``b Jb`` (target row
+    ``a Ib - rx``, column ``b Jb - ry``); windows of neighbouring blocks overlap.
+    """
+    n, rows, cols = padded.shape
+    rx, ry = radii
+    Ib, Jb = _BLOCK
+    M, N = Ib + 2 * rx, Jb + 2 * ry
+    a, b = (rows - 2 * rx) // Ib, (cols - 2 * ry) // Jb
+    s = padded.stride()
+    return padded.as_strided(
+        (n, a, b, M, N), (s[0], Ib * s[1], Jb * s[2], s[1], s[2]), padded.storage_offset()
+    )
+
+
+def _overlap_add(blocks: torch.Tensor, H: int, W: int, radii: tuple[int, int], work) -> torch.Tensor:
+    """Sum each block's ``(M, N)`` target window ``(n, a, b, M, N)`` into the grid, ``(n, H, W)``.
+
+    Windows of blocks ``m = ceil(M / Ib)`` apart do not overlap, so the blocks of one residue
+    class ``(a mod m, b mod m)`` are added in one step: ``m^2`` in-place adds in all.
+    """
+    n, a, b, M, N = blocks.shape
+    rx, ry = radii
+    Ib, Jb = _BLOCK
+    out = work("summed", (n, a * Ib + 2 * rx, b * Jb + 2 * ry)).zero_()
+    windows = _windows(out, radii)
+    mi, mj = -(-M // Ib), -(-N // Jb)
+    for u in range(min(mi, a)):
+        for v in range(min(mj, b)):
+            windows[:, u::mi, v::mj] += blocks[:, u::mi, v::mj]
+    return out[:, rx : rx + H, ry : ry + W]
+
+
+class _Workspace:
+    """Named buffers for one pass over the chunks, reused chunk after chunk.
+
+    A chunk's tensors are a few MB: reusing them keeps them in cache, and memory the process
+    has not touched yet is slow to fault in (a kept copy of every chunk's profiles costs more
+    to allocate than recomputing them). Buffers asked for with ``zero=True`` are zeroed once;
+    callers only ever rewrite the same entries of them.
+    """
+
+    def __init__(self, chunk: int, like: torch.Tensor) -> None:
+        self.chunk, self.like, self.buffers = chunk, like, {}
+
+    def __call__(self, name: str, shape: tuple[int, ...], zero: bool = False) -> torch.Tensor:
+        if name not in self.buffers:
+            full = (self.chunk, *shape[1:])
+            make = self.like.new_zeros if zero else self.like.new_empty
+            self.buffers[name] = make(full)
+        return self.buffers[name][: shape[0]]
+
+
+def _chunk_profiles(weight, sigma_x, sigma_y, radii: tuple[int, int], resolution: float, work: _Workspace):
+    """Profiles and block matrices of a chunk of slices ``(n, H, W)``: ``(px, py, xs, ys, scale)``.
+
+    In blocks ``(n, a, b, Ib, Jb, ...)``: ``px`` and ``py`` the profiles ``(..., Dx)``,
+    ``(..., Dy)`` (``_profile``) and ``scale =
+    w / (2 pi sx sy)``; ``xs`` ``(n, a, b, K, Ib + 2 rx)`` the weighted x-profiles and ``ys``
+    ``(n, a, b, K, Jb + 2 ry)`` the y-profiles of each block's ``K = Ib Jb`` sources, zero
+    off their bands (``_band``).
+    """
+    rx, ry = radii
+    Ib, Jb = _BLOCK
+    # Padding sources have weight 0 and a valid scale: they add exactly 0.
+    weight = _to_blocks(weight, 0.0)
+    sigma_x, sigma_y = _to_blocks(sigma_x, 1.0), _to_blocks(sigma_y, 1.0)
+    n, a, b = weight.shape[:3]
     weight = weight * (weight > _TINY_WEIGHT)
-    # Both normalisers depend on the source cell only, so they go into the small factor.
-    scale = weight / (2.0 * math.pi * sigma_x * sigma_y)  # (n, H, W)
-    px = _profile(_offsets(H, radius, resolution, weight), sigma_x)  # (n, H, W, D)
-    py = _profile(_offsets(W, None, resolution, weight), sigma_y)  # (n, H, W_src, W_dst)
-    a = (scale.unsqueeze(-1) * px).transpose(2, 3)  # (n, H, D, W): [source row i, offset d, source col j]
-    out = torch.matmul(a, py)  # (n, H, D, W_dst): source row i's share of target row i + d - r
-    return _shift_add(out, radius), px, py
+    # Both normalisers depend on the source cell only, so they go into the x factor.
+    scale = weight / (2.0 * math.pi * sigma_x * sigma_y)
+    # Exponentials of contiguous profiles (a band's rows are too short to vectorise well),
+    # then one strided write into each band.
+    shape = (n, a, b, Ib, Jb)
+    px = _profile(0.5 / sigma_x**2, rx, resolution, work("px", (*shape, 2 * rx + 1)))
+    py = _profile(0.5 / sigma_y**2, ry, resolution, work("py", (*shape, 2 * ry + 1)))
+    xs = work("xs", (n, a, b, Ib * Jb, Ib + 2 * rx), zero=True)
+    ys = work("ys", (n, a, b, Ib * Jb, Jb + 2 * ry), zero=True)
+    torch.mul(scale.unsqueeze(-1), px, out=_band(xs, 2 * rx + 1, 0))
+    _band(ys, 2 * ry + 1, 1).copy_(py)
+    return px, py, xs, ys, scale
 
 
-def _chunk_backward(weight, sigma_x, sigma_y, grad, radius: int, resolution: float, px=None, py=None):
-    """Analytic gradients of ``_chunk_forward`` with respect to its three inputs, ``(n, H, W)`` each.
+def _chunk_forward(xs, ys, H: int, W: int, radii: tuple[int, int], work: _Workspace) -> torch.Tensor:
+    """Field at every cell centre, ``(n, H, W)``, from a chunk's block matrices."""
+    n, a, b, K, M = xs.shape
+    share = work("share", (n, a, b, M, ys.shape[-1]))  # block (a, b)'s share of its target window
+    return _overlap_add(torch.matmul(xs.transpose(-1, -2), ys, out=share), H, W, radii, work)
 
-    ``px`` and ``py`` are the forward pass's profiles when it kept them; otherwise they are
-    recomputed."""
-    _, H, W = weight.shape
-    D = 2 * radius + 1
-    w0 = weight * (weight > _TINY_WEIGHT)
+
+def _chunk_backward(
+    grad, sigma_x, sigma_y, radii, resolution: float, px, py, xs, ys, scale, work: _Workspace
+):
+    """Analytic gradients of a chunk's field with respect to weight, sigma_x and sigma_y, ``(n, H, W)`` each."""
+    n, H, W = grad.shape
+    rx, ry = radii
+    Ib, Jb = _BLOCK
+    _, a, b, K, M = xs.shape
+    N = ys.shape[-1]
+    padded = work("padded", (n, a * Ib + 2 * rx, b * Jb + 2 * ry), zero=True)  # only the inside is written
+    padded[:, rx : rx + H, ry : ry + W] = grad
+    windows = work("windows", (n, a, b, M, N)).copy_(_windows(padded, radii))
+    g_xs = torch.matmul(ys, windows.transpose(-1, -2), out=work("g_xs", xs.shape))  # d/d xs
+    g_ys = torch.matmul(xs, windows, out=work("g_ys", ys.shape))  # d/d ys
+    # Only the bands are parameters; a dropped term (exponent past the cut) is 0 and so is
+    # its derivative: d term / d arg = -term.
+    gx = torch.mul(_band(g_xs, 2 * rx + 1, 0), px, out=work("gx", px.shape))  # (n, a, b, Ib, Jb, Dx)
+    gy = torch.mul(_band(g_ys, 2 * ry + 1, 1), py, out=work("gy", py.shape))
+    # The profile's sum and second moment in one product: (..., Dx) @ (Dx, 2).
+    offsets_x = _squared_offsets(rx, resolution, gx)
+    g_scale, g_inv_x = (gx @ torch.stack((torch.ones_like(offsets_x), offsets_x), dim=-1)).unbind(-1)
+    g_inv_x = -g_inv_x * scale  # d/d(1 / (2 sx^2))
+    g_inv_y = -(gy @ _squared_offsets(ry, resolution, gy))  # d/d(1 / (2 sy^2))
+    g_scale, g_inv_x, g_inv_y, scale = (_from_blocks(t, H, W) for t in (g_scale, g_inv_x, g_inv_y, scale))
     norm = 1.0 / (2.0 * math.pi * sigma_x * sigma_y)
-    scale = w0 * norm  # (n, H, W)
-    row_offsets = _offsets(H, radius, resolution, weight)
-    col_offsets = _offsets(W, None, resolution, weight)
-    if px is None:
-        px = _profile(row_offsets, sigma_x)
-        py = _profile(col_offsets, sigma_y)
-    # A dropped term (exponent past the cut) is 0 and so is its derivative: d term / d arg = -term.
-    g_out = torch.nn.functional.pad(grad, (0, 0, radius, radius)).unfold(1, D, 1)  # (n, H, W_dst, D)
-    g_out = g_out.transpose(2, 3)  # (n, H, D, W_dst): [i, d, q] = grad[i + d - r, q]
-    g_a = torch.matmul(g_out, py.transpose(-1, -2))  # (n, H, D, W_src)
-    g_m = torch.matmul(g_out, (py * col_offsets).transpose(-1, -2))  # (n, H, D, W_src)
-    a = scale.unsqueeze(-2) * px.transpose(2, 3)  # (n, H, D, W)
-    g_inv_y = -(a * g_m).sum(dim=2)  # (n, H, W): d/d(1 / (2 sy^2))
-    g_scale = (g_a * px.transpose(2, 3)).sum(dim=2)  # (n, H, W)
-    g_inv_x = -(g_a.transpose(2, 3) * (px * row_offsets)).sum(dim=-1) * scale  # (n, H, W)
     g_weight = g_scale * norm  # Eq. (2) is linear in w: d/dw = G, also where w is 0
     g_sigma_x = -g_scale * scale / sigma_x - g_inv_x / sigma_x**3
     g_sigma_y = -g_scale * scale / sigma_y - g_inv_y / sigma_y**3
@@ -206,51 +325,54 @@ def _chunk_backward(weight, sigma_x, sigma_y, grad, radius: int, resolution: flo
 class _SampleGrid(torch.autograd.Function):
     """Grid sampling with an analytic backward, chunk by chunk.
 
-    The profiles are kept for backward when they are small (``_KEEP_PROFILE_BYTES``; a tiny
-    training batch) and recomputed chunk by chunk otherwise, so memory stays at one chunk's
-    profiles for large batches whether or not gradients are needed. Double backward is not
-    supported.
+    The backward pass recomputes each chunk's profiles rather than keeping them: memory stays
+    at one chunk's buffers whatever the batch, and on CPU recomputing measured faster than
+    allocating a kept copy. Double backward is not supported.
     """
 
     @staticmethod
-    def forward(ctx, weight, sigma_x, sigma_y, radius: int, resolution: float, chunk: int):
+    def forward(ctx, weight, sigma_x, sigma_y, radii: tuple[int, int], resolution: float, chunk: int):
         S, H, W = weight.shape
-        profile_bytes = S * H * W * (W + 2 * radius + 1) * weight.element_size()
-        keep = any(ctx.needs_input_grad[:3]) and profile_bytes <= _KEEP_PROFILE_BYTES
-        ctx.radius, ctx.resolution, ctx.chunk = radius, resolution, chunk
-        parts, profiles = [], []
+        ctx.radii, ctx.resolution, ctx.chunk = radii, resolution, chunk
+        ctx.save_for_backward(weight, sigma_x, sigma_y)
+        out = weight.new_empty(S, H, W)
+        work = _Workspace(min(chunk, S), weight)
         for s in range(0, S, chunk):
-            field, px, py = _chunk_forward(
-                weight[s : s + chunk], sigma_x[s : s + chunk], sigma_y[s : s + chunk], radius, resolution
+            part = slice(s, s + chunk)
+            _, _, xs, ys, _ = _chunk_profiles(
+                weight[part], sigma_x[part], sigma_y[part], radii, resolution, work
             )
-            parts.append(field)
-            if keep:
-                profiles += [px, py]
-        ctx.save_for_backward(weight, sigma_x, sigma_y, *profiles)
-        return torch.cat(parts, dim=0)
+            out[part] = _chunk_forward(xs, ys, H, W, radii, work)
+        return out
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad):
-        weight, sigma_x, sigma_y, *profiles = ctx.saved_tensors
-        grad = grad.contiguous()
+        weight, sigma_x, sigma_y = ctx.saved_tensors
+        S = weight.shape[0]
         grads = [torch.empty_like(weight), torch.empty_like(sigma_x), torch.empty_like(sigma_y)]
-        c = ctx.chunk
-        for k, s in enumerate(range(0, weight.shape[0], c)):
-            px, py = (profiles[2 * k], profiles[2 * k + 1]) if profiles else (None, None)
-            parts = _chunk_backward(
-                weight[s : s + c],
-                sigma_x[s : s + c],
-                sigma_y[s : s + c],
-                grad[s : s + c],
-                ctx.radius,
-                ctx.resolution,
-                px,
-                py,
+        work = _Workspace(min(ctx.chunk, S), weight)
+        for s in range(0, S, ctx.chunk):
+            part = slice(s, s + ctx.chunk)
+            profiles = _chunk_profiles(
+                weight[part], sigma_x[part], sigma_y[part], ctx.radii, ctx.resolution, work
             )
-            for out, part in zip(grads, parts):
-                out[s : s + c] = part
+            values = _chunk_backward(
+                grad[part], sigma_x[part], sigma_y[part], ctx.radii, ctx.resolution, *profiles, work
+            )
+            for out, value in zip(grads, values):
+                out[part] = value
         return grads[0], grads[1], grads[2], None, None, None
+
+
+def _profile_bytes(weight: torch.Tensor, radii: tuple[int, int]) -> int:
+    """Bytes of one chunk's largest buffers (profiles, block matrices, their gradients) for ``weight (S, H, W)``."""
+    S, H, W = weight.shape
+    rx, ry = radii
+    Ib, Jb = _BLOCK
+    sources = S * -(-H // Ib) * Ib * -(-W // Jb) * Jb
+    per_source = 2 * ((2 * rx + 1) + (2 * ry + 1) + (Ib + 2 * rx) + (Jb + 2 * ry))
+    return sources * per_source * weight.element_size()
 
 
 # ---------------------------------------------------------------------------- point queries
@@ -258,41 +380,58 @@ class _SampleGrid(torch.autograd.Function):
 _QUERY_ELEMENTS = 1 << 20
 
 
-def _query_window(points, slice_index, weight, sigma_x, sigma_y, grid: FieldGrid, radius: int):
+def _source_table(weight, sigma_x, sigma_y) -> torch.Tensor:
+    """``(3, B T (H+2) (W+2))``: each source's ``scale = w / (2 pi sx sy)``, ``1 / (2 sx^2)``, ``1 / (2 sy^2)``.
+
+    Computed once per field (``GaussianRiskField.query``), so that a query window gathers
+    three contiguous rows of values instead of recomputing them per window cell. A ring of
+    cells with ``scale = 0`` around each slice stands for everything off the grid: window
+    cells there are clamped onto it and add exactly 0, without a mask.
+    """
+    w = weight * (weight > _TINY_WEIGHT)
+    rows = (w / (2.0 * math.pi * sigma_x * sigma_y), 0.5 / sigma_x**2, 0.5 / sigma_y**2)
+    return torch.stack([torch.nn.functional.pad(row, (1, 1, 1, 1)).reshape(-1) for row in rows])
+
+
+def _query_window(points, slice_index, table, shape, grid: FieldGrid, radius: int, backward: bool = False):
     """Gaussians of the ``(2r+1)^2`` cells around each point's nearest cell.
 
-    Args: points ``(B, n, 2)``, slice_index ``(B, n)``, parameters ``(B, T, H, W)``.
+    Args: points ``(B, n, 2)``, slice_index ``(B, n)``, ``table`` from ``_source_table`` for
+    parameters of ``shape = (B, T, H, W)``; ``backward``: also say where the exponent is live.
 
     Returns:
-        ``(w, sx, sy, dx, dy, g, capped, flat, inside)``: window tensors ``(B, n, D, D)``
-        (``w`` zero outside the grid), offsets point minus centre, unit-weight Gaussian
-        values ``g`` with the exponent capped, where it was capped, the flat index of each
-        window cell into ``(B, T, H, W)`` and whether the cell lies on the grid.
+        ``(scale, ax, ay, dx, dy, e, live, flat)``: the window's ``table`` rows
+        ``(B, n, D, D)`` (``scale`` zero off the grid), offsets point minus centre
+        ``(B, n, D, 1)`` and ``(B, n, 1, D)``, the unit-peak Gaussian ``e = exp(-ax dx^2 -
+        ay dy^2)`` with the exponent capped, where it is below the cap (``None`` unless
+        ``backward``), and the flat index of each window cell into the table (off the grid:
+        onto its zero ring).
     """
-    B, T, H, W = weight.shape
+    B, T, H, W = shape
+    n = points.shape[1]
+    D = 2 * radius + 1
     res = grid.resolution
     cell = grid.world_to_continuous(points)  # (B, n, 2): continuous (row, col)
-    nearest = torch.round(cell).long()
-    offsets = torch.arange(-radius, radius + 1, device=points.device)
+    # 32-bit indices halve the index arithmetic's memory traffic wherever the table fits.
+    index_dtype = torch.int32 if table.shape[1] < 2**31 else torch.int64
+    nearest = torch.round(cell).to(index_dtype)
+    offsets = torch.arange(-radius, radius + 1, device=points.device, dtype=index_dtype)
     rows = nearest[..., 0, None] + offsets  # (B, n, D)
     cols = nearest[..., 1, None] + offsets
-    inside = ((rows >= 0) & (rows < H))[..., :, None] & ((cols >= 0) & (cols < W))[..., None, :]
-    rows_c, cols_c = rows.clamp(0, H - 1), cols.clamp(0, W - 1)
-    b_idx = torch.arange(B, device=points.device)[:, None, None, None]
-    k_idx = slice_index[..., None, None]
-    flat = ((b_idx * T + k_idx) * H + rows_c[..., :, None]) * W + cols_c[..., None, :]  # (B, n, D, D)
-    w = weight.reshape(-1)[flat]
-    sx = sigma_x.reshape(-1)[flat]
-    sy = sigma_y.reshape(-1)[flat]
-    w = w * (inside & (w > _TINY_WEIGHT))
-    x_src = grid.x_min + (rows_c.to(points.dtype) + 0.5) * res  # (B, n, D)
-    y_src = grid.y_min + (cols_c.to(points.dtype) + 0.5) * res
-    dx = (points[..., 0, None] - x_src)[..., :, None]  # (B, n, D, 1)
-    dy = (points[..., 1, None] - y_src)[..., None, :]  # (B, n, 1, D)
-    exponent = 0.5 * ((dx / sx) ** 2 + (dy / sy) ** 2)
-    capped = exponent >= _MAX_EXPONENT
-    g = torch.exp(-exponent.clamp(max=_MAX_EXPONENT)) / (2.0 * math.pi * sx * sy)
-    return w, sx, sy, dx, dy, g, capped, flat, inside
+    rows_c, cols_c = rows.clamp(-1, H) + 1, cols.clamp(-1, W) + 1  # in the table's ringed slice
+    base = (
+        torch.arange(B, device=points.device, dtype=index_dtype)[:, None] * T + slice_index.to(index_dtype)
+    ) * (H + 2)  # (B, n)
+    flat = ((base[..., None] + rows_c) * (W + 2))[..., :, None] + cols_c[..., None, :]  # (B, n, D, D)
+    # One gather of three contiguous rows (indexing the (3, N) table along N is several times
+    # faster than gathering (N, 3) rows or each parameter on its own).
+    scale, ax, ay = table.index_select(1, flat.reshape(-1)).view(3, B, n, D, D)
+    dx = (points[..., 0, None] - (grid.x_min + (rows.to(points.dtype) + 0.5) * res))[..., :, None]
+    dy = (points[..., 1, None] - (grid.y_min + (cols.to(points.dtype) + 0.5) * res))[..., None, :]
+    exponent = ax * dx**2 + ay * dy**2
+    live = exponent < _MAX_EXPONENT if backward else None  # past the cap the exponent is a constant
+    e = exponent.clamp_(max=_MAX_EXPONENT).neg_().exp_()
+    return scale, ax, ay, dx, dy, e, live, flat
 
 
 class _Query(torch.autograd.Function):
@@ -303,65 +442,62 @@ class _Query(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, points, slice_index, weight, sigma_x, sigma_y, grid: FieldGrid, radius: int):
-        ctx.save_for_backward(points, slice_index, weight, sigma_x, sigma_y)
+    def forward(ctx, points, slice_index, weight, sigma_x, sigma_y, table, grid: FieldGrid, radius: int):
+        ctx.save_for_backward(points, slice_index, weight, sigma_x, sigma_y, table)
         ctx.grid, ctx.radius = grid, radius
         B, N = slice_index.shape
         chunk = max(1, _QUERY_ELEMENTS // (B * (2 * radius + 1) ** 2))
         ctx.chunk = chunk
         out = []
         for s in range(0, N, chunk):
-            w, *_, g, _, _, _ = _query_window(
-                points[:, s : s + chunk],
-                slice_index[:, s : s + chunk],
-                weight,
-                sigma_x,
-                sigma_y,
-                grid,
-                radius,
+            part = slice(s, s + chunk)
+            scale, *_, e, _, _ = _query_window(
+                points[:, part], slice_index[:, part], table, weight.shape, grid, radius
             )
-            out.append((w * g).sum(dim=(-2, -1)))
+            out.append((scale * e).sum(dim=(-2, -1)))
         return torch.cat(out, dim=1)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad):
-        points, slice_index, weight, sigma_x, sigma_y = ctx.saved_tensors
-        need_points, _, need_w, need_sx, need_sy = ctx.needs_input_grad[:5]
+        points, slice_index, weight, sigma_x, sigma_y, table = ctx.saved_tensors
+        need_points = ctx.needs_input_grad[0]
+        need_params = any(ctx.needs_input_grad[2:5])
         N = slice_index.shape[1]
         g_points = torch.zeros_like(points) if need_points else None
-        g_w = torch.zeros_like(weight).reshape(-1) if need_w else None
-        g_sx = torch.zeros_like(sigma_x).reshape(-1) if need_sx else None
-        g_sy = torch.zeros_like(sigma_y).reshape(-1) if need_sy else None
+        g_table = torch.zeros_like(table) if need_params else None  # d/d (scale, ax, ay)
         for s in range(0, N, ctx.chunk):
             part = slice(s, s + ctx.chunk)
-            w, sx, sy, dx, dy, g, capped, flat, inside = _query_window(
-                points[:, part], slice_index[:, part], weight, sigma_x, sigma_y, ctx.grid, ctx.radius
+            scale, ax, ay, dx, dy, e, live, flat = _query_window(
+                points[:, part],
+                slice_index[:, part],
+                table,
+                weight.shape,
+                ctx.grid,
+                ctx.radius,
+                backward=True,
             )
             upstream = grad[:, part, None, None]  # (B, n, 1, 1)
-            wg = w * g * upstream  # d value / d log-Gaussian, times the upstream gradient
-            live = ~capped  # the capped exponent is constant
-            if need_points:
-                g_points[:, part, 0] -= (wg * live * dx / sx**2).sum(dim=(-2, -1))
-                g_points[:, part, 1] -= (wg * live * dy / sy**2).sum(dim=(-2, -1))
-            if need_w:  # Eq. (2) is linear in w: d/dw = G on every grid cell, also where w is 0
-                g_w.index_add_(0, flat.reshape(-1), (g * upstream * inside).reshape(-1))
-            if need_sx:
-                d_sx = wg * (live * dx**2 / sx**3 - 1.0 / sx)
-                g_sx.index_add_(0, flat.reshape(-1), d_sx.reshape(-1))
-            if need_sy:
-                d_sy = wg * (live * dy**2 / sy**3 - 1.0 / sy)
-                g_sy.index_add_(0, flat.reshape(-1), d_sy.reshape(-1))
-        shape = weight.shape
-        return (
-            g_points,
-            None,
-            g_w.reshape(shape) if need_w else None,
-            g_sx.reshape(shape) if need_sx else None,
-            g_sy.reshape(shape) if need_sy else None,
-            None,
-            None,
-        )
+            we = scale * e * upstream * live  # d value / d (-exponent), times the upstream gradient
+            if need_points:  # d exponent / d x = 2 ax dx
+                g_points[:, part, 0] -= 2.0 * (we * ax * dx).sum(dim=(-2, -1))
+                g_points[:, part, 1] -= 2.0 * (we * ay * dy).sum(dim=(-2, -1))
+            if need_params:
+                # d/d scale = e on every grid cell, also where w is 0 (Eq. (2) is linear in w);
+                # what lands on the ring off the grid is dropped below.
+                parts = torch.stack((e * upstream, -we * dx**2, -we * dy**2))
+                g_table.index_add_(1, flat.reshape(-1).long(), parts.reshape(3, -1))
+        g_w = g_sx = g_sy = None
+        if need_params:
+            B, T, H, W = weight.shape
+            ringed = g_table.reshape(3, B, T, H + 2, W + 2)[..., 1 : H + 1, 1 : W + 1]
+            g_scale, g_ax, g_ay = ringed.unbind(0)
+            norm = 1.0 / (2.0 * math.pi * sigma_x * sigma_y)
+            scale = weight * (weight > _TINY_WEIGHT) * norm
+            g_w = g_scale * norm
+            g_sx = -g_scale * scale / sigma_x - g_ax / sigma_x**3
+            g_sy = -g_scale * scale / sigma_y - g_ay / sigma_y**3
+        return g_points, None, g_w, g_sx, g_sy, None, None, None
 
 
 # ---------------------------------------------------------------------------- the field
@@ -422,6 +558,7 @@ class GaussianRiskField:
         self.weight = _clamp_straight_through(self.weight, 0.0, 1.0)
         self.sigma_x = _clamp_straight_through(self.sigma_x, self.sigma_min, self.sigma_max)
         self.sigma_y = _clamp_straight_through(self.sigma_y, self.sigma_min, self.sigma_max)
+        self._table = None  # the sources' query table (``_source_table``), made on the first query
 
         # The bound only depends on the widest Gaussian present (E grows with sigma), rounded up
         # to 5 cm steps so that the radius look-up stays cached.
@@ -429,7 +566,10 @@ class GaussianRiskField:
             return min(math.ceil(min(value, self.sigma_max) / 0.05 - 1e-9) * 0.05, self.sigma_max)
 
         res = grid.resolution
-        self.radius = min(truncation_radius(widest(widest_x), res, self.tolerance), grid.height - 1)
+        # Grid sampling cuts off along both axes: each axis gets half the tolerance (the two
+        # bounds add, module docstring). A radius past the grid's extent drops nothing.
+        self.radius_x = min(truncation_radius(widest(widest_x), res, self.tolerance / 2), grid.height - 1)
+        self.radius_y = min(truncation_radius(widest(widest_y), res, self.tolerance / 2), grid.width - 1)
         self.query_radius = truncation_radius(
             widest(max(widest_x, widest_y)), res, self.tolerance, window=True
         )
@@ -456,8 +596,8 @@ class GaussianRiskField:
 
         Args:
             chunk_slices: how many ``(b, t)`` slices to evaluate at once; the default keeps
-                one chunk's y-profiles within ``_CHUNK_BYTES`` (about a core's L2 cache), which
-                measured fastest on CPU.
+                one chunk's profiles and block matrices near ``_CHUNK_BYTES`` for the device
+                (a few MB on CPU, which measured fastest there).
 
         Returns:
             ``(B, T, H, W)`` in the compute dtype (float32 unless the parameters are float64).
@@ -467,10 +607,12 @@ class GaussianRiskField:
         sx = self.sigma_x.reshape(B * T, H, W)
         sy = self.sigma_y.reshape(B * T, H, W)
         if chunk_slices is None:
-            chunk_slices = max(1, int(_CHUNK_BYTES // (H * W * W * w.element_size())))
+            budget = _CHUNK_BYTES["cpu" if w.device.type == "cpu" else "other"]
+            chunk_slices = max(1, int(budget // _profile_bytes(w[:1], (self.radius_x, self.radius_y))))
         if not isinstance(chunk_slices, int) or chunk_slices < 1:
             raise ValueError(f"chunk_slices must be a positive integer, got {chunk_slices!r}")
-        out = _SampleGrid.apply(w, sx, sy, self.radius, self.grid.resolution, chunk_slices)
+        radii = (self.radius_x, self.radius_y)
+        out = _SampleGrid.apply(w, sx, sy, radii, self.grid.resolution, chunk_slices)
         return out.reshape(B, T, H, W)
 
     # ------------------------------------------------------------------ continuous queries
@@ -501,12 +643,16 @@ class GaussianRiskField:
                 f"slice_index must lie in [0, {T}), got values in "
                 f"[{int(slice_index.min())}, {int(slice_index.max())}]"
             )
+        if self._table is None:  # shared by every query of this field and their backward passes
+            with torch.no_grad():
+                self._table = _source_table(self.weight, self.sigma_x, self.sigma_y)
         return _Query.apply(
             points.to(self.dtype),
             slice_index.to(points.device),
             self.weight,
             self.sigma_x,
             self.sigma_y,
+            self._table,
             self.grid,
             self.query_radius,
         )
@@ -557,7 +703,8 @@ class GaussianRiskField:
             self.tolerance,
             validate=False,
         )
-        field.radius, field.query_radius = self.radius, self.query_radius  # a subset is no wider
+        # A subset is no wider.
+        field.radius_x, field.radius_y, field.query_radius = self.radius_x, self.radius_y, self.query_radius
         return field
 
     def detach(self) -> GaussianRiskField:

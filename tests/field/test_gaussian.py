@@ -26,6 +26,10 @@ def test_truncation_radius_is_smallest_meeting_the_bound():
     assert q == 16
     assert truncation_bound(q, 3.0, 1.0, window=True) <= 5e-5 < truncation_bound(q - 1, 3.0, 1.0, window=True)
     assert truncation_radius(1.0, 1.0, 5e-5) < r
+    # Grid sampling cuts off along both axes, each within half the tolerance.
+    weight, sx, sy = random_params(FieldGrid(num_slices=1), batch=1)
+    field = GaussianRiskField(FieldGrid(num_slices=1), weight, sx * 0 + 3.0, sy * 0 + 3.0)
+    assert field.radius_x == field.radius_y == truncation_radius(3.0, 1.0, 2.5e-5) == 14
 
 
 def test_single_gaussian_matches_closed_form():
@@ -59,6 +63,15 @@ def test_grid_sampling_matches_dense_reference(sigma_range):
     assert (fast - exact).abs().max() <= 1e-4 * exact.max()
 
 
+def test_grid_sampling_on_grids_of_partial_blocks_matches_dense():
+    # 13 x 11 cells: neither side is a whole number of the products' source blocks.
+    grid = FieldGrid(x_max=13.0, y_min=-5.0, y_max=6.0, num_slices=2)
+    weight, sx, sy = random_params(grid, seed=12)
+    fast = GaussianRiskField(grid, weight, sx, sy).sample_grid().double()
+    exact = dense_field(grid, weight, sx, sy)
+    assert (fast - exact).abs().max() <= 1e-4 * exact.max()
+
+
 def test_grid_sampling_on_default_grid_matches_dense():
     grid = FieldGrid(num_slices=1)
     weight, sx, sy = random_params(grid, batch=1, seed=3)
@@ -67,23 +80,31 @@ def test_grid_sampling_on_default_grid_matches_dense():
     assert (fast - exact).abs().max() <= 1e-4 * exact.max()
 
 
-def test_truncation_error_is_within_tolerance_and_the_radius_is_needed():
-    # One row of the widest Gaussians nearly attains the bound: the field far from the row
-    # is all tail. A radius two rows smaller must break the tolerance.
+@pytest.mark.parametrize("lines", ["row", "column", "both"])
+def test_truncation_error_is_within_tolerance_and_the_radius_is_needed(lines):
+    # One line of the widest Gaussians nearly attains its axis's bound: far from the line the
+    # field is all tail. The two cut-offs add up within the tolerance; a radius two cells
+    # smaller across the line must break it.
     grid = FieldGrid(num_slices=1)
     weight = torch.zeros(1, 1, 80, 64)
-    weight[0, 0, 40] = 1.0
+    if lines in ("row", "both"):
+        weight[0, 0, 40] = 1.0  # cut off along x
+    if lines in ("column", "both"):
+        weight[0, 0, :, 32] = 1.0  # cut off along y
     sigma = torch.full_like(weight, 3.0)
     exact = dense_field(grid, weight, sigma, sigma)
     field = GaussianRiskField(grid, weight, sigma, sigma)
-    assert field.radius == 13
+    assert (field.radius_x, field.radius_y) == (14, 14)
 
-    def relative_error(radius):
-        field.radius = radius
+    def relative_error(radius_x, radius_y):
+        field.radius_x, field.radius_y = radius_x, radius_y
         return float((field.sample_grid().double() - exact).abs().max() / exact.max())
 
-    assert relative_error(13) <= field.tolerance
-    assert relative_error(11) > field.tolerance
+    assert relative_error(14, 14) <= field.tolerance
+    if lines == "row":
+        assert relative_error(12, 14) > field.tolerance
+    if lines == "column":
+        assert relative_error(14, 12) > field.tolerance
 
 
 def test_query_matches_dense_inside_border_and_outside():
@@ -150,8 +171,11 @@ def test_gradients_match_finite_differences():
     sy.requires_grad_()
 
     def grid_values(w, a, b):
-        # Radius 3 < H - 1 = 6: the cut-off is active, so the analytic backward of the fast path is tested.
-        return GaussianRiskField(grid, w, a, b, sigma_max=2.0, tolerance=4.0).sample_grid(chunk_slices=1)
+        # Radii (2, 1) below (H - 1, W - 1) = (6, 3): both cut-offs are active, and the 7 x 4
+        # grid is part of one source block, so the analytic backward of the fast path is tested.
+        field = GaussianRiskField(grid, w, a, b, sigma_max=2.0, tolerance=4.0)
+        assert (field.radius_x, field.radius_y) == (2, 1)
+        return field.sample_grid(chunk_slices=1)
 
     assert torch.autograd.gradcheck(grid_values, (weight, sx, sy))
     # Points away from half-cell rows: the row window of the cut-off moves there.
@@ -178,31 +202,19 @@ def test_gradients_match_finite_differences():
     assert torch.autograd.gradcheck(windowed, (pts, *inputs))
 
 
-def test_backward_recomputing_profiles_matches_backward_keeping_them(monkeypatch):
-    # Small batches keep the forward pass's profiles for backward; large ones recompute them.
-    from read_vla.field import gaussian
+def test_chunks_of_slices_give_identical_values_and_gradients():
+    # The backward pass recomputes each chunk's profiles: any chunking gives the same bits.
+    weight, sx, sy = random_params(SMALL, batch=2, seed=13)
+    probe = torch.randn(2, 2, SMALL.height, SMALL.width, generator=torch.Generator().manual_seed(14))
 
-    grid = FieldGrid(x_max=7.0, y_min=-2.0, y_max=2.0, num_slices=2)
-    weight, sx, sy = random_params(grid, batch=1, sigma_min=0.4, sigma_max=1.9, seed=6, dtype=torch.float64)
-    probe = torch.randn(1, 2, grid.height, grid.width, dtype=torch.float64)
-
-    def grads():
+    def run(chunk):
         params = [t.clone().requires_grad_() for t in (weight, sx, sy)]
-        field = GaussianRiskField(grid, *params, sigma_max=2.0, tolerance=4.0)
-        (field.sample_grid(chunk_slices=1) * probe).sum().backward()
-        return [p.grad for p in params]
+        values = GaussianRiskField(SMALL, *params).sample_grid(chunk_slices=chunk)
+        (values * probe).sum().backward()
+        return [values.detach()] + [p.grad for p in params]
 
-    kept = grads()
-    monkeypatch.setattr(gaussian, "_KEEP_PROFILE_BYTES", 0)
-    recomputed = grads()
-    for a, b in zip(kept, recomputed):
-        assert torch.equal(a, b)
-    params = [t.clone().requires_grad_() for t in (weight, sx, sy)]
-
-    def grid_values(w, a, b):
-        return GaussianRiskField(grid, w, a, b, sigma_max=2.0, tolerance=4.0).sample_grid(chunk_slices=1)
-
-    assert torch.autograd.gradcheck(grid_values, params)
+    for one, many in zip(run(1), run(4)):
+        assert torch.equal(one, many)
 
 
 def test_weight_gradient_at_zero_weight_is_the_gaussian():
@@ -258,7 +270,7 @@ def test_extreme_parameters_give_the_lattice_sum_in_value_and_gradient(dtype):
             field = GaussianRiskField(SMALL, weight, s, s)
             values = field.sample_grid()
             assert values.dtype == torch.float32
-            r = truncation_radius(sigma, 1.0)
+            r = truncation_radius(sigma, 1.0, 2.5e-5)
             inside = (slice(None), slice(None), slice(r, SMALL.height - r), slice(r, SMALL.width - r))
             lattice = _lattice_sum(sigma)
             torch.testing.assert_close(
@@ -324,5 +336,8 @@ def test_narrow_fields_get_a_smaller_radius():
     weight, sx, sy = random_params(SMALL, sigma_min=0.25, sigma_max=0.8)
     narrow = GaussianRiskField(SMALL, weight, sx, sy)
     wide = GaussianRiskField(SMALL, weight, sx, sy, validate=False)
-    assert narrow.radius < wide.radius == 13
-    assert narrow[1].radius == narrow.radius
+    assert narrow.radius_x < wide.radius_x == 14 and narrow.radius_y < wide.radius_y == 14
+    assert (narrow[1].radius_x, narrow[1].radius_y) == (narrow.radius_x, narrow.radius_y)
+    # Each axis follows its own widest sigma.
+    tall = GaussianRiskField(SMALL, weight, sx * 3.0, sy)
+    assert tall.radius_x == truncation_radius(2.4, 1.0, 2.5e-5) and tall.radius_y == narrow.radius_y

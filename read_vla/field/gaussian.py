@@ -257,11 +257,11 @@ class _Workspace:
 def _chunk_profiles(weight, sigma_x, sigma_y, radii: tuple[int, int], resolution: float, work: _Workspace):
     """Profiles and block matrices of a chunk of slices ``(n, H, W)``: ``(px, py, xs, ys, scale)``.
 
-    In blocks ``(n, a, b, Ib, Jb, ...)``: ``px`` and ``py`` the profiles ``(..., Dx)``,
-    ``(..., Dy)`` (``_profile``) and ``scale =
-    w / (2 pi sx sy)``; ``xs`` ``(n, a, b, K, Ib + 2 rx)`` the weighted x-profiles and ``ys``
-    ``(n, a, b, K, Jb + 2 ry)`` the y-profiles of each block's ``K = Ib Jb`` sources, zero
-    off their bands (``_band``).
+    In blocks ``(n, a, b, Ib, Jb, ...)``: ``px`` and ``py`` the profiles ``(..., Dx)`` and
+    ``(..., Dy)`` (``_profile``), ``scale = w / (2 pi sx sy)``; ``xs`` ``(n, a, b, K, Ib + 2 rx)``
+    the weighted x-profiles and ``ys`` ``(n, a, b, K, Jb + 2 ry)`` the y-profiles of each
+    block's ``K = Ib Jb`` sources, zero off their bands (``_band``). ``px``, ``py``, ``xs`` and
+    ``ys`` are ``work``'s buffers, valid until the next chunk.
     """
     rx, ry = radii
     Ib, Jb = _BLOCK

@@ -1,22 +1,30 @@
-"""Speed and peak memory of the risk field: the fast path against the dense reference.
+"""Speed and peak memory of the risk field against today's baseline and the dense reference.
 
-    python benchmarks/bench_field.py [--batch 8] [--repeats 5]
+    python benchmarks/bench_field.py [--batch 8] [--repeats 5] [--dense-grid]
 
-Prints, for a batch on the default 80 x 64 grid with 8 slices and sigma drawn in
-[0.25, 3] m: time and peak memory of ``sample_grid`` and of querying 64 points per sample,
-fast path against ``dense_field`` evaluated in the same float32 precision, and their ratios;
-then the forward+backward time of the field plus all five constraints, with the forward pass's
-Gaussian profiles kept for backward (a training batch) against recomputing them (larger
-batches).
+For a batch on the default 80 x 64 grid with 8 slices and sigma drawn in [0.25, 3] m, prints
+in one run, each figure beside its baseline measured in the same interleaved rounds:
 
-Peak memory is the rise of the process's resident high-water mark (``VmHWM``, reset before
-each measurement through ``/proc/self/clear_refs``), so it counts every allocation.
+- field + all five constraints, forward + backward (a training batch), and ``sample_grid``
+  alone: the block-product sampler against the row-product sampler it replaced (``baseline``
+  below, the implementation at commit c10f5dd, kept here verbatim);
+- the continuous point query of 64 points per sample against ``dense_field`` evaluated in
+  the same float32 precision;
+- the maximum error of ``sample_grid`` against the exact float64 ``dense_field`` on the first
+  sample, beside the stated bound (the tolerance, module docstring of ``gaussian.py``);
+- with ``--dense-grid``, ``dense_field`` over the whole batch (minutes on two cores).
+
+Times are the minimum over ``--repeats`` rounds after a warm-up round; each round runs every
+variant once, so all of them see the same machine load. Peak memory is the rise of the
+process's resident high-water mark (``VmHWM``, reset before each measurement through
+``/proc/self/clear_refs``), so it counts every allocation.
 """
 
 from __future__ import annotations
 
 import argparse
 import gc
+import math
 import time
 from pathlib import Path
 
@@ -29,11 +37,271 @@ from read_vla.field import (
     GaussianRiskField,
     dense_field,
     field_loss,
-    gaussian,
+    truncation_radius,
 )
+from read_vla.field.gaussian import _FLOOR, _MAX_EXPONENT, _TINY_WEIGHT
 from read_vla.field.targets import rasterize_boxes
 
+TARGET_STEP_S = 0.100  # field + five losses, forward + backward, batch 8 (issue 25)
+TARGET_QUERY_SPEEDUP = 5.0  # point query against dense_field
 
+
+# ---------------------------------------------------------------------------- baseline
+# The row-product sampler and the query it came with, as of commit c10f5dd: every Gaussian
+# exact along y, cut off along x at r rows; one (2r+1, W) x (W, W) product per source row.
+_KEEP_PROFILE_BYTES = 256e6
+_CHUNK_BYTES = 3e6
+
+
+def _profile(squared_offsets: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+    """``exp(-offsets / (2 sigma^2))`` for every source, ``(n, H, W, len(offsets))``; 0 past the cut."""
+    arg = squared_offsets * (0.5 / sigma**2).unsqueeze(-1)
+    # The cap keeps exp on its fast path (far below it, exp is ~10x slower); capped terms
+    # (exactly exp(-30), give or take the last bits) become 0.
+    return torch.nn.functional.threshold_(arg.clamp_(max=_MAX_EXPONENT).neg_().exp_(), _FLOOR * 1.001, 0.0)
+
+
+def _offsets(length: int, radius: int | None, resolution: float, like: torch.Tensor) -> torch.Tensor:
+    """Squared row offsets ``(2r+1,)`` (``radius`` given) or column offsets ``(W, W)`` in m^2."""
+    if radius is not None:
+        return (torch.arange(-radius, radius + 1, device=like.device, dtype=like.dtype) * resolution) ** 2
+    cols = torch.arange(length, device=like.device, dtype=like.dtype) * resolution
+    return (cols[None, :] - cols[:, None]) ** 2  # [j, q] = (y_q - y_j)^2
+
+
+def _shift_add(out: torch.Tensor, radius: int) -> torch.Tensor:
+    """``(n, H, D, W)`` shares of source row ``i`` at offset ``d`` summed into target rows ``i + d - r``."""
+    n, H, D, W = out.shape
+    cols = out.permute(0, 2, 1, 3).reshape(n, D, H * W)  # kernel index d, block (i, q)
+    summed = torch.nn.functional.fold(cols, output_size=(H + 2 * radius, W), kernel_size=(D, 1))
+    return summed[:, 0, radius : radius + H]
+
+
+def _chunk_forward(weight, sigma_x, sigma_y, radius: int, resolution: float):
+    """Field at every cell centre for a chunk of slices, ``(n, H, W)``, and the profiles used."""
+    n, H, W = weight.shape
+    weight = weight * (weight > _TINY_WEIGHT)
+    # Both normalisers depend on the source cell only, so they go into the small factor.
+    scale = weight / (2.0 * math.pi * sigma_x * sigma_y)  # (n, H, W)
+    px = _profile(_offsets(H, radius, resolution, weight), sigma_x)  # (n, H, W, D)
+    py = _profile(_offsets(W, None, resolution, weight), sigma_y)  # (n, H, W_src, W_dst)
+    a = (scale.unsqueeze(-1) * px).transpose(2, 3)  # (n, H, D, W): [source row i, offset d, source col j]
+    out = torch.matmul(a, py)  # (n, H, D, W_dst): source row i's share of target row i + d - r
+    return _shift_add(out, radius), px, py
+
+
+def _chunk_backward(weight, sigma_x, sigma_y, grad, radius: int, resolution: float, px=None, py=None):
+    """Analytic gradients of ``_chunk_forward`` with respect to its three inputs, ``(n, H, W)`` each.
+
+    ``px`` and ``py`` are the forward pass's profiles when it kept them; otherwise they are
+    recomputed."""
+    _, H, W = weight.shape
+    D = 2 * radius + 1
+    w0 = weight * (weight > _TINY_WEIGHT)
+    norm = 1.0 / (2.0 * math.pi * sigma_x * sigma_y)
+    scale = w0 * norm  # (n, H, W)
+    row_offsets = _offsets(H, radius, resolution, weight)
+    col_offsets = _offsets(W, None, resolution, weight)
+    if px is None:
+        px = _profile(row_offsets, sigma_x)
+        py = _profile(col_offsets, sigma_y)
+    # A dropped term (exponent past the cut) is 0 and so is its derivative: d term / d arg = -term.
+    g_out = torch.nn.functional.pad(grad, (0, 0, radius, radius)).unfold(1, D, 1)  # (n, H, W_dst, D)
+    g_out = g_out.transpose(2, 3)  # (n, H, D, W_dst): [i, d, q] = grad[i + d - r, q]
+    g_a = torch.matmul(g_out, py.transpose(-1, -2))  # (n, H, D, W_src)
+    g_m = torch.matmul(g_out, (py * col_offsets).transpose(-1, -2))  # (n, H, D, W_src)
+    a = scale.unsqueeze(-2) * px.transpose(2, 3)  # (n, H, D, W)
+    g_inv_y = -(a * g_m).sum(dim=2)  # (n, H, W): d/d(1 / (2 sy^2))
+    g_scale = (g_a * px.transpose(2, 3)).sum(dim=2)  # (n, H, W)
+    g_inv_x = -(g_a.transpose(2, 3) * (px * row_offsets)).sum(dim=-1) * scale  # (n, H, W)
+    g_weight = g_scale * norm  # Eq. (2) is linear in w: d/dw = G, also where w is 0
+    g_sigma_x = -g_scale * scale / sigma_x - g_inv_x / sigma_x**3
+    g_sigma_y = -g_scale * scale / sigma_y - g_inv_y / sigma_y**3
+    return g_weight, g_sigma_x, g_sigma_y
+
+
+class _SampleGrid(torch.autograd.Function):
+    """Grid sampling with an analytic backward, chunk by chunk.
+
+    The profiles are kept for backward when they are small (``_KEEP_PROFILE_BYTES``; a tiny
+    training batch) and recomputed chunk by chunk otherwise, so memory stays at one chunk's
+    profiles for large batches whether or not gradients are needed. Double backward is not
+    supported.
+    """
+
+    @staticmethod
+    def forward(ctx, weight, sigma_x, sigma_y, radius: int, resolution: float, chunk: int):
+        S, H, W = weight.shape
+        profile_bytes = S * H * W * (W + 2 * radius + 1) * weight.element_size()
+        keep = any(ctx.needs_input_grad[:3]) and profile_bytes <= _KEEP_PROFILE_BYTES
+        ctx.radius, ctx.resolution, ctx.chunk = radius, resolution, chunk
+        parts, profiles = [], []
+        for s in range(0, S, chunk):
+            field, px, py = _chunk_forward(
+                weight[s : s + chunk], sigma_x[s : s + chunk], sigma_y[s : s + chunk], radius, resolution
+            )
+            parts.append(field)
+            if keep:
+                profiles += [px, py]
+        ctx.save_for_backward(weight, sigma_x, sigma_y, *profiles)
+        return torch.cat(parts, dim=0)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):
+        weight, sigma_x, sigma_y, *profiles = ctx.saved_tensors
+        grad = grad.contiguous()
+        grads = [torch.empty_like(weight), torch.empty_like(sigma_x), torch.empty_like(sigma_y)]
+        c = ctx.chunk
+        for k, s in enumerate(range(0, weight.shape[0], c)):
+            px, py = (profiles[2 * k], profiles[2 * k + 1]) if profiles else (None, None)
+            parts = _chunk_backward(
+                weight[s : s + c],
+                sigma_x[s : s + c],
+                sigma_y[s : s + c],
+                grad[s : s + c],
+                ctx.radius,
+                ctx.resolution,
+                px,
+                py,
+            )
+            for out, part in zip(grads, parts):
+                out[s : s + c] = part
+        return grads[0], grads[1], grads[2], None, None, None
+
+
+_QUERY_ELEMENTS = 1 << 20
+
+
+def _query_window(points, slice_index, weight, sigma_x, sigma_y, grid: FieldGrid, radius: int):
+    """Gaussians of the ``(2r+1)^2`` cells around each point's nearest cell.
+
+    Args: points ``(B, n, 2)``, slice_index ``(B, n)``, parameters ``(B, T, H, W)``.
+
+    Returns:
+        ``(w, sx, sy, dx, dy, g, capped, flat, inside)``: window tensors ``(B, n, D, D)``
+        (``w`` zero outside the grid), offsets point minus centre, unit-weight Gaussian
+        values ``g`` with the exponent capped, where it was capped, the flat index of each
+        window cell into ``(B, T, H, W)`` and whether the cell lies on the grid.
+    """
+    B, T, H, W = weight.shape
+    res = grid.resolution
+    cell = grid.world_to_continuous(points)  # (B, n, 2): continuous (row, col)
+    nearest = torch.round(cell).long()
+    offsets = torch.arange(-radius, radius + 1, device=points.device)
+    rows = nearest[..., 0, None] + offsets  # (B, n, D)
+    cols = nearest[..., 1, None] + offsets
+    inside = ((rows >= 0) & (rows < H))[..., :, None] & ((cols >= 0) & (cols < W))[..., None, :]
+    rows_c, cols_c = rows.clamp(0, H - 1), cols.clamp(0, W - 1)
+    b_idx = torch.arange(B, device=points.device)[:, None, None, None]
+    k_idx = slice_index[..., None, None]
+    flat = ((b_idx * T + k_idx) * H + rows_c[..., :, None]) * W + cols_c[..., None, :]  # (B, n, D, D)
+    w = weight.reshape(-1)[flat]
+    sx = sigma_x.reshape(-1)[flat]
+    sy = sigma_y.reshape(-1)[flat]
+    w = w * (inside & (w > _TINY_WEIGHT))
+    x_src = grid.x_min + (rows_c.to(points.dtype) + 0.5) * res  # (B, n, D)
+    y_src = grid.y_min + (cols_c.to(points.dtype) + 0.5) * res
+    dx = (points[..., 0, None] - x_src)[..., :, None]  # (B, n, D, 1)
+    dy = (points[..., 1, None] - y_src)[..., None, :]  # (B, n, 1, D)
+    exponent = 0.5 * ((dx / sx) ** 2 + (dy / sy) ** 2)
+    capped = exponent >= _MAX_EXPONENT
+    g = torch.exp(-exponent.clamp(max=_MAX_EXPONENT)) / (2.0 * math.pi * sx * sy)
+    return w, sx, sy, dx, dy, g, capped, flat, inside
+
+
+class _Query(torch.autograd.Function):
+    """Point queries with an analytic backward, chunked over points.
+
+    Only the inputs are kept for backward: memory stays at one chunk's windows whether a
+    loss queries a few points or refinement queries tens of thousands.
+    """
+
+    @staticmethod
+    def forward(ctx, points, slice_index, weight, sigma_x, sigma_y, grid: FieldGrid, radius: int):
+        ctx.save_for_backward(points, slice_index, weight, sigma_x, sigma_y)
+        ctx.grid, ctx.radius = grid, radius
+        B, N = slice_index.shape
+        chunk = max(1, _QUERY_ELEMENTS // (B * (2 * radius + 1) ** 2))
+        ctx.chunk = chunk
+        out = []
+        for s in range(0, N, chunk):
+            w, *_, g, _, _, _ = _query_window(
+                points[:, s : s + chunk],
+                slice_index[:, s : s + chunk],
+                weight,
+                sigma_x,
+                sigma_y,
+                grid,
+                radius,
+            )
+            out.append((w * g).sum(dim=(-2, -1)))
+        return torch.cat(out, dim=1)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):
+        points, slice_index, weight, sigma_x, sigma_y = ctx.saved_tensors
+        need_points, _, need_w, need_sx, need_sy = ctx.needs_input_grad[:5]
+        N = slice_index.shape[1]
+        g_points = torch.zeros_like(points) if need_points else None
+        g_w = torch.zeros_like(weight).reshape(-1) if need_w else None
+        g_sx = torch.zeros_like(sigma_x).reshape(-1) if need_sx else None
+        g_sy = torch.zeros_like(sigma_y).reshape(-1) if need_sy else None
+        for s in range(0, N, ctx.chunk):
+            part = slice(s, s + ctx.chunk)
+            w, sx, sy, dx, dy, g, capped, flat, inside = _query_window(
+                points[:, part], slice_index[:, part], weight, sigma_x, sigma_y, ctx.grid, ctx.radius
+            )
+            upstream = grad[:, part, None, None]  # (B, n, 1, 1)
+            wg = w * g * upstream  # d value / d log-Gaussian, times the upstream gradient
+            live = ~capped  # the capped exponent is constant
+            if need_points:
+                g_points[:, part, 0] -= (wg * live * dx / sx**2).sum(dim=(-2, -1))
+                g_points[:, part, 1] -= (wg * live * dy / sy**2).sum(dim=(-2, -1))
+            if need_w:  # Eq. (2) is linear in w: d/dw = G on every grid cell, also where w is 0
+                g_w.index_add_(0, flat.reshape(-1), (g * upstream * inside).reshape(-1))
+            if need_sx:
+                d_sx = wg * (live * dx**2 / sx**3 - 1.0 / sx)
+                g_sx.index_add_(0, flat.reshape(-1), d_sx.reshape(-1))
+            if need_sy:
+                d_sy = wg * (live * dy**2 / sy**3 - 1.0 / sy)
+                g_sy.index_add_(0, flat.reshape(-1), d_sy.reshape(-1))
+        shape = weight.shape
+        return (
+            g_points,
+            None,
+            g_w.reshape(shape) if need_w else None,
+            g_sx.reshape(shape) if need_sx else None,
+            g_sy.reshape(shape) if need_sy else None,
+            None,
+            None,
+        )
+
+
+class BaselineField(GaussianRiskField):
+    """``GaussianRiskField`` sampled and queried the way it was before the block products."""
+
+    def __init__(self, grid: FieldGrid, weight, sigma_x, sigma_y, **kwargs) -> None:
+        super().__init__(grid, weight, sigma_x, sigma_y, **kwargs)
+        step = 0.05  # the radius look-up's rounding of the widest sigma, as the library's
+        widest = min(math.ceil(float(sigma_x.detach().max()) / step - 1e-9) * step, self.sigma_max)
+        self.radius = min(truncation_radius(widest, grid.resolution, self.tolerance), grid.height - 1)
+
+    def sample_grid(self, chunk_slices: int | None = None) -> torch.Tensor:
+        B, T, H, W = self.weight.shape
+        w, sx, sy = (t.reshape(B * T, H, W) for t in self.parameters())
+        chunk = max(1, int(_CHUNK_BYTES // (H * W * W * w.element_size())))
+        return _SampleGrid.apply(w, sx, sy, self.radius, self.grid.resolution, chunk).reshape(B, T, H, W)
+
+    def query(self, points: torch.Tensor, slice_index: torch.Tensor) -> torch.Tensor:
+        weight, sigma_x, sigma_y = self.parameters()
+        return _Query.apply(
+            points.to(self.dtype), slice_index, weight, sigma_x, sigma_y, self.grid, self.query_radius
+        )
+
+
+# ---------------------------------------------------------------------------- measuring
 def _status_kb(key: str) -> int:
     for line in Path("/proc/self/status").read_text().splitlines():
         if line.startswith(key + ":"):
@@ -41,27 +309,25 @@ def _status_kb(key: str) -> int:
     raise RuntimeError(f"{key} not in /proc/self/status")
 
 
-def measure(fn, repeats: int) -> tuple[float, float]:
-    """Best-of-``repeats`` seconds and peak resident-memory rise in MB of ``fn()``."""
+def peak_mb(fn) -> float:
+    """Peak resident-memory rise in MB of one call of ``fn()``."""
     gc.collect()
     Path("/proc/self/clear_refs").write_text("5")  # reset VmHWM to the current RSS
     base = _status_kb("VmRSS")
     fn()
-    peak_mb = (_status_kb("VmHWM") - base) / 1024
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return min(times), peak_mb
+    return max(0.0, (_status_kb("VmHWM") - base) / 1024)
 
 
-def row(name: str, fast: tuple[float, float], dense: tuple[float, float]) -> None:
-    (tf, mf), (td, md) = fast, dense
-    print(
-        f"{name:<22} fast {tf * 1e3:9.1f} ms {mf:8.1f} MB | dense {td * 1e3:9.1f} ms {md:8.1f} MB | "
-        f"speed-up {td / tf:7.1f}x  memory {md / max(mf, 0.1):6.1f}x less"
-    )
+def interleaved(variants: dict, repeats: int) -> dict[str, float]:
+    """Minimum seconds of each variant over ``repeats`` rounds after a warm-up round."""
+    times: dict[str, list[float]] = {name: [] for name in variants}
+    for round_index in range(repeats + 1):
+        for name, fn in variants.items():
+            start = time.perf_counter()
+            fn()
+            if round_index:
+                times[name].append(time.perf_counter() - start)
+    return {name: min(values) for name, values in times.items()}
 
 
 def main() -> None:
@@ -69,7 +335,7 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--points", type=int, default=64)
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--dense-repeats", type=int, default=1)
+    parser.add_argument("--dense-grid", action="store_true", help="also time dense_field over the batch")
     args = parser.parse_args()
 
     torch.manual_seed(0)
@@ -80,30 +346,15 @@ def main() -> None:
     sigma_x = 0.25 + 2.75 * torch.rand(shape)
     sigma_y = 0.25 + 2.75 * torch.rand(shape)
     field = GaussianRiskField(grid, weight, sigma_x, sigma_y)
+    baseline = BaselineField(grid, weight, sigma_x, sigma_y)
     points = torch.rand(B, args.points, 2) * torch.tensor([80.0, 64.0]) - torch.tensor([0.0, 32.0])
     index = torch.randint(0, T, (B, args.points))
 
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; batch {B}, grid {T}x{H}x{W}")
-    print(f"cut-off radius {field.radius} rows (truncation bound {field.tolerance:g} of the field maximum)\n")
-
-    with torch.no_grad():
-        fast = measure(field.sample_grid, args.repeats)
-        dense = measure(
-            lambda: dense_field(grid, weight, sigma_x, sigma_y, dtype=torch.float32), args.dense_repeats
-        )
-        row("sample_grid", fast, dense)
-        fast_q = measure(lambda: field.query(points, index), args.repeats)
-        dense_q = measure(
-            lambda: dense_field(grid, weight, sigma_x, sigma_y, points, index, dtype=torch.float32),
-            args.repeats,
-        )
-        row(f"query {B}x{args.points} points", fast_q, dense_q)
-        error = (
-            field.sample_grid()[:1].double() - dense_field(grid, weight[:1], sigma_x[:1], sigma_y[:1])
-        ).abs()
-        print(
-            f"\nmax |fast - exact| / max field on sample 0: {float(error.max()) / float(field.sample_grid()[0].max()):.2e}"
-        )
+    print(
+        f"cut-off radii {field.radius_x} rows x {field.radius_y} columns (baseline: {baseline.radius} rows, "
+        f"exact along y); query window {2 * field.query_radius + 1}^2 cells\n"
+    )
 
     # ---- field + all five constraints, forward and backward
     non_drivable = torch.zeros(B, H, W, dtype=torch.bool)
@@ -119,27 +370,62 @@ def main() -> None:
     targets = FieldTargets(trajectory, velocity, torch.full((T,), 2.0), non_drivable, occupancy)
     params = [t.clone().requires_grad_() for t in (weight, sigma_x, sigma_y)]
 
-    def step():
-        total, _ = field_loss(GaussianRiskField(grid, *params), targets, FieldLossWeights())
-        total.backward()
+    def step(kind):
+        def run():
+            total, _ = field_loss(kind(grid, *params), targets, FieldLossWeights())
+            total.backward()
 
-    t_step, m_step = measure(step, args.repeats)
-    # Baseline: the backward pass recomputing every chunk's profiles (what larger batches do).
-    keep = gaussian._KEEP_PROFILE_BYTES
-    gaussian._KEEP_PROFILE_BYTES = 0
-    try:
-        t_recompute, m_recompute = measure(step, args.repeats)
-    finally:
-        gaussian._KEEP_PROFILE_BYTES = keep
-    target = 0.250
+        return run
+
+    steps = interleaved({"new": step(GaussianRiskField), "baseline": step(BaselineField)}, args.repeats)
+    memory = {
+        name: peak_mb(step(kind)) for name, kind in (("new", GaussianRiskField), ("baseline", BaselineField))
+    }
     print(
-        f"\nfield + five losses, forward+backward, batch {B}: {t_step * 1e3:.1f} ms, peak {m_step:.1f} MB "
-        f"(target {target * 1e3:.0f} ms: {t_step / target:.2f}x of it)"
+        f"field + five losses, forward+backward, batch {B}: {steps['new'] * 1e3:.1f} ms, peak {memory['new']:.1f} MB "
+        f"| baseline {steps['baseline'] * 1e3:.1f} ms, peak {memory['baseline']:.1f} MB "
+        f"| {steps['baseline'] / steps['new']:.2f}x faster; target {TARGET_STEP_S * 1e3:.0f} ms: "
+        f"{steps['new'] / TARGET_STEP_S:.2f}x of it"
     )
-    print(
-        f"  the same with the profiles recomputed in backward: {t_recompute * 1e3:.1f} ms, peak "
-        f"{m_recompute:.1f} MB; keeping them is {t_recompute / t_step:.2f}x faster"
-    )
+
+    with torch.no_grad():
+        grid_times = interleaved({"new": field.sample_grid, "baseline": baseline.sample_grid}, args.repeats)
+        print(
+            f"sample_grid forward, batch {B}: {grid_times['new'] * 1e3:.1f} ms | baseline "
+            f"{grid_times['baseline'] * 1e3:.1f} ms | {grid_times['baseline'] / grid_times['new']:.2f}x faster"
+        )
+        queries = interleaved(
+            {
+                "new": lambda: field.query(points, index),
+                "baseline": lambda: baseline.query(points, index),
+                "dense": lambda: dense_field(
+                    grid, weight, sigma_x, sigma_y, points, index, dtype=torch.float32
+                ),
+            },
+            args.repeats,
+        )
+        print(
+            f"query {B}x{args.points} points: {queries['new'] * 1e3:.2f} ms | dense_field (float32) "
+            f"{queries['dense'] * 1e3:.2f} ms: {queries['dense'] / queries['new']:.1f}x faster "
+            f"(target {TARGET_QUERY_SPEEDUP:.0f}x) | baseline query {queries['baseline'] * 1e3:.2f} ms "
+            f"({queries['dense'] / queries['baseline']:.1f}x dense)"
+        )
+
+        exact = dense_field(grid, weight[:1], sigma_x[:1], sigma_y[:1])
+        error = float((field.sample_grid()[:1].double() - exact).abs().max() / exact.max())
+        verdict = "within" if error <= field.tolerance else "OUTSIDE"
+        print(
+            f"\nmax |sample_grid - dense_field| / max field on sample 0: {error:.2e}, {verdict} the stated "
+            f"bound {field.tolerance:g} (E_grid(rx) + E_grid(ry))"
+        )
+        if args.dense_grid:
+            start = time.perf_counter()
+            dense_field(grid, weight, sigma_x, sigma_y, dtype=torch.float32)
+            dense_s = time.perf_counter() - start
+            print(
+                f"dense_field (float32) over the batch: {dense_s:.1f} s, {dense_s / grid_times['new']:.0f}x "
+                "sample_grid"
+            )
 
 
 if __name__ == "__main__":

@@ -23,8 +23,9 @@ runs every variant once, so all of them see the same clocks and load):
    prefill + heads), the bare prefill of the same tokens, and 80-token greedy text decoding
    with the KV cache (the same prompt without placeholders), in the backbone's dtype (bf16).
 3. **field** at ``--field-batch`` (64): ``sample_grid`` + the five constraints forward +
-   backward, ``sample_grid`` alone, and the exact ``dense_field`` reference (float32), on
-   the same device.
+   backward beside the row-product sampler it replaced (``bench_field.BaselineField``),
+   ``sample_grid`` alone, and the exact ``dense_field`` reference (float32), for the grid and
+   for a point query of 64 points per sample, on the same device.
 4. **full**: one optimizer step with ``llm_training=full`` (float32 master weights of the
    language model), for its memory.
 
@@ -54,7 +55,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_planning import (  # noqa: E402  (sibling benchmark modules)
+from bench_field import BaselineField  # noqa: E402  (sibling benchmark modules)
+from bench_planning import (  # noqa: E402
     DEFAULT_SHAPE_FILE,
     NEW_TOKENS,
     interleaved,
@@ -409,6 +411,9 @@ def measure_planning(
 
 
 # ---------------------------------------------------------------------------- 3. the field alone
+QUERY_POINTS = 64  # points per sample of the query figure (bench_field's default)
+
+
 def measure_field(config, device: Device, batch_size: int, repeats: int) -> dict:
     """``sample_grid`` + five constraints (fwd + bwd) and ``sample_grid`` against ``dense_field``."""
     from read_vla.field import FieldTargets, GaussianRiskField, dense_field, field_loss
@@ -431,19 +436,35 @@ def measure_field(config, device: Device, batch_size: int, repeats: int) -> dict
     )
     params = [t.clone().requires_grad_() for t in (weight, sigma_x, sigma_y)]
 
-    def losses():
-        field = GaussianRiskField(grid, *params, low, high, validate=False)
-        total, _ = field_loss(field, targets, config.field_loss_weights)
-        total.backward()
+    def losses(kind):
+        def run():
+            field = kind(grid, *params, sigma_min=low, sigma_max=high, validate=False)
+            total, _ = field_loss(field, targets, config.field_loss_weights)
+            total.backward()
+
+        return run
 
     field = GaussianRiskField(grid, weight, sigma_x, sigma_y, low, high, validate=False)
+    low_corner = torch.tensor([grid.x_min, grid.y_min])
+    extent = torch.tensor([grid.x_max - grid.x_min, grid.y_max - grid.y_min])
+    points = (low_corner + extent * torch.rand(batch_size, QUERY_POINTS, 2, generator=generator)).to(
+        device.torch
+    )
+    index = torch.randint(0, grid.num_slices, (batch_size, QUERY_POINTS), generator=generator).to(
+        device.torch
+    )
     with torch.no_grad():
         fast, exact = field.sample_grid(), dense_field(grid, weight, sigma_x, sigma_y, dtype=torch.float32)
         error = float((fast - exact).abs().max() / exact.abs().max())
     measures = {
-        "losses": device.synced(losses),
+        "losses": device.synced(losses(GaussianRiskField)),
+        "baseline losses": device.synced(losses(BaselineField)),
         "sample_grid": device.synced(lambda: field.sample_grid()),
         "dense": device.synced(lambda: dense_field(grid, weight, sigma_x, sigma_y, dtype=torch.float32)),
+        "query": device.synced(lambda: field.query(points, index)),
+        "dense query": device.synced(
+            lambda: dense_field(grid, weight, sigma_x, sigma_y, points, index, dtype=torch.float32)
+        ),
     }
     times = interleaved(measures, repeats)
     seconds = medians(times)
@@ -451,6 +472,12 @@ def measure_field(config, device: Device, batch_size: int, repeats: int) -> dict
         "batch": batch_size,
         "grid": [grid.num_slices, grid.height, grid.width],
         "losses_fwd_bwd_s": seconds["losses"],
+        "baseline_losses_fwd_bwd_s": seconds["baseline losses"],
+        "baseline_over_losses": round_ratios(times, "baseline losses", "losses"),
+        "query_points": QUERY_POINTS,
+        "query_s": seconds["query"],
+        "dense_query_s": seconds["dense query"],
+        "dense_over_query": round_ratios(times, "dense query", "query"),
         "sample_grid_s": seconds["sample_grid"],
         "dense_field_s": seconds["dense"],
         "dense_over_sample_grid": round_ratios(times, "dense", "sample_grid"),
@@ -600,6 +627,7 @@ def report(result: dict) -> str:
                 b,
                 field["losses_fwd_bwd_s"],
                 memory=field["losses_peak_memory_gib"],
+                ratio=f"{field['baseline_over_losses']:.2f}x faster than the row-product baseline",
             )
         )
         lines.append(table_row("field", "sample_grid, forward", b, field["sample_grid_s"]))
@@ -609,7 +637,11 @@ def report(result: dict) -> str:
                 "dense_field (exact reference, float32), forward",
                 b,
                 field["dense_field_s"],
-                ratio=f"{field['dense_over_sample_grid']:.1f}x sample_grid (max rel. error {field['max_relative_error']:.1e})",
+                ratio=(
+                    f"{field['dense_over_sample_grid']:.1f}x sample_grid (max rel. error "
+                    f"{field['max_relative_error']:.1e}); query {field['query_points']} points/sample: "
+                    f"{field['dense_over_query']:.1f}x faster than dense"
+                ),
             )
         )
     for name, message in result.get("errors", {}).items():

@@ -6,8 +6,9 @@ For a batch on the default 80 x 64 grid with 8 slices and sigma drawn in [0.25, 
 in one run, each figure beside its baseline measured in the same interleaved rounds:
 
 - field + all five constraints, forward + backward (a training batch), and ``sample_grid``
-  alone: the block-product sampler against the row-product sampler it replaced (``baseline``
-  below, the implementation at commit c10f5dd, kept here verbatim);
+  alone, forward + backward and forward: the block-product sampler against the row-product
+  sampler it replaced (``baseline`` below, the implementation at commit c10f5dd, kept here
+  verbatim);
 - the continuous point query of 64 points per sample against ``dense_field`` evaluated in
   the same float32 precision;
 - the maximum error of ``sample_grid`` against the exact float64 ``dense_field`` on the first
@@ -388,6 +389,19 @@ def main() -> None:
         f"{steps['new'] / TARGET_STEP_S:.2f}x of it"
     )
 
+    def grid_step(kind):
+        def run():
+            kind(grid, *params).sample_grid().sum().backward()
+
+        return run
+
+    both = interleaved(
+        {"new": grid_step(GaussianRiskField), "baseline": grid_step(BaselineField)}, args.repeats
+    )
+    print(
+        f"sample_grid forward+backward, batch {B}: {both['new'] * 1e3:.1f} ms | baseline "
+        f"{both['baseline'] * 1e3:.1f} ms | {both['baseline'] / both['new']:.2f}x faster"
+    )
     with torch.no_grad():
         grid_times = interleaved({"new": field.sample_grid, "baseline": baseline.sample_grid}, args.repeats)
         print(

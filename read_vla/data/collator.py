@@ -125,6 +125,21 @@ def row_inputs(row: Mapping, where: str = "row") -> RowInputs:
     )
 
 
+def resize_to_budget(image, factor: int, min_pixels: int, max_pixels: int):
+    """``image`` (PIL) resized so both sides are multiples of ``factor`` (the processor's patch
+    size times its merge size) and its area lies within ``[min_pixels, max_pixels]``; returned
+    unchanged when it already does (``qwen_vl_utils.smart_resize`` picks the size)."""
+    from PIL import Image
+    from qwen_vl_utils import smart_resize
+
+    height, width = smart_resize(
+        image.height, image.width, factor=factor, min_pixels=min_pixels, max_pixels=max_pixels
+    )
+    if (height, width) == (image.height, image.width):
+        return image
+    return image.resize((width, height), Image.Resampling.BICUBIC)
+
+
 class ReadVLACollator:
     """Collate scene rows (or plain inference dicts) into a READ VLA batch.
 
@@ -234,19 +249,7 @@ class ReadVLACollator:
     # ------------------------------------------------------------------ pieces
     def resize(self, image):
         """``image`` resized so both sides are multiples of the patch factor within the pixel budget."""
-        from PIL import Image
-        from qwen_vl_utils import smart_resize
-
-        height, width = smart_resize(
-            image.height,
-            image.width,
-            factor=self.factor,
-            min_pixels=self.min_pixels,
-            max_pixels=self.max_pixels,
-        )
-        if (height, width) == (image.height, image.width):
-            return image
-        return image.resize((width, height), Image.Resampling.BICUBIC)
+        return resize_to_budget(image, self.factor, self.min_pixels, self.max_pixels)
 
     def prompt_text(self, row: Mapping, where: str = "row") -> str:
         """The rendered chat prompt of one row (image placeholder not yet expanded)."""

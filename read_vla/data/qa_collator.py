@@ -21,7 +21,7 @@ from collections.abc import Mapping, Sequence
 
 import torch
 
-from read_vla.data.collator import load_image
+from read_vla.data.collator import load_image, resize_to_budget
 
 IGNORE_INDEX = -100  # label of a position the loss leaves out (torch's cross-entropy default)
 QA_SYSTEM_PROMPT = "You answer questions about the driving scene in the front camera image, in a few words."
@@ -77,19 +77,7 @@ class DrivingQACollator:
     # ------------------------------------------------------------------ pieces
     def resize(self, image):
         """``image`` resized so both sides are multiples of the patch factor within the pixel budget."""
-        from PIL import Image
-        from qwen_vl_utils import smart_resize
-
-        height, width = smart_resize(
-            image.height,
-            image.width,
-            factor=self.factor,
-            min_pixels=self.min_pixels,
-            max_pixels=self.max_pixels,
-        )
-        if (height, width) == (image.height, image.width):
-            return image
-        return image.resize((width, height), Image.Resampling.BICUBIC)
+        return resize_to_budget(image, self.factor, self.min_pixels, self.max_pixels)
 
     def messages(self, question: str, answer: str | None = None) -> list[dict]:
         """The chat messages of one sample (``processor.apply_chat_template`` format)."""

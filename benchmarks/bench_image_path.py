@@ -31,6 +31,12 @@ Each figure is the held-out AUROC of non-drivable cells (the grid's outer ring l
 With ``--model`` the stages are read from that planner's weights; otherwise from a fresh
 planner of the tiny preset's configuration on ``--base`` (written by ``make_tiny_base``
 when missing).
+
+``--levers`` instead trains a fresh planner per lever (a change of the tiny base or the
+planner, ``LEVERS``) for ``--lever-steps`` on the train scenes and scores its field and the
+shuffled-image ADE ratio on the held-out ones, the preset first as the baseline::
+
+    python benchmarks/bench_image_path.py --levers preset,init,positions,head64,risk20,tokens128
 """
 
 from __future__ import annotations

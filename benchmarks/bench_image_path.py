@@ -154,6 +154,8 @@ def collator(planner, with_targets: bool) -> ReadVLACollator:
         config.num_risk_tokens,
         config.num_queries,
         grid=config.grid,
+        min_pixels=None,  # the processor's own budget, as the recipe's data.min_pixels = null
+        max_pixels=None,
         padding_side="left",
         with_targets=with_targets,
     )
@@ -366,7 +368,7 @@ LEVERS = {  # name -> (what it changes, tiny-base shape, planner config, image b
         None,
         None,
     ),
-    "tokens128": ("128 image tokens instead of 30", {}, {}, 131072, None),
+    "tokens128": ("143 image tokens (data.min_pixels=131072) instead of 30", {}, {}, 131072, None),
     "head64": (
         "a head width of 64 instead of 16 (the QK-norm logit cap 8 instead of 4)",
         {"head_dim": 64, "mrope_section": (8, 12, 12)},
@@ -466,7 +468,9 @@ def main() -> None:
     parser.add_argument("--base", default="outputs/tiny_base", help="tiny base of a fresh planner")
     parser.add_argument("--model", default=None, help="a trained planner to read instead")
     parser.add_argument("--scenes", type=int, default=600, help="scenes: 80%% train, 20%% held out")
-    parser.add_argument("--decoder-steps", type=int, default=300, help="steps of each decoder fit")
+    parser.add_argument(
+        "--decoder-steps", type=int, default=300, help="steps of each decoder fit (0: skip them)"
+    )
     parser.add_argument("--overfit-scenes", type=int, default=32, help="scenes of the overfit test")
     parser.add_argument("--overfit-steps", type=int, default=300, help="steps of the overfit test (0: skip)")
     parser.add_argument(
@@ -524,6 +528,8 @@ def main() -> None:
         read_out(f"linear read-out of the {name}", x)
 
     def decoded(stage: str, inputs: torch.Tensor) -> None:
+        if not args.decoder_steps:  # --decoder-steps 0: no decoder fits
+            return
         values = train_decoder(planner, inputs, rows, train, args.decoder_steps, args.seed)  # (N, T, H * W)
         agent = mask_auroc(values[:, 0], agents[train:], shape, drivable)
         row(

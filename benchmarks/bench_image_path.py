@@ -36,7 +36,7 @@ when missing).
 planner, ``LEVERS``) for ``--lever-steps`` on the train scenes and scores its field and the
 shuffled-image ADE ratio on the held-out ones, the preset first as the baseline::
 
-    python benchmarks/bench_image_path.py --levers preset,init,positions,head64,risk20,tokens128
+    python benchmarks/bench_image_path.py --levers preset,init,positions,head64,risk20,tokens128,risk_code
 """
 
 from __future__ import annotations
@@ -376,6 +376,20 @@ LEVERS = {  # name -> (what it changes, tiny-base shape, planner config, image b
         None,
         None,
     ),
+    "risk_code": (
+        "risk-token rows started from a 2-D sinusoidal code of their cell instead of independent noise",
+        {},
+        {},
+        None,
+        "risk_code",
+    ),
+    "risk_code_positions": (
+        "both: risk rows from their cell's code and the vision position table 25x larger",
+        {},
+        {},
+        None,
+        "risk_code+positions",
+    ),
     "positions": (
         "the vision tower's position table 25x larger, on the scale of the patch features",
         {},
@@ -384,6 +398,38 @@ LEVERS = {  # name -> (what it changes, tiny-base shape, planner config, image b
         "positions",
     ),
 }
+
+
+def set_risk_rows_to_cell_code(planner) -> None:
+    """Overwrite the risk tokens' embedding rows with a 2-D sinusoidal code of their cells.
+
+    Token ``n`` sits at cell ``(n // w, n % w)`` of the risk grid; its row becomes the
+    embedding table's mean plus its per-dimension spread times a code of that cell (sines and
+    cosines of both coordinates at geometric frequencies, scaled to unit variance), so that
+    neighbouring cells start with similar queries.
+    """
+    h, w = planner.config.risk_grid
+    weight = planner.backbone.get_input_embeddings().weight
+    d = weight.shape[1]
+    ids = planner.risk_token_ids
+    with torch.no_grad():
+        others = torch.ones(weight.shape[0], dtype=torch.bool)
+        others[planner.risk_token_ids] = False
+        others[planner.traj_token_ids] = False
+        mean, spread = weight[others].mean(0), weight[others].std(0)
+        rows = torch.arange(h * w) // w
+        cols = torch.arange(h * w) % w
+        frequencies = torch.logspace(0, -2, d // 4)  # cycles per cell, 1 down to 0.01
+        code = torch.cat(
+            [
+                f(math.pi * frequencies * c[:, None])
+                for c in (rows.float(), cols.float())
+                for f in (torch.sin, torch.cos)
+            ],
+            dim=1,
+        )  # (Nr, d)
+        code = (code - code.mean(0)) / (code.std(0) + 1e-6)
+        weight[ids] = (mean + spread * code[:, :d]).to(weight.dtype)
 
 
 def lever_planner(name: str, folder: Path):
@@ -395,21 +441,25 @@ def lever_planner(name: str, folder: Path):
 
     _, shape, config, min_pixels, init = LEVERS[name]
     make_tiny_base(folder, shape=TinyQwen3VLShape(**shape), overwrite=True)
-    if init is not None:
-        model_config = Qwen3VLConfig.from_pretrained(folder)
-        if init == "width":
+    inits = set(init.split("+")) if init else set()
+    if inits & {"width", "positions"}:
+        if "width" in inits:  # the same base drawn again at 1 / sqrt(width)
+            model_config = Qwen3VLConfig.from_pretrained(folder)
             text, vision = model_config.text_config, model_config.vision_config
             text.initializer_range = text.hidden_size**-0.5
             vision.initializer_range = vision.hidden_size**-0.5
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(0)
-            model = Qwen3VLForConditionalGeneration(model_config)
-        if init == "positions":
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(0)
+                model = Qwen3VLForConditionalGeneration(model_config)
+        else:
             model = Qwen3VLForConditionalGeneration.from_pretrained(folder)
+        if "positions" in inits:
             with torch.no_grad():
                 model.model.visual.pos_embed.weight.mul_(25.0)
         model.save_pretrained(folder)
     planner = ReadVLAForPlanning.from_base(folder, ReadVLAConfig(**{**PRESET, **config}))
+    if "risk_code" in inits:
+        set_risk_rows_to_cell_code(planner)
     if min_pixels is not None:  # as the training recipe's data.min_pixels does
         size = planner.processor.image_processor.size
         planner.processor.image_processor.size = {

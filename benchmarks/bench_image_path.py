@@ -419,7 +419,7 @@ def set_risk_rows_to_cell_code(planner) -> None:
         mean, spread = weight[others].mean(0), weight[others].std(0)
         rows = torch.arange(h * w) // w
         cols = torch.arange(h * w) % w
-        frequencies = torch.logspace(0, -2, d // 4)  # cycles per cell, 1 down to 0.01
+        frequencies = torch.logspace(0, -2, -(-d // 4))  # cycles per cell, 1 down to 0.01
         code = torch.cat(
             [
                 f(math.pi * frequencies * c[:, None])

@@ -94,3 +94,8 @@ def test_bad_image_kind_and_resolution_are_rejected():
         SyntheticConfig(image="lidar")
     with pytest.raises(ValueError, match=r"SyntheticConfig.bev_pixels_per_metre must lie in \[0.5, 10\]"):
         SyntheticConfig(bev_pixels_per_metre=0.1)
+
+
+def test_render_rejects_a_resolution_outside_its_range():
+    with pytest.raises(ValueError, match=r"pixels_per_metre must lie in \[0.5, 10\], got 20"):
+        render_top_down({"drivable_area": []}, FieldGrid(), 20)

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field, fields
 from read_vla.field.grid import FieldGrid
 
 from .camera import CameraConfig
+from .topdown import PIXELS_PER_METRE_RANGE
 
 IMAGE_KINDS = ("camera", "bev")  # what SyntheticConfig.image may draw
 
@@ -80,9 +81,10 @@ class SyntheticConfig:
             raise ValueError(f"SyntheticConfig.grid must be a FieldGrid, got {type(self.grid).__name__}")
         if self.image not in IMAGE_KINDS:
             raise ValueError(f"SyntheticConfig.image must be one of {IMAGE_KINDS}, got {self.image!r}")
-        if not 0.5 <= self.bev_pixels_per_metre <= 10:
+        low, high = PIXELS_PER_METRE_RANGE
+        if not low <= self.bev_pixels_per_metre <= high:
             raise ValueError(
-                f"SyntheticConfig.bev_pixels_per_metre must lie in [0.5, 10], got {self.bev_pixels_per_metre}"
+                f"SyntheticConfig.bev_pixels_per_metre must lie in [{low:g}, {high:g}], got {self.bev_pixels_per_metre}"
             )
         if not isinstance(self.supersample, int) or not 1 <= self.supersample <= 4:
             raise ValueError(

@@ -24,6 +24,7 @@ DRIVABLE = (128, 128, 128)
 RED_LIGHT_ZONE = (200, 0, 200)
 AGENT = (220, 30, 30)
 EGO = (30, 60, 220)
+PIXELS_PER_METRE_RANGE = (0.5, 10.0)  # resolutions the raster accepts
 
 
 def top_down_size(grid: FieldGrid, pixels_per_metre: float) -> tuple[int, int]:
@@ -56,8 +57,9 @@ def render_top_down(row: dict, grid: FieldGrid | None = None, pixels_per_metre: 
         The image, ``top_down_size(grid, pixels_per_metre)`` pixels.
     """
     grid = grid or FieldGrid()
-    if not 0.1 <= pixels_per_metre <= 20:
-        raise ValueError(f"pixels_per_metre must lie in [0.1, 20], got {pixels_per_metre}")
+    low, high = PIXELS_PER_METRE_RANGE
+    if not low <= pixels_per_metre <= high:
+        raise ValueError(f"pixels_per_metre must lie in [{low:g}, {high:g}], got {pixels_per_metre}")
     image = Image.new("RGB", top_down_size(grid, pixels_per_metre), NON_DRIVABLE)
     draw = ImageDraw.Draw(image)
     for polygon in row.get("drivable_area") or []:

@@ -35,7 +35,13 @@ lanes                list of structs        ``centerline`` (P, 2) in the directi
                                             route's way), ``speed_limit`` float32 m/s (0 =
                                             unknown)
 intersections        list of (V, 2)         intersection polygons
-red_lights           list of (V, 2)         stop zones whose light is red (may be empty)
+red_lights           list of (V, 2)         stop zones whose light is red at one slice or more
+                                            of t = 0 .. 4 s (may be empty); the zones red now
+                                            are :func:`red_lights_at` slice 0
+red_light_states     (Z, 9) bool            one row per ``red_lights`` zone: red at t = 0,
+                                            0.5, .., 4 s, each state holding until the next
+                                            slice (optional when building a row; default red
+                                            at every slice)
 ego_history          (3, 3) float32         ego poses at -1.5, -1.0, -0.5 s
 has_history          bool                   whether ``ego_history`` is known (else zeros)
 log_name             str                    log the scene comes from
@@ -63,16 +69,14 @@ from datasets import Features, List, Value
 from read_vla.conventions import COMMANDS, NUM_POSES
 from read_vla.field.grid import FieldGrid
 
-SCHEMA_VERSION = "1.1"
+SCHEMA_VERSION = "1.2"
 
 # What each schema version added, so an old dataset's error says what it lacks.
 SCHEMA_HISTORY = {
     "1.0": "the first release",
     "1.1": "group_id (counterfactual groups: one scene once per reachable branch)",
+    "1.2": "red_light_states (each red-light zone's state at every slice, not only now)",
 }
-
-# Fields a builder may leave out of a row, with the value they then get.
-OPTIONAL_FIELDS = {"group_id": ""}
 
 # Where a scene came from.
 SOURCES = ("synthetic", "records", "navsim")
@@ -90,6 +94,19 @@ AGENT_TYPES = DYNAMIC_AGENT_TYPES + (
 NUM_AGENT_SLICES = NUM_POSES + 1  # t = 0 then the K future slices
 NUM_HISTORY = 3  # poses at -1.5, -1.0, -0.5 s
 NON_DRIVABLE_SHAPE = (FieldGrid().height, FieldGrid().width)  # (80, 64)
+
+
+def _no_group(row: Mapping) -> str:
+    return ""
+
+
+def _red_throughout(row: Mapping) -> np.ndarray:
+    """A row that gives no light states keeps each red light red over the whole horizon."""
+    return np.ones((len(row.get("red_lights", ())), NUM_AGENT_SLICES), dtype=np.bool_)
+
+
+# Fields a builder may leave out of a row, with what they then get (a function of the row).
+OPTIONAL_FIELDS = {"group_id": _no_group, "red_light_states": _red_throughout}
 
 STRING_FIELDS = ("token", "command", "instruction", "prompt", "log_name", "source", "group_id")
 
@@ -155,6 +172,7 @@ def scene_features() -> Features:
             ),
             "intersections": List(_points()),
             "red_lights": List(_points()),
+            "red_light_states": List(List(Value("bool"), length=NUM_AGENT_SLICES)),
             "ego_history": _float_list(NUM_HISTORY, 3),
             "has_history": Value("bool"),
             "log_name": Value("string"),
@@ -166,6 +184,49 @@ def scene_features() -> Features:
 
 
 FIELD_NAMES = tuple(scene_features().keys())
+
+
+def with_optional_fields(row: Mapping) -> dict:
+    """``row`` with every optional field it leaves out filled (:data:`OPTIONAL_FIELDS`)."""
+    out = dict(row)
+    for name, default in OPTIONAL_FIELDS.items():
+        if out.get(name) is None:
+            out[name] = default(out)
+    return out
+
+
+def red_light_states(row: Mapping) -> np.ndarray:
+    """``(Z, 9)`` bool: whether each ``red_lights`` zone of ``row`` is red at each slice.
+
+    Rows without the field (built in memory by a builder that gives none) are red at every
+    slice. Raises ``ValueError`` naming the field when the count does not match the zones.
+    """
+    states = row.get("red_light_states")
+    if states is None:
+        return _red_throughout(row)
+    states = _check_array(states, (None, NUM_AGENT_SLICES), np.bool_, "red_light_states")
+    zones = len(row.get("red_lights", ()))
+    if len(states) != zones:
+        raise ValueError(
+            f"field 'red_light_states': expected one row of {NUM_AGENT_SLICES} states per "
+            f"red_lights zone ({zones}), got {len(states)}"
+        )
+    return states
+
+
+def red_lights_at(row: Mapping, slice_index: int = 0) -> list:
+    """The ``red_lights`` zones of ``row`` whose light is red at ``slice_index`` (0 = now).
+
+    What the camera of the current frame shows is slice 0: the top-down raster, the driving
+    questions and the plots draw those; the PDM score replays every slice.
+    """
+    if not 0 <= slice_index < NUM_AGENT_SLICES:
+        raise ValueError(f"slice_index must lie in [0, {NUM_AGENT_SLICES - 1}], got {slice_index}")
+    zones = list(row.get("red_lights") or ())
+    if not zones:
+        return []
+    red = red_light_states(row)[:, slice_index]
+    return [zone for zone, on in zip(zones, red) if on]
 
 
 # ---------------------------------------------------------------------------- validation
@@ -245,7 +306,7 @@ def validate_row(row: Mapping) -> None:
         raise ValueError(
             f"unknown field(s) {', '.join(repr(e) for e in extra)}; the schema has {', '.join(FIELD_NAMES)}"
         )
-    row = {**OPTIONAL_FIELDS, **row}
+    row = with_optional_fields(row)
     for name in STRING_FIELDS:
         _check_string(row, name)
     if not row["token"]:
@@ -276,6 +337,13 @@ def validate_row(row: Mapping) -> None:
             )
         for index, polygon in enumerate(polygons):
             _check_points(polygon, f"{name}[{index}]", min_points=3)
+    states = red_light_states(row)
+    never = np.flatnonzero(~states.any(axis=1))
+    if len(never):
+        raise ValueError(
+            f"field 'red_light_states[{int(never[0])}]': the zone is red at no slice; "
+            "leave zones that are never red out of red_lights"
+        )
     _validate_lanes(row["lanes"])
 
 
@@ -340,7 +408,7 @@ def encode_row(row: Mapping) -> dict:
 
     The image is passed through; the ``datasets.Image`` feature encodes it.
     """
-    row = {**OPTIONAL_FIELDS, **row}
+    row = with_optional_fields(row)
     out = {name: _listify(row[name]) for name in FIELD_NAMES}
     out["agents"] = {key: _listify(value) for key, value in row["agents"].items()}
     for name in POLYGON_LIST_FIELDS:
@@ -354,6 +422,9 @@ def encode_row(row: Mapping) -> dict:
         }
         for lane in row["lanes"]
     ]
+    out["red_light_states"] = (
+        np.asarray(row["red_light_states"], dtype=np.bool_).reshape(-1, NUM_AGENT_SLICES).tolist()
+    )
     out["has_history"] = bool(row["has_history"])
     out["timestamp"] = int(row["timestamp"])
     return out
@@ -390,6 +461,8 @@ def decode_row(stored: Mapping) -> dict:
     for name in POLYGON_LIST_FIELDS:
         if name in stored:
             out[name] = [_as_array(polygon, (None, 2), np.float32) for polygon in stored[name]]
+    if "red_light_states" in stored:
+        out["red_light_states"] = _as_array(stored["red_light_states"], (None, NUM_AGENT_SLICES), np.bool_)
     if "lanes" in stored:
         out["lanes"] = [
             {

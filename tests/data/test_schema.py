@@ -15,6 +15,7 @@ from read_vla.data.schema import (
     check_compatible,
     decode_row,
     encode_row,
+    red_lights_at,
     scene_features,
     validate_row,
 )
@@ -199,8 +200,78 @@ def test_check_compatible_names_what_an_older_dataset_lacks():
     with pytest.raises(ValueError) as error:
         check_compatible("1.0", old, where="data/old")
     text = str(error.value)
-    assert "schema version '1.0' found, '1.1' expected (an older dataset: 1.1 added group_id" in text
+    assert (
+        f"schema version '1.0' found, '{SCHEMA_VERSION}' expected (an older dataset: 1.1 added group_id"
+        in text
+    )
     assert "missing fields: group_id" in text
+
+
+def test_a_dataset_without_light_states_fails_naming_the_field_and_the_fix():
+    # A 1.1 dataset kept only the lights red now: it cannot say when a light turns green.
+    old = datasets.Features({k: v for k, v in scene_features().items() if k != "red_light_states"})
+    with pytest.raises(ValueError) as error:
+        check_compatible("1.1", old, where="data/old")
+    text = str(error.value)
+    assert "schema version '1.1' found, '1.2' expected (an older dataset: 1.2 added red_light_states" in text
+    assert "missing fields: red_light_states" in text
+    assert text.endswith("Rebuild it with this version's data_prep scripts.")
+
+
+def _two_lights(row: dict) -> dict:
+    zone = np.array([[20.0, -2.0], [23.0, -2.0], [23.0, 2.0], [20.0, 2.0]], dtype=np.float32)
+    states = np.zeros((2, 9), dtype=bool)
+    states[0, :4] = True  # red now, green from t = 2 s
+    states[1, 6:] = True  # green now, red from t = 3 s
+    row.update(red_lights=[zone, zone + np.float32(10.0)], red_light_states=states)
+    return row
+
+
+def test_light_states_round_trip_and_say_which_zones_are_red_when(tmp_path):
+    row = _two_lights(_row(0))
+    validate_row(row)
+    dataset = datasets.Dataset.from_list([encode_row(row)], features=scene_features())
+    dataset.save_to_disk(str(tmp_path / "ds"))
+    back = decode_row(datasets.load_from_disk(str(tmp_path / "ds")).with_format("numpy")[0])
+    assert back["red_light_states"].dtype == np.bool_
+    np.testing.assert_array_equal(back["red_light_states"], row["red_light_states"])
+    now = red_lights_at(back, 0)
+    assert len(now) == 1 and now[0][0, 0] == 20.0
+    assert len(red_lights_at(back, 3)) == 1 and len(red_lights_at(back, 4)) == 0
+    later = red_lights_at(back, 8)
+    assert len(later) == 1 and later[0][0, 0] == 30.0
+    with pytest.raises(ValueError, match=r"slice_index must lie in \[0, 8\], got 9"):
+        red_lights_at(back, 9)
+
+
+def test_light_states_are_optional_when_building_a_row_and_then_red_throughout():
+    row = _two_lights(_row(0))
+    del row["red_light_states"]
+    validate_row(row)  # builders that know only the current lights (synthetic, records)
+    assert encode_row(row)["red_light_states"] == [[True] * 9, [True] * 9]
+    assert len(red_lights_at(row, 8)) == 2
+    assert red_lights_at(_row(0), 0) == []
+
+
+@pytest.mark.parametrize(
+    ("states", "message"),
+    [
+        (
+            np.ones((1, 9), bool),
+            r"field 'red_light_states': expected one row of 9 states per red_lights zone \(2\), got 1",
+        ),
+        (
+            np.ones((2, 8), bool),
+            r"field 'red_light_states': expected a bool array of shape \(N, 9\), got shape \(2, 8\)",
+        ),
+        (np.array([[True] * 9, [False] * 9]), r"field 'red_light_states\[1\]': the zone is red at no slice"),
+    ],
+)
+def test_bad_light_states_name_the_field(states, message):
+    row = _two_lights(_row(0))
+    row["red_light_states"] = states
+    with pytest.raises(ValueError, match=message):
+        validate_row(row)
 
 
 def test_group_id_is_optional_when_building_a_row():

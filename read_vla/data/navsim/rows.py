@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from read_vla.conventions import COMMANDS, NUM_POSES
-from read_vla.data.schema import NUM_HISTORY, scene_features, validate_row
+from read_vla.data.schema import NUM_AGENT_SLICES, NUM_HISTORY, scene_features, validate_row
 from read_vla.field.grid import FieldGrid
 
 from .agents import scene_agents
@@ -117,8 +117,58 @@ def _ego_polygons(rings, origin) -> list[np.ndarray]:
     return [to_ego_points(origin, ring).astype(np.float32) for ring in rings if len(ring) >= 3]
 
 
-def scene_map(map_: NuPlanMap, frame: dict, options: RowOptions, grid: FieldGrid) -> dict:
-    """The schema's map fields of the scene whose current frame is ``frame``."""
+def red_light_fields(map_: NuPlanMap, frames, origin, route) -> tuple[list[np.ndarray], np.ndarray]:
+    """``red_lights`` and ``red_light_states`` of a scene from its frames at t = 0, 0.5, .., 4 s.
+
+    NAVSIM's metric cache reads each frame's ``traffic_lights`` (``(connector id, is_red)``)
+    and holds it for the five 0.1 s steps up to the next frame
+    (navsim/planning/metric_caching/metric_cache_processor.py
+    ``_interpolate_traffic_light_status``); its PDM observation turns a red light into a stop
+    zone, the lane connector's polygon, only when the connector belongs to a roadblock of the
+    route (.../pdm_planner/observation/pdm_observation.py ``_get_traffic_light_geometries``,
+    with the route lanes of ``_load_route_dicts``), so the crossing traffic's red lights are
+    no stop zones. A connector a frame does not list is not red then. Every on-route
+    connector red in at least one frame is a zone, in order of its first red frame.
+
+    Args:
+        map_: the log location's map.
+        frames: the frames of slices 0 ..; fewer than 9 (a caller without the future frames)
+            leave the later slices in the last given frame's state.
+        origin: the current ego pose ``(x, y, heading)`` (global).
+        route: the scene's route roadblock ids (the current frame's, as NAVSIM uses).
+
+    Returns:
+        The zones' ``(V, 2)`` ego-frame polygons and their ``(Z, 9)`` states.
+    """
+    on_route = {str(r) for r in route}
+    red_at: dict[int, np.ndarray] = {}
+    for slice_index, frame in enumerate(list(frames)[:NUM_AGENT_SLICES]):
+        for connector, is_red in frame.get("traffic_lights") or ():
+            index = map_.connector_index.get(int(connector))
+            if not bool(is_red) or index is None or map_.elements[index].roadblock not in on_route:
+                continue
+            if len(map_.elements[index].polygon) < 3:
+                continue
+            states = red_at.setdefault(int(connector), np.zeros(NUM_AGENT_SLICES, dtype=bool))
+            states[slice_index] = True
+    given = min(len(list(frames)), NUM_AGENT_SLICES)
+    zones, states = [], []
+    for connector, red in red_at.items():
+        red[given:] = red[given - 1]
+        polygon = map_.elements[map_.connector_index[connector]].polygon
+        zones.append(to_ego_points(origin, polygon).astype(np.float32))
+        states.append(red)
+    return zones, np.array(states, dtype=bool).reshape(-1, NUM_AGENT_SLICES)
+
+
+def scene_map(
+    map_: NuPlanMap, frame: dict, options: RowOptions, grid: FieldGrid, future: list[dict] = ()
+) -> dict:
+    """The schema's map fields of the scene whose current frame is ``frame``.
+
+    ``future`` are the frames at 0.5 .. 4 s, for the light states (without them every light
+    keeps its current state).
+    """
     origin = global_ego_pose(frame)
     x, y, radius = origin[0], origin[1], options.map_radius
     route = [str(r) for r in frame.get("roadblock_ids") or ()]
@@ -143,18 +193,7 @@ def scene_map(map_: NuPlanMap, frame: dict, options: RowOptions, grid: FieldGrid
     intersections = []
     for index in map_.near_polygons("intersections", x, y, radius):
         intersections.extend(_ego_polygons(map_.drivable_parts("intersections", index), origin))
-    # The red connectors of the frame on the route, near or not: NAVSIM's PDM observation keeps a
-    # red light only when its lane connector belongs to a route roadblock (pdm_observation.py
-    # ``_get_traffic_light_geometries``); the crossing traffic's red lights are no stop zones.
-    red_lights = []
-    for light in frame.get("traffic_lights") or ():
-        connector, is_red = light
-        index = map_.connector_index.get(int(connector))
-        if not bool(is_red) or index is None or map_.elements[index].roadblock not in on_route:
-            continue
-        polygon = map_.elements[index].polygon
-        if len(polygon) >= 3:
-            red_lights.append(to_ego_points(origin, polygon).astype(np.float32))
+    red_lights, red_light_states = red_light_fields(map_, [frame, *future], origin, route)
     centres = grid.cell_centers(dtype=torch.float64).numpy().reshape(-1, 2)  # the rasteriser's cell centres
     non_drivable = ~map_.drivable_mask(to_global_points(origin, centres))
     line = route_centerline(map_, origin, route, behind=options.route_behind, ahead=options.route_ahead)
@@ -163,14 +202,15 @@ def scene_map(map_: NuPlanMap, frame: dict, options: RowOptions, grid: FieldGrid
         "drivable_area": drivable,
         "intersections": intersections,
         "red_lights": red_lights,
+        "red_light_states": red_light_states,
         "non_drivable": non_drivable.reshape(grid.height, grid.width),
         "route": to_ego_points(origin, line).astype(np.float32).reshape(-1, 2),
     }
 
 
-def _scene_map_checked(map_, frame, options, grid, log_file, token) -> dict:
+def _scene_map_checked(map_, frame, future, options, grid, log_file, token) -> dict:
     try:
-        return scene_map(map_, frame, options, grid)
+        return scene_map(map_, frame, options, grid, future)
     except (KeyError, TypeError, ValueError) as error:  # a malformed roadblock_ids or traffic_lights entry
         raise NavsimDataError(
             log_file,
@@ -183,16 +223,15 @@ def _scene_map_checked(map_, frame, options, grid, log_file, token) -> dict:
 def complete_row(row: dict) -> dict:
     """``row`` with every schema field it lacks set to the feature's empty value.
 
-    Only plain string, bool and integer fields are filled (``""``, False, 0), so a schema
-    that gains such a field (an id, a flag) keeps this builder working; anything else
-    missing is a bug and fails validation.
+    The schema's optional fields get their defaults; otherwise only plain string, bool and
+    integer fields are filled (``""``, False, 0), so a schema that gains such a field (an id,
+    a flag) keeps this builder working; anything else missing is a bug and fails validation.
     """
     from datasets import Value
 
     from read_vla.data import schema
 
-    for name, value in getattr(schema, "OPTIONAL_FIELDS", {}).items():
-        row.setdefault(name, value)
+    row.update(schema.with_optional_fields(row))
     for name, feature in scene_features().items():
         if name in row or not isinstance(feature, Value):
             continue
@@ -267,7 +306,9 @@ def scene_row(
         "ego_acceleration": dynamic[2:4].astype(np.float32),
         "trajectory": to_ego_frame(origin, future).astype(np.float32),
         "agents": scene_agents(frames, current, log_file),
-        **_scene_map_checked(map_, frame, options, grid, log_file, token),
+        **_scene_map_checked(
+            map_, frame, frames[current + 1 : current + 1 + NUM_POSES], options, grid, log_file, token
+        ),
         "ego_history": (
             to_ego_frame(origin, history) if history is not None else np.zeros((NUM_HISTORY, 3))
         ).astype(np.float32),

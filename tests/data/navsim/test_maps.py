@@ -163,3 +163,37 @@ def test_a_map_without_car_parks_loads_and_one_without_lanes_is_refused(tmp_path
     assert len(no_car_parks.layers["carpark_areas"].fids) == 0 and no_car_parks.elements
     with pytest.raises(NavsimDataError, match=r"map\.gpkg: map lacks layer\(s\) lanes_polygons"):
         NuPlanMap(_maps_without(tmp_path / "b", "lanes_polygons"), LOCATION)
+
+
+def test_light_states_follow_the_future_frames(nuplan_map):
+    # NAVSIM's metric cache reads every frame's lights: our left turn red for the first three
+    # slices, then green (and then not listed at all, also not red); 30010 (on the route too)
+    # green now and red from t = 3 s; 30017 red throughout but off the route.
+    red_then_green, green_then_red, off_route = LEFT_TURN, 30010, 30017
+    frames = []
+    for k in range(9):
+        lights = [(red_then_green, k < 3), (green_then_red, k >= 6), (off_route, True)]
+        frames.append({"traffic_lights": lights if k != 5 else [(off_route, True)]})
+    current = _frame_on(
+        nuplan_map, APPROACH_LANE, 10.0, roadblock_ids=["40007", "50005", "40014", "50006"], **frames[0]
+    )
+    fields = scene_map(nuplan_map, current, RowOptions(), FieldGrid(), future=frames[1:])
+    origin = np.array(
+        [
+            *current["ego2global_translation"][:2],
+            2 * np.arctan2(current["ego2global_rotation"][3], current["ego2global_rotation"][0]),
+        ]
+    )
+    assert len(fields["red_lights"]) == 2
+    for zone, connector in zip(fields["red_lights"], (red_then_green, green_then_red)):
+        np.testing.assert_allclose(
+            zone, to_ego_points(origin, nuplan_map.connector_polygon(connector)), atol=1e-3
+        )
+    np.testing.assert_array_equal(
+        fields["red_light_states"],
+        [[1, 1, 1, 0, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0, 1, 1, 1]],
+    )
+    # Without the future frames every light keeps its current state.
+    alone = scene_map(nuplan_map, current, RowOptions(), FieldGrid())
+    np.testing.assert_array_equal(alone["red_light_states"], [[1] * 9])
+    np.testing.assert_allclose(alone["red_lights"][0], fields["red_lights"][0])

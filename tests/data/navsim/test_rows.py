@@ -13,7 +13,7 @@ from read_vla.data.schema import decode_row
 from read_vla.field.grid import FieldGrid
 from read_vla.field.targets import rasterize_polygons
 
-from .conftest import LOG, copy_sample
+from .conftest import LOCATION, LOG, REPO, SAMPLE, _require_sample, copy_sample
 
 POSITION_TOL = 2e-3  # metres
 HEADING_TOL = 2e-3  # radians
@@ -206,3 +206,33 @@ def test_pdm_port_scores_the_logged_trajectory_as_navsim_does(built, expected):
         for name in ("no_at_fault_collisions", "drivable_area_compliance", "driving_direction_compliance",
                      "traffic_light_compliance", "lane_keeping"):  # fmt: skip
             assert scores[name] == official[name], (token, name)
+
+
+def test_rows_carry_the_logged_light_states_of_their_horizon():
+    """On the official case log whose light turns green at frame 16 (``junction_green_soon``):
+    the route's two red connectors are red at the slices of frames 13 .. 15 only."""
+    import json
+
+    from read_vla.data.navsim.maps import NuPlanMap
+    from read_vla.data.navsim.rows import RowOptions, scene_row
+    from read_vla.data.schema import red_lights_at
+    from tests.eval.pdm import official_logs
+
+    _require_sample()
+    case = json.loads((REPO / "tests/eval/pdm/official/junction_green_soon.json").read_text())
+    frames = official_logs.log_frames(case["log"], SAMPLE)
+    map_ = NuPlanMap(SAMPLE / "maps", LOCATION)
+    options = RowOptions(image_size=(64, 36))
+    sensors = SAMPLE / "sensor_blobs" / "mini"
+    states = {}
+    for current in (13, 15, 16):
+        row = scene_row(frames, current, log_file="log.pkl", sensor_root=sensors, map_=map_, options=options)
+        states[current] = row["red_light_states"]
+        if current == 13:
+            assert len(red_lights_at(row, 2)) == 2 and red_lights_at(row, 3) == []
+    green_from = [3, 1]  # slices: frame 16 is 1.5 s after frame 13, 0.5 s after frame 15
+    for current, first_green in zip((13, 15), green_from):
+        expected = np.zeros((2, 9), dtype=bool)
+        expected[:, :first_green] = True
+        np.testing.assert_array_equal(states[current], expected)
+    assert states[16].shape == (0, 9)  # green from its own frame on: no red light left

@@ -311,15 +311,9 @@ def junction_cases() -> dict[str, dict]:
             scored=(13, 15),
         )
         | {
+            # Without the filter the logged drive's TLC counts: NAVSIM replays the logged light
+            # states at 0.1 s, so the light is green by the time the ego reaches it.
             "human_penalty_filter": False,
-            # Rows keep one light state per scene (t = 0), red for the whole 4 s; NAVSIM replays
-            # the logged states at 0.1 s, so it sees green by the time the ego arrives.
-            "known_deviations": [
-                f"v2 frame {f} {plan} {key}"
-                for f in (13, 15)
-                for plan in ("logged", "constant_velocity")
-                for key in ("traffic_light_compliance", "score")
-            ],
         },
         "junction_queue": junction_case(
             "junction_queue",

@@ -8,19 +8,19 @@ constant with the official file it comes from).
 Deviations from the official scorer (navsim v2.2 line; v1 rules from the v1.1 tag), measured
 against both on the cases of ``tests/eval/pdm/official/`` (``dev/pdm_official/``):
 
-- Light states: a row keeps its current frame's lights, red for the whole 4 s (NAVSIM replays
-  the logged states at 0.1 s): a plan reaching a light after it turns green fails TLC here.
-  The human-penalty filter forgives it when the logged drive does the same.
 - Agents are non-reactive (NAVSIM's default ``LogReplayTrafficAgents``); the reactive IDM
   traffic policy is not ported.
 - No map API: the map is the row's polygons. Drivable area = ``drivable_area`` (the data
   builder decides what counts: NAVSIM counts roadblocks, intersections, car parks); lanes and
-  lane connectors = ``lanes`` with ``on_route``; red lights = ``red_lights`` (the builder keeps
-  the route's red connectors, as NAVSIM's observation does); the route centreline is
+  lane connectors = ``lanes`` with ``on_route``; red lights = ``red_lights`` with
+  ``red_light_states`` (the builder keeps the route's red connectors and their logged state at
+  every 0.5 s slice, each held for the 0.1 s steps up to the next, as NAVSIM's metric cache
+  does; rows without states keep their lights red throughout); the route centreline is
   ``route`` as given (NAVSIM searches the lane graph from the starting lane with Dijkstra);
   without a route the expert's poses extended 100 m straight stand in. PDM-Closed's speed
   limit is that of the on-route lane under the rear axle (``speed_limit`` 0 = unknown ->
-  15 m/s fallback); PDM-Closed stops for any red zone its corridor meets.
+  15 m/s fallback); PDM-Closed stops for any zone red at t = 0 that its corridor meets
+  (NAVSIM gives it only the current frame's lights), except one the ego already lies within.
 - Agents have no track ids across scenes; a track's velocity when first seen is the row's
   t = 0 velocity, or the slice-to-slice velocity for tracks appearing later; box sizes are
   those of the first slice seen.

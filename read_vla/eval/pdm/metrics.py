@@ -165,15 +165,22 @@ def driving_direction_compliance(geometry: EgoGeometry, cfg: C.ScorerConfig = C.
     )
 
 
-def traffic_light_compliance(geometry: EgoGeometry, pdm_map: PDMMap) -> np.ndarray:
-    """TLC ``(N,)``: 0 when the ego box touches a red light's zone at any step."""
-    N = len(geometry.boxes)
-    if not pdm_map.red_lights:
+def traffic_light_compliance(geometry: EgoGeometry, observation: Observation) -> np.ndarray:
+    """TLC ``(N,)``: 0 when the ego box touches a red light's zone at a step where it is red.
+
+    pdm_scorer.py ``_calculate_traffic_light_compliance``: the occupancy map of each step
+    holds the zones red then (the logged states for the scored plans, t = 0's for
+    PDM-Closed's own proposals).
+    """
+    N, T = geometry.boxes.shape[:2]
+    lights = observation.lights
+    if not lights.zones:
         return np.ones(N)
     polygons = polygons_from_corners(geometry.corners)  # (N, T)
     touched = np.zeros(N, dtype=bool)
-    for zone in pdm_map.red_lights:
-        touched |= shapely.intersects(zone, polygons).any(axis=-1)
+    for zone, red in zip(lights.zones, lights.red[:, :T]):
+        if red.any():
+            touched |= (shapely.intersects(zone, polygons) & red[None]).any(axis=-1)
     return np.where(touched, 0.0, 1.0)
 
 

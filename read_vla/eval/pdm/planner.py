@@ -111,8 +111,17 @@ def idm_proposals(
         if A:
             in_corridor = shapely.intersects(corridor, polygons) & usable  # (A, T)
             agent_progress = np.where(in_corridor, path.project(np.nan_to_num(centres)), np.nan)
-        zones = [z for z in pdm_map.red_lights if shapely.intersects(corridor, z)]
-        zone_progress = np.array([float(path.project(np.asarray(z.centroid.coords[0]))) for z in zones])
+        # Red lights are objects of the observation like agents (pdm_observation.py ``update``):
+        # the zone's centroid gives its progress, a zone the ego lies within at t = 0 is skipped.
+        lights = observation.lights
+        light_index = [
+            z
+            for z, zone in enumerate(lights.zones)
+            if not lights.ignored[z] and shapely.intersects(corridor, zone)
+        ]
+        zone_progress = np.array(
+            [float(path.project(np.asarray(lights.zones[z].centroid.coords[0]))) for z in light_index]
+        )
         # Leading agents are searched on even steps and held on odd ones; at step 1 NAVSIM holds
         # the zero-initialised entry of step 0 (a lead at progress 0), which brakes the first step.
         lead = np.zeros((F, 3))  # progress, velocity, rear length
@@ -122,8 +131,13 @@ def idm_proposals(
                 lead[:, 0] = path.length
                 lead[:, 2] = vehicle.length / 2
                 index = np.flatnonzero(in_corridor[:, t]) if A else np.zeros(0, dtype=int)
-                objects = (list(polygons[index, t]) if A else []) + zones
-                object_progress = np.concatenate([agent_progress[index, t] if A else [], zone_progress])
+                red = [j for j, z in enumerate(light_index) if lights.red[z, min(t, lights.red.shape[1] - 1)]]
+                objects = (list(polygons[index, t]) if A else []) + [
+                    lights.zones[light_index[j]] for j in red
+                ]
+                object_progress = np.concatenate(
+                    [agent_progress[index, t] if A else [], zone_progress[red] if red else []]
+                )
                 if objects:
                     previous = path.interpolate(travelled[:, t - 1])  # (F, 3)
                     footprints = polygons_from_corners(box_corners(ego_box(previous, vehicle)))  # (F,)

@@ -2,13 +2,17 @@
 
 A row of our schema (``read_vla.data.schema``; ego frame, agents at 0.5 s slices) becomes
 - a ``PDMMap``: drivable polygons (NAVSIM counts roadblocks, intersections and car parks),
-  lane polygons with their on-route flag, intersections, red-light zones and the route
-  centreline as a ``CenterlinePath`` (navsim .../pdm_planner/utils/pdm_path.py);
-- ``Observation``s: agents' boxes at 0.1 s, either interpolated between the logged slices the
-  way NAVSIM's metric cache does (navsim/planning/metric_caching/metric_cache_processor.py
-  ``_interpolate_gt_observation`` with metric_caching_utils.py ``StateInterpolator``), or
-  forecast at constant velocity from t = 0 as PDM-Closed sees them
-  (.../observation/pdm_observation.py ``update``, pdm_object_manager.py).
+  lane polygons with their on-route flag, intersections and the route centreline as a
+  ``CenterlinePath`` (navsim .../pdm_planner/utils/pdm_path.py);
+- ``Observation``s: agents' boxes and red-light stop zones at 0.1 s, either replayed from the
+  log the way NAVSIM's metric cache does (navsim/planning/metric_caching/
+  metric_cache_processor.py: agents interpolated between the logged slices,
+  ``_interpolate_gt_observation`` with metric_caching_utils.py ``StateInterpolator``; each
+  slice's light states held for the 0.1 s steps up to the next slice,
+  ``_interpolate_traffic_light_status``), or as PDM-Closed sees them: agents forecast at
+  constant velocity from t = 0 and the lights of t = 0 for the whole horizon
+  (.../observation/pdm_observation.py ``update``, pdm_object_manager.py; the metric cache
+  gives PDM-Closed only ``get_traffic_light_status_at_iteration(0)``).
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import shapely
 
+from read_vla.data.schema import NUM_AGENT_SLICES, red_light_states
 from read_vla.geometry import as_polygon, box_corners, boxes_overlap, wrap_angle
 
 from . import config as C
@@ -94,7 +99,6 @@ class PDMMap:
     lanes: list  # lane and lane-connector polygons
     on_route: np.ndarray  # (L,) bool
     intersections: list
-    red_lights: list
     centerline: CenterlinePath
     speed_limits: np.ndarray  # (L,) m/s, 0 = unknown
     lane_centerlines: list = field(default_factory=list)  # (P, 2) arrays
@@ -149,17 +153,61 @@ def build_map(row: Mapping) -> PDMMap | None:
         lanes=_polygons([lane["polygon"] for lane in lanes]),
         on_route=np.array([bool(lane["on_route"]) for lane in lanes], dtype=bool),
         intersections=_polygons(row.get("intersections", [])),
-        red_lights=_polygons(row.get("red_lights", [])),
         centerline=CenterlinePath(route),
         speed_limits=np.array([float(lane["speed_limit"]) for lane in lanes]),
         lane_centerlines=[np.asarray(lane["centerline"], dtype=np.float64) for lane in lanes],
     )
 
 
+# ---------------------------------------------------------------------------- red lights
+@dataclass
+class RedLights:
+    """Red-light stop zones at 0.1 s steps (NAVSIM keeps them in its observation's occupancy maps)."""
+
+    zones: list  # (Z,) shapely polygons: the lane connectors of the route's red lights
+    red: np.ndarray  # (Z, T) bool: the zone is a stop zone at step t
+    ignored: np.ndarray  # (Z,) bool: the ego lies within it at t = 0 (PDM-Closed does not stop for it)
+
+    @staticmethod
+    def none(num_steps: int) -> RedLights:
+        return RedLights([], np.zeros((0, num_steps + 1), dtype=bool), np.zeros(0, dtype=bool))
+
+
+def slice_of_step(num_steps: int) -> np.ndarray:
+    """``(num_steps + 1,)`` the logged slice whose light states hold at each 0.1 s step.
+
+    metric_cache_processor.py ``_interpolate_traffic_light_status``: each frame's states
+    repeat for the steps up to the next frame (steps 0-4 slice 0, .., step 40 slice 8);
+    steps past 4 s keep the last slice.
+    """
+    per_slice = int(round(C.PLAN_DT / C.INTERVAL))
+    return np.minimum(np.arange(num_steps + 1) // per_slice, NUM_AGENT_SLICES - 1)
+
+
+def logged_red_lights(row: Mapping, num_steps: int = C.NUM_STEPS) -> RedLights:
+    """The row's red lights at every 0.1 s step as the log has them (``red_light_states``)."""
+    zones = _polygons(row.get("red_lights", []))
+    if not zones:
+        return RedLights.none(num_steps)
+    states = red_light_states(row)  # (Z, 9)
+    return RedLights(zones, states[:, slice_of_step(num_steps)], np.zeros(len(zones), dtype=bool))
+
+
+def current_red_lights(row: Mapping, num_steps: int = C.NUM_STEPS) -> RedLights:
+    """The lights red at t = 0, red for the whole horizon: PDM-Closed's view (pdm_observation.py
+    ``update``); a zone the ego already lies within is a collided token it never stops for."""
+    zones = [z for z, red in zip(_polygons(row.get("red_lights", [])), red_light_states(row)[:, 0]) if red]
+    if not zones:
+        return RedLights.none(num_steps)
+    footprint = as_polygon(box_corners(ego_box(np.zeros(3))))
+    ignored = np.array([bool(shapely.within(footprint, zone)) for zone in zones])
+    return RedLights(zones, np.ones((len(zones), num_steps + 1), dtype=bool), ignored)
+
+
 # ---------------------------------------------------------------------------- agents
 @dataclass
 class Observation:
-    """Agents at 0.1 s steps: what the scorer checks the ego against."""
+    """Agents and red lights at 0.1 s steps: what the scorer checks the ego against."""
 
     boxes: np.ndarray  # (A, T, 5) (x, y, heading, length, width); NaN where absent
     present: np.ndarray  # (A, T) bool
@@ -167,6 +215,7 @@ class Observation:
     stopped: np.ndarray  # (A,) bool: static object or speed <= 5e-3 m/s when first seen
     velocity: np.ndarray  # (A, 2) velocity when first seen (ego frame)
     ignored: np.ndarray  # (A,) bool: tracks already collided with at t = 0 (never checked)
+    red_lights: RedLights | None = None  # None: no red lights
 
     @property
     def num_steps(self) -> int:
@@ -180,7 +229,12 @@ class Observation:
             self.stopped[keep],
             self.velocity[keep],
             self.ignored[keep],
+            self.red_lights,
         )
+
+    @property
+    def lights(self) -> RedLights:
+        return self.red_lights if self.red_lights is not None else RedLights.none(self.num_steps - 1)
 
 
 def _agent_arrays(row: Mapping) -> tuple[np.ndarray, np.ndarray, list[str], np.ndarray]:
@@ -247,7 +301,8 @@ def logged_observation(
     out[~present] = np.nan
     dynamic = np.array([k in C.VEHICLE_TYPES for k in kinds], dtype=bool)
     stopped = ~dynamic | (np.hypot(velocity[:, 0], velocity[:, 1]) <= C.SCORER.track_stopped_speed)
-    observation = Observation(out, present, dynamic, stopped, velocity, np.zeros(A, dtype=bool))
+    lights = logged_red_lights(row, num_steps)
+    observation = Observation(out, present, dynamic, stopped, velocity, np.zeros(A, dtype=bool), lights)
     if remove_colliding and A:
         ego0 = ego_box(np.zeros(3))
         colliding = present[:, 0] & boxes_overlap(np.nan_to_num(out[:, 0]), ego0[None])
@@ -285,7 +340,8 @@ def forecast_observation(
     stopped = ~dynamic | (speed <= C.SCORER.track_stopped_speed)
     ignored = boxes_overlap(boxes, ego_box(np.zeros(3))[None]) if A else np.zeros(0, dtype=bool)
     present = np.ones((A, num_steps + 1), dtype=bool)
-    return Observation(out, present, dynamic, stopped, velocity, ignored)
+    lights = current_red_lights(row, num_steps)
+    return Observation(out, present, dynamic, stopped, velocity, ignored, lights)
 
 
 def agent_corners(observation: Observation) -> np.ndarray:

@@ -72,6 +72,7 @@ PDM_COLUMNS = (
     "lanes",
     "intersections",
     "red_lights",
+    "red_light_states",
     "ego_history",
     "has_history",
     "log_name",
@@ -138,7 +139,7 @@ def evaluate_states(
         out["comfort"] = M.is_comfortable(states, rule="v1")
     else:
         out["driving_direction_compliance"] = M.driving_direction_compliance(geometry, cfg)
-        out["traffic_light_compliance"] = M.traffic_light_compliance(geometry, pdm_map)
+        out["traffic_light_compliance"] = M.traffic_light_compliance(geometry, observation)
         out["lane_keeping"] = M.lane_keeping(geometry, pdm_map, cfg)
         out["history_comfort"] = M.history_comfort(states, history)
     multiplicative = np.prod([out[k] for k in MULTIPLICATIVE[version]], axis=0)

@@ -37,6 +37,7 @@ import torch
 
 from read_vla.conventions import COMMANDS, NUM_POSES, POSE_DT
 from read_vla.data.io import load_scenes
+from read_vla.data.schema import red_lights_at
 from read_vla.eval.sensitivity import turning_mask
 
 ROUTE_ARCS = np.arange(5.0, 65.0, 5.0)  # metres of route ahead at which its (x, y) is a feature
@@ -85,7 +86,8 @@ def scene_features(row: dict) -> np.ndarray:
             nearest = np.flatnonzero(in_path)[s[in_path].argmin()]
             speed = np.hypot(*np.asarray(row["agents"]["velocity"], dtype=np.float64)[nearest])
             ahead = [float(s[nearest]), float(speed)]
-    red = float(np.asarray(row["red_lights"][0])[:, 0].min()) if row["red_lights"] else FAR
+    red_now = red_lights_at(row, 0)
+    red = float(np.asarray(red_now[0])[:, 0].min()) if red_now else FAR
     junction = FAR
     if row["intersections"]:
         s, lateral = _along(route, arc, np.asarray(row["intersections"][0], dtype=np.float64))

@@ -42,7 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from read_vla.data.schema import NUM_AGENT_SLICES
+from read_vla.data.schema import NUM_AGENT_SLICES, red_lights_at
 from read_vla.geometry import as_polygon, points_in_any
 
 # ---------------------------------------------------------------------------- thresholds
@@ -295,8 +295,8 @@ def pedestrian_near_path(row: Mapping, path: PathAhead) -> bool:
 
 
 def red_light_ahead(row: Mapping, path: PathAhead) -> bool:
-    """Whether the path's first ``LIGHT_RANGE`` metres pass through a red light's stop zone."""
-    zones = _polygons(row, "red_lights")
+    """Whether the path's first ``LIGHT_RANGE`` metres pass through a zone whose light is red now."""
+    zones = [np.asarray(z, dtype=np.float64).reshape(-1, 2) for z in red_lights_at(row, 0) if len(z) >= 3]
     if not zones:
         return False
     near = path.points[path.arc <= LIGHT_RANGE]

@@ -49,6 +49,7 @@ _READ = (
     "drivable_area",
     "intersections",
     "red_lights",
+    "red_light_states",
 )
 
 

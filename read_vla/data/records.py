@@ -13,7 +13,8 @@ path under an image root. Required: ``image``, ``command``, ``ego_velocity``,
   defaults to the displacement from the t = 0 box to the first future box over 0.5 s.
 - ``non_drivable``: rasterised from ``drivable_area`` (cells whose centre lies outside every
   drivable polygon) when polygons are given, otherwise all False (the constraint is empty).
-- ``route``, ``drivable_area``, ``lanes``, ``intersections``, ``red_lights``: empty.
+- ``route``, ``drivable_area``, ``lanes``, ``intersections``, ``red_lights``: empty;
+  ``red_light_states``: each red light red at every slice.
 - ``ego_history``: zeros with ``has_history`` False.
 - ``group_id``: ``""``; records sharing a non-empty id show one scene with different commands.
 - ``split``: not stored; routes the record to ``train``, ``validation`` or ``test``; without it
@@ -169,7 +170,8 @@ optional (default)
   lanes             list of {"centerline", "polygon", "on_route" (false), "speed_limit" m/s (0 =
                     unknown)} ([])
   intersections     list of polygons ([])
-  red_lights        list of stop-zone polygons whose light is red ([])
+  red_lights        list of stop-zone polygons whose light is red at t = 0 or later ([])
+  red_light_states  per red_lights zone, 9 booleans: red at t = 0, 0.5, .., 4 s (all true)
   ego_history       3 poses [x, y, heading] at -1.5, -1.0, -0.5 s (zeros)
   has_history       whether ego_history is known (true when it is given, else false)
   log_name          log the scene comes from; splits keep a log together ("")
@@ -671,6 +673,7 @@ def _record_to_row(record, image_root: Path, default_token, limits: RecordLimits
         "lanes": _lanes(record.get("lanes")),
         "intersections": _polygons(record, "intersections", min_points=3),
         "red_lights": _polygons(record, "red_lights", min_points=3),
+        "red_light_states": record.get("red_light_states"),  # None: red at every slice
         "ego_history": ego_history.astype(np.float32),
         "has_history": has_history,
         "log_name": _string(record, "log_name", ""),

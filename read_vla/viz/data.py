@@ -17,7 +17,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Polygon
 
-from read_vla.data.schema import decode_row
+from read_vla.data.schema import decode_row, red_lights_at
 from read_vla.field.grid import FieldGrid
 from read_vla.viz.field import save_figure
 
@@ -128,7 +128,7 @@ def _draw_bev(ax, row: Mapping, grid: FieldGrid) -> None:
                 headwidth=4,
                 zorder=2,
             )
-    for polygon in row["red_lights"]:
+    for polygon in red_lights_at(row, 0):
         ax.add_patch(Polygon(_bev(polygon), closed=True, facecolor="#e53935", alpha=0.6, zorder=3))
     route = _bev(row["route"])
     if len(route):

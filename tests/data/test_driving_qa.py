@@ -171,6 +171,11 @@ def test_a_red_light_zone_on_our_path_gives_red_and_one_in_another_lane_none():
     assert (
         answers(row(red_lights=[rectangle(70.0, 73.0, -1.8, 1.8)]))["traffic_light"] == "none"
     )  # beyond 60 m
+    # The question is about the light as the camera sees it: red now, not red later.
+    later = np.zeros((1, 9), dtype=bool)
+    later[0, 4:] = True
+    assert answers(row(red_lights=[ours]) | {"red_light_states": later})["traffic_light"] == "none"
+    assert answers(row(red_lights=[ours]) | {"red_light_states": ~later})["traffic_light"] == "red"
 
 
 def test_side_space_reads_the_drivable_area_on_each_side():

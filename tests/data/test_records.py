@@ -10,7 +10,7 @@ import pytest
 from PIL import Image
 
 from read_vla.data.records import RecordError, RecordLimits, parse_record_line, record_to_row, wrap_angle
-from read_vla.data.schema import validate_row
+from read_vla.data.schema import encode_row, validate_row
 
 
 def straight_trajectory(speed: float = 5.0) -> list:
@@ -175,6 +175,17 @@ def test_non_drivable_is_rasterised_from_drivable_polygons(image_root):
     given[3, 4] = True
     row, _ = record_to_row(good_record(drivable_area=[road], non_drivable=given.tolist()), image_root)
     assert np.array_equal(row["non_drivable"], given)  # an explicit raster wins
+
+
+def test_red_light_states_are_read_or_red_throughout(image_root):
+    zone = [[20.0, -2.0], [23.0, -2.0], [23.0, 2.0], [20.0, 2.0]]
+    row, _ = record_to_row(good_record(red_lights=[zone]), image_root)
+    assert encode_row(row)["red_light_states"] == [[True] * 9]
+    states = [[True] * 3 + [False] * 6]
+    row, _ = record_to_row(good_record(red_lights=[zone], red_light_states=states), image_root)
+    np.testing.assert_array_equal(row["red_light_states"], states)
+    error = reject(good_record(red_lights=[zone], red_light_states=[[True] * 8]), image_root)
+    assert error.field == "red_light_states" and "shape (N, 9)" in str(error)
 
 
 def test_agents_as_a_list_or_as_columns_give_the_same_row(image_root):

@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 from PIL import Image, ImageDraw
 
+from read_vla.data.schema import red_lights_at
 from read_vla.field import FieldGrid
 from read_vla.geometry import box_corners
 
@@ -65,7 +66,7 @@ def render_top_down(row: dict, grid: FieldGrid | None = None, pixels_per_metre: 
     for polygon in row.get("drivable_area") or []:
         if len(polygon) >= 3:
             draw.polygon(_to_pixels(polygon, grid, pixels_per_metre), fill=DRIVABLE)
-    for zone in row.get("red_lights") or []:
+    for zone in red_lights_at(row, 0):  # the lights of the current frame
         if len(zone) >= 3:
             draw.polygon(_to_pixels(zone, grid, pixels_per_metre), fill=RED_LIGHT_ZONE)
     agents = row.get("agents") or {}

@@ -16,8 +16,13 @@ how well the 80 x 64 non-drivable mask can be read from it, beside the scene-bli
    from the tokens' mean). Risk tokens that all look at the image alike hand the decoder
    the same summary at every cell.
 3. **The decoder alone**: the field decoder trained on the frozen risk states (the
-   backbone as it is), and on an oracle input that hands each risk token its own 8 x 8 m
-   block of the true mask (the decoder's and the losses' capacity).
+   backbone as it is), read as the paper's decoder reads them and with the two options of
+   ``RiskFieldDecoder`` (states standardised per token and feature, a projection of each
+   cell's own); on one constant input for every scene (the level a decoder reaches under
+   these losses without the scene, below the mean mask's because the losses mark a cell
+   rather than rank it); and on an oracle input that hands each risk token its own 8 x 8 m
+   block of the true mask (the decoder's and the losses' capacity). Beside them, a linear
+   read-out of a single risk token's state: how much of the whole scene each state holds.
 4. **Overfit**: the whole planner trained on a few scenes (``--overfit-scenes``), scored
    on those scenes.
 
@@ -36,7 +41,7 @@ when missing).
 planner, ``LEVERS``) for ``--lever-steps`` on the train scenes and scores its field and the
 shuffled-image ADE ratio on the held-out ones, the preset first as the baseline::
 
-    python benchmarks/bench_image_path.py --levers preset,init,positions,head64,risk20,tokens128,risk_code
+    python benchmarks/bench_image_path.py --levers preset,init,positions,head64,risk20,tokens128,risk_code,decoder_reading
 """
 
 from __future__ import annotations
@@ -246,11 +251,19 @@ def attention_summary(weights: torch.Tensor, risk: torch.Tensor, image: torch.Te
 
 # ---------------------------------------------------------------------------- decoder fits
 def train_decoder(
-    planner, inputs: torch.Tensor, rows: list[dict], train: int, steps: int, seed: int
+    planner,
+    inputs: torch.Tensor,
+    rows: list[dict],
+    train: int,
+    steps: int,
+    seed: int,
+    standardize_tokens: bool = False,
+    cell_projection: bool = False,
 ) -> np.ndarray:
-    """Fit a fresh copy of the planner's field decoder to the first ``train`` rows of ``inputs``
+    """Fit a fresh field decoder of the planner's shape to the first ``train`` rows of ``inputs``
     (risk states ``(N, Nr, d)`` or a BEV map ``(N, d, h, w)``) with the planner's non-drivable and
-    sparsity and agent constraints; return the held-out rows' fields ``(N - train, T, H * W)``."""
+    sparsity constraints; return the held-out rows' fields ``(N - train, T, H * W)``.
+    ``standardize_tokens`` and ``cell_projection`` choose the decoder's reading of risk states."""
     from read_vla.model.field_decoder import RiskFieldDecoder
 
     config = planner.config
@@ -264,6 +277,8 @@ def train_decoder(
         tuple(config.risk_grid),
         config.sigma_min,
         config.sigma_max,
+        standardize_tokens=standardize_tokens,
+        cell_projection=cell_projection,
     )
     optimizer = torch.optim.AdamW(decoder.parameters(), lr=5e-3)
     weights = FieldLossWeights(
@@ -289,6 +304,7 @@ def train_decoder(
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
+    decoder.eval()
     with torch.no_grad():
         values = torch.cat([decoder(inputs[b : b + 32]).sample_grid() for b in range(train, B, 32)])
     return values.flatten(2).numpy()  # (N_test, T, H * W)
@@ -389,6 +405,13 @@ LEVERS = {  # name -> (what it changes, tiny-base shape, planner config, image b
         {},
         None,
         "risk_code+positions",
+    ),
+    "decoder_reading": (
+        "the decoder reads H_r standardised per token and feature, each cell by its own projection",
+        {},
+        {"decoder_standardize_tokens": True, "decoder_cell_projection": True},
+        None,
+        None,
     ),
     "positions": (
         "the vision tower's position table 25x larger, on the scale of the patch features",
@@ -577,10 +600,15 @@ def main() -> None:
     for name, x in read["states"].items():
         read_out(f"linear read-out of the {name}", x)
 
-    def decoded(stage: str, inputs: torch.Tensor) -> None:
+    risk_states = torch.tensor(read["states"]["risk states"]).view(
+        len(rows), planner.config.num_risk_tokens, -1
+    )
+    read_out("linear read-out of one risk token's state (token 0)", risk_states[:, 0].numpy())
+
+    def decoded(stage: str, inputs: torch.Tensor, **reading) -> None:
         if not args.decoder_steps:  # --decoder-steps 0: no decoder fits
             return
-        values = train_decoder(planner, inputs, rows, train, args.decoder_steps, args.seed)  # (N, T, H * W)
+        values = train_decoder(planner, inputs, rows, train, args.decoder_steps, args.seed, **reading)
         agent = mask_auroc(values[:, 0], agents[train:], shape, drivable)
         row(
             f"field decoder fitted on {stage} ({args.decoder_steps} steps)",
@@ -588,9 +616,22 @@ def main() -> None:
             agent,
         )
 
+    torch.manual_seed(args.seed)
     decoded(
-        "the frozen risk states",
-        torch.tensor(read["states"]["risk states"]).view(len(rows), planner.config.num_risk_tokens, -1),
+        "one constant input for every scene (the decoder's own scene-blind level under these losses)",
+        torch.randn(1, *risk_states.shape[1:]).expand_as(risk_states).contiguous(),
+    )
+    decoded("the frozen risk states", risk_states)
+    decoded(
+        "the frozen risk states, standardised per token and feature (running statistics)",
+        risk_states,
+        standardize_tokens=True,
+    )
+    decoded(
+        "the frozen risk states, standardised, then a projection of each token's own cell",
+        risk_states,
+        standardize_tokens=True,
+        cell_projection=True,
     )
     if args.camera == "bev":
         # The top-down raster's token grid is a BEV map (image rows far to near, columns left to

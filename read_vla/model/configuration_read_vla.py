@@ -54,6 +54,8 @@ class ReadVLAConfig(PretrainedConfig):
     sigma_max: float = 3.0  # largest Gaussian scale in metres
     decoder_channels: list[int] | tuple[int, ...] = (256, 128, 64, 32)  # widths per resolution, 2x apart
     decoder_initial_weight: float = 0.02  # field weight every cell starts at (a near-empty field)
+    decoder_standardize_tokens: bool = False  # standardise H_r per token and feature (running statistics)
+    decoder_cell_projection: bool = False  # a linear map of each risk token's own cell after the shared one
     # ---- action head
     head_hidden_size: int = 512  # width of the per-query MLP
     head_num_layers: int = 2  # hidden layers of the per-query MLP

@@ -7,6 +7,15 @@ that grid to the field's ``H x W`` cells, predicting ``(w, sigma_x, sigma_y)`` f
 ``T`` slices (Eq. 1-2). The same decoder takes a BEV feature map ``(B, C, h, w)`` directly,
 which is how an end-to-end BEV planner uses it (Sec. 3.3.1).
 
+Reading risk states takes two steps before the convolutions. The scene moves the states of
+a risk token little against what it always holds (its own embedding: at initialisation of
+the tiny preset the scene spread is 7% of a state's norm), and mostly in a direction the
+tokens share. So each token's state is first standardised per feature by running
+statistics over training batches (``TokenStandardizer``), and then projected by weights of
+its own cell (``cell_projection``) after the shared projection: a cell reads its part of the
+scene from a state that holds the whole scene. ``benchmarks/bench_image_path.py`` measures
+both on frozen risk states.
+
 The decoder runs in float32 even under bf16 autocast: the Gaussian scales enter the field as
 ``1 / sigma^2`` and bf16 rounding of them is visible in the field values. Its layers compute in float32 even when
 an engine stores their weights in bf16 (``read_vla.model.precision``).
@@ -47,6 +56,52 @@ class _UpBlock(nn.Module):
         return F.gelu(self.norm(self.conv(x)))
 
 
+class TokenStandardizer(nn.Module):
+    """Standardise each ``(token, feature)`` of ``(B, N, d)`` states by running statistics.
+
+    In training, every call folds the batch's mean and variance into running ones (a
+    cumulative average over the first ``1 / momentum`` calls, then an exponential one with
+    rate ``momentum``) and standardises by them; in evaluation the running statistics are used
+    as they are. The statistics carry no gradient: to the rest of the model this is a fixed
+    affine map per token, like batch normalisation in evaluation mode, whatever the batch size.
+    Before the first training call it is the identity.
+    """
+
+    def __init__(self, num_tokens: int, dim: int, momentum: float = 0.02, eps: float = 1e-5) -> None:
+        super().__init__()
+        if not 0 < momentum <= 1:
+            raise ValueError(f"momentum must lie in (0, 1], got {momentum}")
+        self.momentum = float(momentum)
+        self.eps = float(eps)
+        self.register_buffer("running_mean", torch.zeros(num_tokens, dim))
+        self.register_buffer("running_var", torch.ones(num_tokens, dim))
+        self.register_buffer("num_batches_tracked", torch.zeros((), dtype=torch.long))
+
+    @torch.no_grad()
+    def reset_parameters(self) -> None:
+        self.running_mean.zero_()
+        self.running_var.fill_(1.0)
+        self.num_batches_tracked.zero_()
+
+    @torch.no_grad()
+    def _track(self, x: torch.Tensor) -> None:
+        mean = x.mean(dim=0)
+        var = x.var(dim=0, unbiased=False)
+        rate = max(1.0 / (int(self.num_batches_tracked) + 1), self.momentum)
+        shift = mean - self.running_mean
+        # The variance of the mixture of the old statistics and the batch's, weighted 1 - rate : rate.
+        self.running_var.mul_(1.0 - rate).add_(rate * var + rate * (1.0 - rate) * shift.square())
+        self.running_mean.add_(rate * shift)
+        self.num_batches_tracked.add_(1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, N, d) -> (B, N, d)
+        if self.training:
+            self._track(x.detach())
+        if int(self.num_batches_tracked) == 0:
+            return x
+        return (x.float() - self.running_mean.float()) * torch.rsqrt(self.running_var.float() + self.eps)
+
+
 class RiskFieldDecoder(nn.Module):
     """Decode risk states or a BEV map into a ``GaussianRiskField`` (Eq. 1-2).
 
@@ -59,6 +114,10 @@ class RiskFieldDecoder(nn.Module):
         sigma_min, sigma_max: range the predicted scales are mapped into (metres).
         initial_weight: the field weight every cell predicts at initialisation; a small value
             starts from a near-empty field, which the sparsity prior (Eq. 5) favours anyway.
+        standardize_tokens: standardise risk states per token and feature by running
+            statistics before the shared projection (``TokenStandardizer``).
+        cell_projection: after the shared projection, a ``C0 x C0`` linear map and a bias of
+            each token's own cell (identity and zero at initialisation).
     """
 
     def __init__(
@@ -70,6 +129,8 @@ class RiskFieldDecoder(nn.Module):
         sigma_min: float = 0.25,
         sigma_max: float = 3.0,
         initial_weight: float = 0.02,
+        standardize_tokens: bool = False,
+        cell_projection: bool = False,
     ) -> None:
         super().__init__()
         if not 0 < sigma_min <= sigma_max:
@@ -87,6 +148,14 @@ class RiskFieldDecoder(nn.Module):
         self.initial_weight = float(initial_weight)
         self.input_norm = Float32LayerNorm(input_dim)
         self.input_proj = Float32Linear(input_dim, channels[0])
+        num_tokens = self.token_grid[0] * self.token_grid[1]
+        self.standardizer = TokenStandardizer(num_tokens, input_dim) if standardize_tokens else None
+        if cell_projection:
+            self.cell_weight = nn.Parameter(torch.empty(num_tokens, channels[0], channels[0]))
+            self.cell_bias = nn.Parameter(torch.empty(num_tokens, channels[0]))
+        else:
+            self.register_parameter("cell_weight", None)
+            self.register_parameter("cell_bias", None)
         self.blocks = nn.ModuleList(_UpBlock(a, b) for a, b in zip(channels[:-1], channels[1:]))
         # One output per slice and parameter: (weight, sigma_x, sigma_y) x T.
         self.output = Float32Conv2d(channels[-1], 3 * grid.num_slices, kernel_size=1)
@@ -97,6 +166,11 @@ class RiskFieldDecoder(nn.Module):
         """Default init, with the output layer set so every cell starts at ``initial_weight``."""
         self.input_norm.reset_parameters()
         self.input_proj.reset_parameters()
+        if self.standardizer is not None:
+            self.standardizer.reset_parameters()
+        if self.cell_weight is not None:
+            self.cell_weight.copy_(torch.eye(self.cell_weight.shape[-1]).expand_as(self.cell_weight))
+            self.cell_bias.zero_()
         for block in self.blocks:
             block.conv.reset_parameters()
             block.norm.reset_parameters()
@@ -148,7 +222,11 @@ class RiskFieldDecoder(nn.Module):
                     f"risk states must have shape (B, {h * w}, {self.input_dim}) for a {h} x {w} token grid, "
                     f"got {tuple(features.shape)}"
                 )
+            if self.standardizer is not None:
+                features = self.standardizer(features)
             x = self.input_proj(self.input_norm(features))  # (B, Nr, C0)
+            if self.cell_weight is not None:  # each cell's own map: float32, as the layers
+                x = torch.einsum("bnc,ncd->bnd", x, self.cell_weight.float()) + self.cell_bias.float()
             return x.transpose(1, 2).reshape(B, -1, h, w)
         if features.dim() == 4:
             if features.shape[1] != self.input_dim:

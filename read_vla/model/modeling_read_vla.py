@@ -103,6 +103,8 @@ class ReadVLAForPlanning(PreTrainedModel):
                 config.sigma_min,
                 config.sigma_max,
                 config.decoder_initial_weight,
+                config.decoder_standardize_tokens,
+                config.decoder_cell_projection,
             )
             self.trajectory_head = TrajectoryHead(
                 d,

@@ -147,3 +147,25 @@ def test_incomplete_or_foreign_checkpoints_fail_with_the_path(tiny_base, tmp_pat
         foreign.mkdir()
         (foreign / "config.json").write_text(json.dumps({"model_type": "bert"}))
         ReadVLAForPlanning.from_base(foreign, small_config())
+
+
+def test_the_decoders_running_statistics_and_cell_maps_survive_a_round_trip(tiny_base, tmp_path):
+    config = small_config(
+        llm_training="frozen", decoder_standardize_tokens=True, decoder_cell_projection=True
+    )
+    model = ReadVLAForPlanning.from_base(tiny_base, config)
+    batch = make_batch(model.processor, model.config, batch_size=2, targets=False)
+    with torch.no_grad():
+        model.train()(**batch)  # one training batch: the running statistics leave the identity
+    _trained_like(model)
+    standardizer = model.field_decoder.standardizer
+    assert int(standardizer.num_batches_tracked) == 1
+    expected = _outputs(model, batch)
+
+    model.save_pretrained(tmp_path / "planner")
+    loaded = ReadVLAForPlanning.from_pretrained(tmp_path / "planner")
+    assert torch.equal(loaded.field_decoder.standardizer.running_var, standardizer.running_var)
+    assert torch.equal(loaded.field_decoder.cell_weight, model.field_decoder.cell_weight)
+    actual = _outputs(loaded, batch)
+    for name in OUTPUT_FIELDS:
+        assert torch.equal(getattr(actual, name), getattr(expected, name)), name

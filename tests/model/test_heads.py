@@ -9,6 +9,7 @@ import torch
 
 from read_vla.field import FieldGrid
 from read_vla.model import RiskFieldDecoder, TrajectoryHead, match_proposals, planning_losses, wrap_angle
+from read_vla.model.field_decoder import TokenStandardizer
 from read_vla.statistics import check_statistics, default_statistics
 
 GRID = FieldGrid(x_max=20.0, y_min=-8.0, y_max=8.0)  # 20 x 16 cells, 8 slices
@@ -191,3 +192,61 @@ def test_decoder_output_channels_are_weight_then_sigma_x_then_sigma_y_per_slice(
         torch.testing.assert_close(field.weight[:, t], torch.full((2, 20, 16), float(expected[0, t])))
         torch.testing.assert_close(field.sigma_x[:, t], torch.full((2, 20, 16), float(spread[1, t])))
         torch.testing.assert_close(field.sigma_y[:, t], torch.full((2, 20, 16), float(spread[2, t])))
+
+
+def test_token_standardizer_is_the_identity_until_it_has_seen_a_training_batch():
+    standardizer = TokenStandardizer(3, 2)
+    x = torch.randn(4, 3, 2)
+    torch.testing.assert_close(standardizer.eval()(x), x)
+
+
+def test_token_standardizer_gives_each_token_and_feature_mean_0_and_variance_1_on_what_it_saw():
+    standardizer = TokenStandardizer(3, 2, momentum=0.1)
+    batches = [5.0 + 3.0 * torch.randn(8, 3, 2) for _ in range(4)]  # 4 calls: a cumulative average
+    standardizer.train()
+    for batch in batches:
+        standardizer(batch)
+    seen = torch.cat(batches)
+    torch.testing.assert_close(standardizer.running_mean, seen.mean(0))
+    torch.testing.assert_close(standardizer.running_var, seen.var(0, unbiased=False))
+    out = standardizer.eval()(seen)
+    torch.testing.assert_close(out.mean(0), torch.zeros(3, 2), atol=1e-5, rtol=0)
+    torch.testing.assert_close(out.var(0, unbiased=False), torch.ones(3, 2), atol=1e-4, rtol=0)
+
+
+def test_token_standardizer_follows_an_exponential_average_after_1_over_momentum_calls():
+    standardizer = TokenStandardizer(1, 1, momentum=0.5).train()
+    for value in (1.0, 3.0, 7.0):  # rates 1, 1/2, then the momentum 1/2
+        standardizer(torch.full((2, 1, 1), value))
+    assert float(standardizer.running_mean) == pytest.approx(0.5 * (0.5 * (1.0 + 3.0)) + 0.5 * 7.0)
+
+
+def test_token_standardizer_passes_gradients_as_a_fixed_affine_map():
+    standardizer = TokenStandardizer(2, 3)
+    standardizer.train()(4.0 * torch.randn(16, 2, 3))
+    x = torch.randn(5, 2, 3, requires_grad=True)
+    standardizer.eval()(x).sum().backward()
+    expected = torch.rsqrt(standardizer.running_var + standardizer.eps).expand(5, 2, 3)
+    torch.testing.assert_close(x.grad, expected)
+
+
+def test_the_cell_projection_starts_as_the_identity_and_then_gives_each_cell_its_own_map():
+    states = torch.randn(2, 20, 12)
+    plain, celled = _decoder(), _decoder(cell_projection=True)
+    torch.testing.assert_close(celled(states).weight, plain(states).weight)
+    with torch.no_grad():
+        celled.cell_weight[13].mul_(-1.0)  # token 13 of a 5 x 4 grid: row 3, column 1
+    changed = (celled._coarse_map(states) - plain._coarse_map(states)).abs().sum(dim=1)  # (2, 5, 4)
+    assert (changed[:, 3, 1] > 0).all() and changed.flatten(1).count_nonzero(dim=1).tolist() == [1, 1]
+
+
+def test_a_decoder_with_standardised_tokens_reads_states_that_differ_by_little_at_full_scale():
+    # Two scenes whose states differ by 1% of their norm reach the decoder 2 standard deviations apart.
+    decoder = _decoder(standardize_tokens=True)
+    common = 10.0 * torch.randn(1, 20, 12)
+    scenes = common + 0.1 * torch.tensor([-1.0, 1.0]).view(2, 1, 1) * torch.ones(1, 20, 12)
+    decoder.train()(scenes)
+    standardized = decoder.standardizer.eval()(scenes)
+    torch.testing.assert_close(
+        standardized[1] - standardized[0], torch.full((20, 12), 2.0), atol=1e-3, rtol=0
+    )

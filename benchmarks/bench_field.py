@@ -38,6 +38,7 @@ from read_vla.field import (
     GaussianRiskField,
     dense_field,
     field_loss,
+    fused,
     truncation_radius,
 )
 from read_vla.field.gaussian import _FLOOR, _MAX_EXPONENT, _TINY_WEIGHT
@@ -336,9 +337,12 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--points", type=int, default=64)
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1, as in CI)")
+    parser.add_argument("--no-compile", action="store_true", help="leave out the compiled sampler")
     parser.add_argument("--dense-grid", action="store_true", help="also time dense_field over the batch")
     args = parser.parse_args()
 
+    torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     grid = FieldGrid()
     B, T, H, W = args.batch, grid.num_slices, grid.height, grid.width
@@ -354,8 +358,51 @@ def main() -> None:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; batch {B}, grid {T}x{H}x{W}")
     print(
         f"cut-off radii {field.radius_x} rows x {field.radius_y} columns (baseline: {baseline.radius} rows, "
-        f"exact along y); query window {2 * field.query_radius + 1}^2 cells\n"
+        f"exact along y); query window {2 * field.query_radius + 1}^2 cells"
     )
+
+    # ---- the samplers: compiled window sums (fused.py), block products, the c10f5dd baseline
+    params = [t.clone().requires_grad_() for t in (weight, sigma_x, sigma_y)]
+    compiled = False
+    if not args.no_compile:
+        fused.compiled_sampling(True)
+        start = time.perf_counter()  # the first call compiles every stage for this radius
+        GaussianRiskField(grid, *params).sample_grid().sum().backward()
+        first_s = time.perf_counter() - start
+        compiled = fused.compiled_sampling()
+        state = "compiled" if compiled else f"compiling FAILED ({fused._state['failed'][:120]})"
+        print(
+            f"compiled sampler: {state}; first forward+backward {first_s:.1f} s (compiles; inductor cache reused)"
+        )
+    fused.compiled_sampling(False)
+
+    def on(kind, use_compiled: bool, fn):
+        """``fn(kind)`` with the compiled sampler on or off."""
+
+        def run():
+            fused.compiled_sampling(use_compiled)
+            try:
+                return fn(kind)
+            finally:
+                fused.compiled_sampling(False)
+
+        return run
+
+    def variants(fn) -> dict:
+        out = {"new": on(GaussianRiskField, True, fn)} if compiled else {}
+        out["block"] = on(GaussianRiskField, False, fn)
+        out["baseline"] = on(BaselineField, False, fn)
+        return out
+
+    def line(title: str, times: dict[str, float], target: float | None = None) -> str:
+        new = times.get("new", times["block"])
+        parts = [f"{title}: {new * 1e3:.1f} ms" + ("" if "new" in times else " (block products)")]
+        if "new" in times:
+            parts.append(f"block products {times['block'] * 1e3:.1f} ms ({times['block'] / new:.2f}x)")
+        parts.append(f"baseline {times['baseline'] * 1e3:.1f} ms ({times['baseline'] / new:.2f}x faster)")
+        if target is not None:
+            parts.append(f"target {target * 1e3:.0f} ms: {new / target:.2f}x of it")
+        return " | ".join(parts)
 
     # ---- field + all five constraints, forward and backward
     non_drivable = torch.zeros(B, H, W, dtype=torch.bool)
@@ -369,45 +416,32 @@ def main() -> None:
     trajectory[..., 1] = 0.2 * times**2
     velocity = torch.tensor([[8.0, 0.0]]).repeat(B, 1)
     targets = FieldTargets(trajectory, velocity, torch.full((T,), 2.0), non_drivable, occupancy)
-    params = [t.clone().requires_grad_() for t in (weight, sigma_x, sigma_y)]
 
-    def step(kind):
-        def run():
-            total, _ = field_loss(kind(grid, *params), targets, FieldLossWeights())
-            total.backward()
+    def loss_step(kind):
+        total, _ = field_loss(kind(grid, *params), targets, FieldLossWeights())
+        total.backward()
 
-        return run
-
-    steps = interleaved({"new": step(GaussianRiskField), "baseline": step(BaselineField)}, args.repeats)
-    memory = {
-        name: peak_mb(step(kind)) for name, kind in (("new", GaussianRiskField), ("baseline", BaselineField))
-    }
+    steps = interleaved(variants(loss_step), args.repeats)
+    memory = {name: peak_mb(fn) for name, fn in variants(loss_step).items()}
     print(
-        f"field + five losses, forward+backward, batch {B}: {steps['new'] * 1e3:.1f} ms, peak {memory['new']:.1f} MB "
-        f"| baseline {steps['baseline'] * 1e3:.1f} ms, peak {memory['baseline']:.1f} MB "
-        f"| {steps['baseline'] / steps['new']:.2f}x faster; target {TARGET_STEP_S * 1e3:.0f} ms: "
-        f"{steps['new'] / TARGET_STEP_S:.2f}x of it"
+        "\n"
+        + line(f"field + five losses, forward+backward, batch {B}", steps, TARGET_STEP_S)
+        + " | peak MB "
+        + ", ".join(f"{name} {mb:.1f}" for name, mb in memory.items())
     )
 
     def grid_step(kind):
-        def run():
-            kind(grid, *params).sample_grid().sum().backward()
+        kind(grid, *params).sample_grid().sum().backward()
 
-        return run
+    print(line(f"sample_grid forward+backward, batch {B}", interleaved(variants(grid_step), args.repeats)))
 
-    both = interleaved(
-        {"new": grid_step(GaussianRiskField), "baseline": grid_step(BaselineField)}, args.repeats
-    )
-    print(
-        f"sample_grid forward+backward, batch {B}: {both['new'] * 1e3:.1f} ms | baseline "
-        f"{both['baseline'] * 1e3:.1f} ms | {both['baseline'] / both['new']:.2f}x faster"
-    )
+    def grid_forward(kind):
+        with torch.no_grad():
+            kind(grid, weight, sigma_x, sigma_y).sample_grid()
+
+    print(line(f"sample_grid forward, batch {B}", interleaved(variants(grid_forward), args.repeats)))
+
     with torch.no_grad():
-        grid_times = interleaved({"new": field.sample_grid, "baseline": baseline.sample_grid}, args.repeats)
-        print(
-            f"sample_grid forward, batch {B}: {grid_times['new'] * 1e3:.1f} ms | baseline "
-            f"{grid_times['baseline'] * 1e3:.1f} ms | {grid_times['baseline'] / grid_times['new']:.2f}x faster"
-        )
         queries = interleaved(
             {
                 "new": lambda: field.query(points, index),
@@ -426,20 +460,24 @@ def main() -> None:
         )
 
         exact = dense_field(grid, weight[:1], sigma_x[:1], sigma_y[:1])
-        error = float((field.sample_grid()[:1].double() - exact).abs().max() / exact.max())
-        verdict = "within" if error <= field.tolerance else "OUTSIDE"
-        print(
-            f"\nmax |sample_grid - dense_field| / max field on sample 0: {error:.2e}, {verdict} the stated "
-            f"bound {field.tolerance:g} (E_grid(rx) + E_grid(ry))"
-        )
+        print()
+        for name, use in (("compiled", True), ("block products", False)):
+            if use and not compiled:
+                continue
+            fused.compiled_sampling(use)
+            values = GaussianRiskField(grid, weight[:1], sigma_x[:1], sigma_y[:1]).sample_grid()
+            fused.compiled_sampling(False)
+            error = float((values.double() - exact).abs().max() / exact.max())
+            verdict = "within" if error <= field.tolerance else "OUTSIDE"
+            print(
+                f"max |sample_grid - dense_field| / max field on sample 0, {name}: {error:.2e}, {verdict} "
+                f"the stated bound {field.tolerance:g} (E_grid(rx) + E_grid(ry))"
+            )
         if args.dense_grid:
             start = time.perf_counter()
             dense_field(grid, weight, sigma_x, sigma_y, dtype=torch.float32)
             dense_s = time.perf_counter() - start
-            print(
-                f"dense_field (float32) over the batch: {dense_s:.1f} s, {dense_s / grid_times['new']:.0f}x "
-                "sample_grid"
-            )
+            print(f"dense_field (float32) over the batch: {dense_s:.1f} s")
 
 
 if __name__ == "__main__":

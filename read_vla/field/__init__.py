@@ -4,6 +4,7 @@ Pure tensor math: nothing here holds ``nn.Module`` state or parses configuration
 nothing here imports the rest of the project.
 """
 
+from .fused import compiled_sampling
 from .gaussian import GaussianRiskField, dense_field, truncation_radius
 from .grid import FieldGrid
 from .losses import (
@@ -36,6 +37,7 @@ __all__ = [
     "FieldTargets",
     "GaussianRiskField",
     "agent_loss",
+    "compiled_sampling",
     "dense_target_loss",
     "constant_velocity_rollout",
     "dense_field",

@@ -46,6 +46,10 @@ multiply-adds in BLAS (``(2r + 1) W`` per source before, with exact y-profiles).
 pass is analytic: two products of the same size give the gradients of both bands. Slices are
 processed in chunks of a few MB on CPU, and the backward pass recomputes each chunk's
 profiles instead of keeping them, so memory stays at one chunk's buffers for any batch.
+
+With ``compiled_sampling(True)`` (``fused.py``), grid sampling on CPU instead sums each window
+directly, compiled by ``torch.compile``: the same cut-off and the same bound, 2.3 times fewer
+multiply-adds and no matrix products. It is off by default and falls back here when compiling fails.
 """
 
 from __future__ import annotations
@@ -55,6 +59,7 @@ from functools import lru_cache
 
 import torch
 
+from . import fused
 from .grid import FieldGrid
 
 _SQRT_2PI = math.sqrt(2.0 * math.pi)
@@ -131,11 +136,12 @@ def _clamp_straight_through(tensor: torch.Tensor, low: float, high: float) -> to
 # denormal reaches the matrix products and the derivative of a dropped term is 0 with it.
 # Each dropped term is below exp(-30) of its source's peak: H * W * exp(-30) < 1e-9 of the
 # maximum in all, which the bound in the module docstring absorbs.
-_MAX_EXPONENT = 30.0
-_FLOOR = math.exp(-_MAX_EXPONENT)
+# (One owner: fused.py's compiled sampler uses the same cut, floor and tiny weight.)
+_MAX_EXPONENT = fused.MAX_EXPONENT
+_FLOOR = fused.FLOOR
 # Query windows cap their exponents at 30 instead (their terms are not fed to BLAS).
 # Weights below this are treated as exactly 0 (their products would be denormal).
-_TINY_WEIGHT = 1e-20
+_TINY_WEIGHT = fused.TINY_WEIGHT
 # Sources per block of the grid's matrix products, (rows Ib, columns Jb). A block's product
 # is (Ib + 2 rx) x (Ib Jb) times (Ib Jb) x (Jb + 2 ry): 8 x 8 blocks contract over 64 sources,
 # enough for BLAS to run near its speed, and compute (8 + 2r)^2 target cells per source
@@ -597,7 +603,8 @@ class GaussianRiskField:
         Args:
             chunk_slices: how many ``(b, t)`` slices to evaluate at once; the default keeps
                 one chunk's profiles and block matrices near ``_CHUNK_BYTES`` for the device
-                (a few MB on CPU, which measured fastest there).
+                (a few MB on CPU, which measured fastest there). The compiled sampler
+                (``compiled_sampling``, CPU) always takes ``fused.CHUNK_SLICES``.
 
         Returns:
             ``(B, T, H, W)`` in the compute dtype (float32 unless the parameters are float64).
@@ -612,6 +619,10 @@ class GaussianRiskField:
         if not isinstance(chunk_slices, int) or chunk_slices < 1:
             raise ValueError(f"chunk_slices must be a positive integer, got {chunk_slices!r}")
         radii = (self.radius_x, self.radius_y)
+        if fused.use_fused(w.device):
+            out = fused.FusedSampleGrid.apply(w, sx, sy, radii, self.grid.resolution)
+            if fused.compiled_sampling():  # else compiling failed: this once ran eagerly
+                return out.reshape(B, T, H, W)
         out = _SampleGrid.apply(w, sx, sy, radii, self.grid.resolution, chunk_slices)
         return out.reshape(B, T, H, W)
 

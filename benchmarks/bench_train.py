@@ -19,7 +19,10 @@
    Target: at the 2B shape the field adds at most 5% to a training step.
 
 Times are medians over ``--repeats`` rounds after one warm-up round; each round runs every
-variant once, so all of them see the same machine load.
+variant once, so all of them see the same machine load. The variants with a field use the
+field's compiled grid sampler (``read_vla.field.compiled_sampling``; compiled before the
+timings) and repeat as ``(block)`` rows with the block-product sampler; ``--no-compile``
+times the block products only.
 """
 
 from __future__ import annotations
@@ -130,8 +133,26 @@ def step_field_only(model, batch, risk_states: torch.Tensor) -> None:
     total.backward()
 
 
-def field_costs(model, batch, repeats: int) -> dict[str, float]:
-    """Median fwd+bwd seconds of each variant, measured in interleaved rounds (same load for all)."""
+def sampler(compiled: bool, function):
+    """``function`` with the field's compiled grid sampler (``read_vla.field.compiled_sampling``) on or off."""
+    from read_vla.field import compiled_sampling
+
+    def run():
+        compiled_sampling(compiled)
+        try:
+            return function()
+        finally:
+            compiled_sampling(False)
+
+    return run
+
+
+def field_costs(model, batch, repeats: int, compiled: bool = False) -> dict[str, float]:
+    """Median fwd+bwd seconds of each variant, measured in interleaved rounds (same load for all).
+
+    With ``compiled``, the variants with a field run with the compiled grid sampler, and
+    ``... (block)`` rows repeat them with the block-product sampler.
+    """
     with torch.no_grad():
         risk_states = model(**{k: v for k, v in batch.items() if k != "trajectory"}).risk_hidden_states
     beta = model.config.beta_field
@@ -144,11 +165,14 @@ def field_costs(model, batch, repeats: int) -> dict[str, float]:
             model.config.beta_field = beta
 
     variants = {
-        "field on": lambda: step_full(model, batch),
-        "beta = 0": with_beta_zero,
+        "field on": sampler(compiled, lambda: step_full(model, batch)),
+        "beta = 0": sampler(compiled, with_beta_zero),
         "no field": lambda: step_without_field(model, batch),
-        "field part": lambda: step_field_only(model, batch, risk_states),
+        "field part": sampler(compiled, lambda: step_field_only(model, batch, risk_states)),
     }
+    if compiled:
+        variants["field on (block)"] = lambda: step_full(model, batch)
+        variants["field part (block)"] = lambda: step_field_only(model, batch, risk_states)
     times: dict[str, list[float]] = {name: [] for name in variants}
     for round_index in range(repeats + 1):  # round 0 warms up
         for name, function in variants.items():
@@ -163,9 +187,14 @@ def print_costs(title: str, times: dict[str, float]) -> float:
     """Print the table; returns the field's share of a step, ``field part / no field``."""
     floor = times["no field"]
     print(f"\n{title}")
-    print(f"  {'variant':<10} {'fwd+bwd s':>10} {'vs no field':>12}")
+    print(f"  {'variant':<18} {'fwd+bwd s':>10} {'vs no field':>12}")
     for name, seconds in times.items():
-        print(f"  {name:<10} {seconds:>10.4f} {seconds / floor:>11.3f}x")
+        print(f"  {name:<18} {seconds:>10.4f} {seconds / floor:>11.3f}x")
+    if "field on (block)" in times:
+        print(
+            f"  READ / no_field step ratio: {times['field on'] / floor:.2f}x with the compiled sampler, "
+            f"{times['field on (block)'] / floor:.2f}x with the block products"
+        )
     overhead = times["field part"] / floor
     print(
         f"  the field adds {100 * overhead:.1f}% to a training step (field part alone / no field); "
@@ -225,6 +254,9 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats-2b", type=int, default=3, help="timed rounds per variant at the 2B shape")
     parser.add_argument("--batch-2b", type=int, default=1, help="scenes per batch at the 2B shape")
     parser.add_argument("--skip-2b", action="store_true", help="skip the 2B-shape measurement")
+    parser.add_argument(
+        "--no-compile", action="store_true", help="time the block-product sampler only (no compiled sampler)"
+    )
     args = parser.parse_args(argv)
 
     from read_vla.testing import make_tiny_base
@@ -254,20 +286,33 @@ def main(argv=None) -> int:
             torch.nn.utils.clip_grad_norm_(model.parameters(), config.optim.max_grad_norm)
             optimizer.step()
 
-        optimizer_step()
-        start = time.perf_counter()
-        for _ in range(args.steps):
-            optimizer_step()
-        step_s = (time.perf_counter() - start) / args.steps
+        compiled = not args.no_compile
+        if compiled:  # compile the field's sampler outside the timings (first call)
+            start = time.perf_counter()
+            sampler(True, optimizer_step)()
+            print(f"compiled grid sampler: first step {time.perf_counter() - start:.1f} s (compiling)")
+
+        def steps_time(use_compiled: bool) -> float:
+            sampler(use_compiled, optimizer_step)()
+            start = time.perf_counter()
+            for _ in range(args.steps):
+                sampler(use_compiled, optimizer_step)()
+            return (time.perf_counter() - start) / args.steps
+
+        step_s = steps_time(compiled)
         collate_s = median_time(lambda: collator(rows[:batch_size]), args.repeats)
         print(f"\ntiny preset ({config.preset}): one optimizer step at batch {batch_size}")
         print(f"  training   {step_s:8.4f} s/step  {batch_size / step_s:8.1f} samples/s")
+        if compiled:
+            block_s = steps_time(False)
+            print(f"  training   {block_s:8.4f} s/step with the block-product sampler ({block_s / step_s:.2f}x)")
         print(f"  collating  {collate_s:8.4f} s/batch {batch_size / collate_s:8.1f} samples/s (one process)")
         print(f"  ratio      collating / training = {(batch_size / collate_s) / (batch_size / step_s):.2f}x")
 
         # ---- 2a. field cost on the tiny model
         print_costs(
-            f"tiny model, field on vs off, batch {batch_size}", field_costs(model, batch, args.repeats)
+            f"tiny model, field on vs off, batch {batch_size}",
+            field_costs(model, batch, args.repeats, compiled),
         )
 
         # ---- 2b. field cost at the real 2B shape
@@ -289,7 +334,7 @@ def main(argv=None) -> int:
             length = big_batch["input_ids"].shape[1]
             overhead = print_costs(
                 f"Qwen3-VL-2B shape (fp32, LoRA r=16), batch {args.batch_2b}, {length} tokens",
-                field_costs(big, big_batch, args.repeats_2b),
+                field_costs(big, big_batch, args.repeats_2b, compiled),
             )
             verdict = "meets" if overhead <= 0.05 else "misses"
             print(f"  target: at most +5% at the 2B shape -> {verdict} it")

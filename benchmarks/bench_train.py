@@ -305,7 +305,9 @@ def main(argv=None) -> int:
         print(f"  training   {step_s:8.4f} s/step  {batch_size / step_s:8.1f} samples/s")
         if compiled:
             block_s = steps_time(False)
-            print(f"  training   {block_s:8.4f} s/step with the block-product sampler ({block_s / step_s:.2f}x)")
+            print(
+                f"  training   {block_s:8.4f} s/step with the block-product sampler ({block_s / step_s:.2f}x)"
+            )
         print(f"  collating  {collate_s:8.4f} s/batch {batch_size / collate_s:8.1f} samples/s (one process)")
         print(f"  ratio      collating / training = {(batch_size / collate_s) / (batch_size / step_s):.2f}x")
 

@@ -471,7 +471,9 @@ class _Query(torch.autograd.Function):
         need_params = any(ctx.needs_input_grad[2:5])
         N = slice_index.shape[1]
         g_points = torch.zeros_like(points) if need_points else None
-        g_table = torch.zeros_like(table) if need_params else None  # d/d (scale, ax, ay)
+        # d/d (w, sx, sy) on the ringed slices of the table: the chain rule runs on the window
+        # cells (a fraction of the grid for a loss's few points), the ring is cropped at the end.
+        g_params = torch.zeros_like(table) if need_params else None
         for s in range(0, N, ctx.chunk):
             part = slice(s, s + ctx.chunk)
             scale, ax, ay, dx, dy, e, live, flat = _query_window(
@@ -490,19 +492,20 @@ class _Query(torch.autograd.Function):
                 g_points[:, part, 1] -= 2.0 * (we * ay * dy).sum(dim=(-2, -1))
             if need_params:
                 # d/d scale = e on every grid cell, also where w is 0 (Eq. (2) is linear in w);
-                # what lands on the ring off the grid is dropped below.
-                parts = torch.stack((e * upstream, -we * dx**2, -we * dy**2))
-                g_table.index_add_(1, flat.reshape(-1).long(), parts.reshape(3, -1))
+                # d/d ax = -we dx^2, d/d ay = -we dy^2. With 1 / sx = sqrt(2 ax) and
+                # norm = 1 / (2 pi sx sy) = sqrt(ax ay) / pi from the table (0 on the ring):
+                g_scale = e * upstream
+                root_x, root_y = (2.0 * ax).sqrt(), (2.0 * ay).sqrt()
+                g_w = g_scale * (root_x * root_y / (2.0 * math.pi))
+                g_sx = (we * dx**2 * root_x * root_x - g_scale * scale) * root_x  # d s / d sx = -s / sx
+                g_sy = (we * dy**2 * root_y * root_y - g_scale * scale) * root_y
+                parts = torch.stack((g_w, g_sx, g_sy))
+                g_params.index_add_(1, flat.reshape(-1).long(), parts.reshape(3, -1))
         g_w = g_sx = g_sy = None
         if need_params:
             B, T, H, W = weight.shape
-            ringed = g_table.reshape(3, B, T, H + 2, W + 2)[..., 1 : H + 1, 1 : W + 1]
-            g_scale, g_ax, g_ay = ringed.unbind(0)
-            norm = 1.0 / (2.0 * math.pi * sigma_x * sigma_y)
-            scale = weight * (weight > _TINY_WEIGHT) * norm
-            g_w = g_scale * norm
-            g_sx = -g_scale * scale / sigma_x - g_ax / sigma_x**3
-            g_sy = -g_scale * scale / sigma_y - g_ay / sigma_y**3
+            ringed = g_params.reshape(3, B, T, H + 2, W + 2)[..., 1 : H + 1, 1 : W + 1]
+            g_w, g_sx, g_sy = ringed.unbind(0)
         return g_points, None, g_w, g_sx, g_sy, None, None, None
 
 

@@ -6,8 +6,8 @@ dropped), computed without matrix products: a pass along the columns, then a fol
 rows. Eagerly that is hundreds of small tensor operations; compiled, each stage below is one
 loop nest over a few MB of cache-resident buffers, and the whole pass does
 ``B T H W (rx + 1)(2 ry + 1)`` multiply-adds forward and twice that backward (the block
-products did ``(8 + 2 rx)(8 + 2 ry)`` per source and product, 2.3 times as many, at BLAS's
-small-matrix speed).
+products did ``(8 + 2 rx)(8 + 2 ry)`` per source and product, 3 times as many at ``r = 14``,
+at BLAS's small-matrix speed).
 
 Per slice, with ``s = w / (2 pi sx sy)``, ``ax = 1 / (2 sx^2)``, ``ay = 1 / (2 sy^2)`` of each
 source ``(i, j)`` and its half profiles ``X_u = exp(-ax (u res)^2)``, ``Y_d = exp(-ay (d res)^2)``

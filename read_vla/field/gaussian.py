@@ -48,7 +48,7 @@ processed in chunks of a few MB on CPU, and the backward pass recomputes each ch
 profiles instead of keeping them, so memory stays at one chunk's buffers for any batch.
 
 With ``compiled_sampling(True)`` (``fused.py``), grid sampling on CPU instead sums each window
-directly, compiled by ``torch.compile``: the same cut-off and the same bound, 2.3 times fewer
+directly, compiled by ``torch.compile``: the same cut-off and the same bound, 3 times fewer
 multiply-adds and no matrix products. It is off by default and falls back here when compiling fails.
 """
 

@@ -46,6 +46,10 @@ multiply-adds in BLAS (``(2r + 1) W`` per source before, with exact y-profiles).
 pass is analytic: two products of the same size give the gradients of both bands. Slices are
 processed in chunks of a few MB on CPU, and the backward pass recomputes each chunk's
 profiles instead of keeping them, so memory stays at one chunk's buffers for any batch.
+
+With ``compiled_sampling(True)`` (``fused.py``), grid sampling on CPU instead sums each window
+directly, compiled by ``torch.compile``: the same cut-off and the same bound, 3 times fewer
+multiply-adds and no matrix products. It is off by default and falls back here when compiling fails.
 """
 
 from __future__ import annotations
@@ -55,6 +59,7 @@ from functools import lru_cache
 
 import torch
 
+from . import fused
 from .grid import FieldGrid
 
 _SQRT_2PI = math.sqrt(2.0 * math.pi)
@@ -131,11 +136,12 @@ def _clamp_straight_through(tensor: torch.Tensor, low: float, high: float) -> to
 # denormal reaches the matrix products and the derivative of a dropped term is 0 with it.
 # Each dropped term is below exp(-30) of its source's peak: H * W * exp(-30) < 1e-9 of the
 # maximum in all, which the bound in the module docstring absorbs.
-_MAX_EXPONENT = 30.0
-_FLOOR = math.exp(-_MAX_EXPONENT)
+# (One owner: fused.py's compiled sampler uses the same cut, floor and tiny weight.)
+_MAX_EXPONENT = fused.MAX_EXPONENT
+_FLOOR = fused.FLOOR
 # Query windows cap their exponents at 30 instead (their terms are not fed to BLAS).
 # Weights below this are treated as exactly 0 (their products would be denormal).
-_TINY_WEIGHT = 1e-20
+_TINY_WEIGHT = fused.TINY_WEIGHT
 # Sources per block of the grid's matrix products, (rows Ib, columns Jb). A block's product
 # is (Ib + 2 rx) x (Ib Jb) times (Ib Jb) x (Jb + 2 ry): 8 x 8 blocks contract over 64 sources,
 # enough for BLAS to run near its speed, and compute (8 + 2r)^2 target cells per source
@@ -465,7 +471,9 @@ class _Query(torch.autograd.Function):
         need_params = any(ctx.needs_input_grad[2:5])
         N = slice_index.shape[1]
         g_points = torch.zeros_like(points) if need_points else None
-        g_table = torch.zeros_like(table) if need_params else None  # d/d (scale, ax, ay)
+        # d/d (w, sx, sy) on the ringed slices of the table: the chain rule runs on the window
+        # cells (a fraction of the grid for a loss's few points), the ring is cropped at the end.
+        g_params = torch.zeros_like(table) if need_params else None
         for s in range(0, N, ctx.chunk):
             part = slice(s, s + ctx.chunk)
             scale, ax, ay, dx, dy, e, live, flat = _query_window(
@@ -484,19 +492,20 @@ class _Query(torch.autograd.Function):
                 g_points[:, part, 1] -= 2.0 * (we * ay * dy).sum(dim=(-2, -1))
             if need_params:
                 # d/d scale = e on every grid cell, also where w is 0 (Eq. (2) is linear in w);
-                # what lands on the ring off the grid is dropped below.
-                parts = torch.stack((e * upstream, -we * dx**2, -we * dy**2))
-                g_table.index_add_(1, flat.reshape(-1).long(), parts.reshape(3, -1))
+                # d/d ax = -we dx^2, d/d ay = -we dy^2. With 1 / sx = sqrt(2 ax) and
+                # norm = 1 / (2 pi sx sy) = sqrt(ax ay) / pi from the table (0 on the ring):
+                g_scale = e * upstream
+                root_x, root_y = (2.0 * ax).sqrt(), (2.0 * ay).sqrt()
+                g_w = g_scale * (root_x * root_y / (2.0 * math.pi))
+                g_sx = (we * dx**2 * root_x * root_x - g_scale * scale) * root_x  # d s / d sx = -s / sx
+                g_sy = (we * dy**2 * root_y * root_y - g_scale * scale) * root_y
+                parts = torch.stack((g_w, g_sx, g_sy))
+                g_params.index_add_(1, flat.reshape(-1).long(), parts.reshape(3, -1))
         g_w = g_sx = g_sy = None
         if need_params:
             B, T, H, W = weight.shape
-            ringed = g_table.reshape(3, B, T, H + 2, W + 2)[..., 1 : H + 1, 1 : W + 1]
-            g_scale, g_ax, g_ay = ringed.unbind(0)
-            norm = 1.0 / (2.0 * math.pi * sigma_x * sigma_y)
-            scale = weight * (weight > _TINY_WEIGHT) * norm
-            g_w = g_scale * norm
-            g_sx = -g_scale * scale / sigma_x - g_ax / sigma_x**3
-            g_sy = -g_scale * scale / sigma_y - g_ay / sigma_y**3
+            ringed = g_params.reshape(3, B, T, H + 2, W + 2)[..., 1 : H + 1, 1 : W + 1]
+            g_w, g_sx, g_sy = ringed.unbind(0)
         return g_points, None, g_w, g_sx, g_sy, None, None, None
 
 
@@ -597,7 +606,8 @@ class GaussianRiskField:
         Args:
             chunk_slices: how many ``(b, t)`` slices to evaluate at once; the default keeps
                 one chunk's profiles and block matrices near ``_CHUNK_BYTES`` for the device
-                (a few MB on CPU, which measured fastest there).
+                (a few MB on CPU, which measured fastest there). The compiled sampler
+                (``compiled_sampling``, CPU) always takes ``fused.CHUNK_SLICES``.
 
         Returns:
             ``(B, T, H, W)`` in the compute dtype (float32 unless the parameters are float64).
@@ -612,6 +622,10 @@ class GaussianRiskField:
         if not isinstance(chunk_slices, int) or chunk_slices < 1:
             raise ValueError(f"chunk_slices must be a positive integer, got {chunk_slices!r}")
         radii = (self.radius_x, self.radius_y)
+        if fused.use_fused(w.device):
+            out = fused.FusedSampleGrid.apply(w, sx, sy, radii, self.grid.resolution)
+            if fused.compiled_sampling():  # else compiling failed: this once ran eagerly
+                return out.reshape(B, T, H, W)
         out = _SampleGrid.apply(w, sx, sy, radii, self.grid.resolution, chunk_slices)
         return out.reshape(B, T, H, W)
 

@@ -374,6 +374,7 @@ def shuffled_image_ratio(planner, rows: list[dict]) -> float:
 
 
 # ---------------------------------------------------------------------------- levers
+DECODER_READING = {"decoder_standardize_tokens": True, "decoder_cell_projection": True}
 LEVERS = {  # name -> (what it changes, tiny-base shape, planner config, image budget, init)
     "preset": ("the tiny preset", {}, {}, None, None),
     "init": ("weights drawn at 1 / sqrt(width) instead of Qwen's 0.02", {}, {}, None, "width"),
@@ -410,6 +411,52 @@ LEVERS = {  # name -> (what it changes, tiny-base shape, planner config, image b
         "the decoder reads H_r standardised per token and feature, each cell by its own projection",
         {},
         {"decoder_standardize_tokens": True, "decoder_cell_projection": True},
+        None,
+        None,
+    ),
+    "head_reading": (
+        "that, and the action head reads its query states standardised too",
+        {},
+        {
+            "decoder_standardize_tokens": True,
+            "decoder_cell_projection": True,
+            "head_standardize_states": True,
+        },
+        None,
+        None,
+    ),
+    "frozen": (
+        "the backbone frozen (only the placeholder rows, the decoder and the head train)",
+        {},
+        {"llm_training": "frozen", "train_vision": False},
+        None,
+        None,
+    ),
+    "frozen_decoder_reading": (
+        "the backbone frozen, the decoder reading H_r standardised and by cell",
+        {},
+        {"llm_training": "frozen", "train_vision": False, **DECODER_READING},
+        None,
+        None,
+    ),
+    "frozen_decoder_reading_no_agent": (
+        "that, without the agent constraint",
+        {},
+        {"llm_training": "frozen", "train_vision": False, "field_weight_agent": 0.0, **DECODER_READING},
+        None,
+        None,
+    ),
+    "frozen_decoder_reading_ndr_only": (
+        "that, and without the expert-path and kinematic constraints (non-drivable and sparsity only)",
+        {},
+        {
+            "llm_training": "frozen",
+            "train_vision": False,
+            "field_weight_agent": 0.0,
+            "field_weight_gt": 0.0,
+            "field_weight_res": 0.0,
+            **DECODER_READING,
+        },
         None,
         None,
     ),

@@ -25,6 +25,7 @@ from read_vla.field.targets import constant_velocity_rollout
 from read_vla.statistics import check_statistics, default_statistics
 
 from .precision import Float32LayerNorm, Float32Linear
+from .standardizer import TokenStandardizer
 
 EGO_FEATURES = 4 + len(COMMANDS)  # vx, vy, ax, ay (normalised) + command one-hot
 
@@ -46,6 +47,9 @@ class TrajectoryHead(nn.Module):
         uses_ego_state: join the normalised ego state and command to each query's state.
         predict_residual: predict offsets from the constant-velocity rollout (x, y); headings
             are predicted directly.
+        standardize_states: standardise each query's state per feature by running statistics
+            over training batches before the MLP (``TokenStandardizer``); needs ``num_queries``.
+        num_queries: ``M``, the number of query states (only with ``standardize_states``).
     """
 
     def __init__(
@@ -57,8 +61,12 @@ class TrajectoryHead(nn.Module):
         num_layers: int = 2,
         uses_ego_state: bool = True,
         predict_residual: bool = True,
+        standardize_states: bool = False,
+        num_queries: int | None = None,
     ) -> None:
         super().__init__()
+        if standardize_states and not num_queries:
+            raise ValueError("standardize_states needs num_queries, the number of query states")
         if len(pose_times) != num_poses:
             raise ValueError(f"pose_times must hold num_poses={num_poses} times, got {len(pose_times)}")
         if num_layers < 1:
@@ -67,6 +75,7 @@ class TrajectoryHead(nn.Module):
         self.uses_ego_state = bool(uses_ego_state)
         self.predict_residual = bool(predict_residual)
         # Float32 layers: float32 math even when an engine stores the weights in bf16.
+        self.standardizer = TokenStandardizer(num_queries, input_dim) if standardize_states else None
         self.input_norm = Float32LayerNorm(input_dim)
         self.input_proj = Float32Linear(input_dim, hidden_size)
         self.ego_proj = Float32Linear(EGO_FEATURES, hidden_size) if uses_ego_state else None
@@ -93,6 +102,8 @@ class TrajectoryHead(nn.Module):
         ):
             if module is not None:
                 module.reset_parameters()
+        if self.standardizer is not None:
+            self.standardizer.reset_parameters()
         # Small but non-zero: proposals start within a few hundredths of a spread of the
         # baseline and still differ, so winner-takes-all has distinct candidates to choose.
         self.pose_out.weight.mul_(0.1)
@@ -167,7 +178,10 @@ class TrajectoryHead(nn.Module):
         if self.predict_residual and velocity is None:
             raise ValueError("this head predicts offsets from v * t: pass velocity (B, 2)")
         with torch.autocast(device_type=query_states.device.type, enabled=False):
-            h = self.input_proj(self.input_norm(query_states.float()))  # (B, M, W)
+            states = query_states.float()
+            if self.standardizer is not None:
+                states = self.standardizer(states)
+            h = self.input_proj(self.input_norm(states))  # (B, M, W)
             if self.uses_ego_state:
                 if velocity is None or acceleration is None or command_index is None:
                     raise ValueError(

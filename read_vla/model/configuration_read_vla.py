@@ -61,6 +61,7 @@ class ReadVLAConfig(PretrainedConfig):
     head_num_layers: int = 2  # hidden layers of the per-query MLP
     head_uses_ego_state: bool = True  # feed normalised velocity, acceleration and command to the head
     predict_residual: bool = True  # predict offsets from the constant-velocity rollout v * t_k
+    head_standardize_states: bool = False  # standardise the query states per feature (running statistics)
     # ---- loss: L = L_traj + lambda_score L_score + beta_field L_field
     lambda_score: float = 1.0  # weight of the proposal-score cross-entropy
     beta_field: float = 1.0  # beta of Sec. 3.3.2, weight of the whole field loss

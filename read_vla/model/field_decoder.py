@@ -33,6 +33,7 @@ from torch import nn
 from read_vla.field import FieldGrid, GaussianRiskField
 
 from .precision import Float32Conv2d, Float32GroupNorm, Float32LayerNorm, Float32Linear
+from .standardizer import TokenStandardizer
 
 
 def _group_count(channels: int, preferred: int = 8) -> int:
@@ -54,52 +55,6 @@ class _UpBlock(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, C, h, w) -> (B, C', 2h, 2w)
         x = F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
         return F.gelu(self.norm(self.conv(x)))
-
-
-class TokenStandardizer(nn.Module):
-    """Standardise each ``(token, feature)`` of ``(B, N, d)`` states by running statistics.
-
-    In training, every call folds the batch's mean and variance into running ones (a
-    cumulative average over the first ``1 / momentum`` calls, then an exponential one with
-    rate ``momentum``) and standardises by them; in evaluation the running statistics are used
-    as they are. The statistics carry no gradient: to the rest of the model this is a fixed
-    affine map per token, like batch normalisation in evaluation mode, whatever the batch size.
-    Before the first training call it is the identity.
-    """
-
-    def __init__(self, num_tokens: int, dim: int, momentum: float = 0.02, eps: float = 1e-5) -> None:
-        super().__init__()
-        if not 0 < momentum <= 1:
-            raise ValueError(f"momentum must lie in (0, 1], got {momentum}")
-        self.momentum = float(momentum)
-        self.eps = float(eps)
-        self.register_buffer("running_mean", torch.zeros(num_tokens, dim))
-        self.register_buffer("running_var", torch.ones(num_tokens, dim))
-        self.register_buffer("num_batches_tracked", torch.zeros((), dtype=torch.long))
-
-    @torch.no_grad()
-    def reset_parameters(self) -> None:
-        self.running_mean.zero_()
-        self.running_var.fill_(1.0)
-        self.num_batches_tracked.zero_()
-
-    @torch.no_grad()
-    def _track(self, x: torch.Tensor) -> None:
-        mean = x.mean(dim=0)
-        var = x.var(dim=0, unbiased=False)
-        rate = max(1.0 / (int(self.num_batches_tracked) + 1), self.momentum)
-        shift = mean - self.running_mean
-        # The variance of the mixture of the old statistics and the batch's, weighted 1 - rate : rate.
-        self.running_var.mul_(1.0 - rate).add_(rate * var + rate * (1.0 - rate) * shift.square())
-        self.running_mean.add_(rate * shift)
-        self.num_batches_tracked.add_(1)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, N, d) -> (B, N, d)
-        if self.training:
-            self._track(x.detach())
-        if int(self.num_batches_tracked) == 0:
-            return x
-        return (x.float() - self.running_mean.float()) * torch.rsqrt(self.running_var.float() + self.eps)
 
 
 class RiskFieldDecoder(nn.Module):

@@ -114,6 +114,8 @@ class ReadVLAForPlanning(PreTrainedModel):
                 config.head_num_layers,
                 config.head_uses_ego_state,
                 config.predict_residual,
+                config.head_standardize_states,
+                config.num_queries,
             )
         if not config.uses_field:
             # beta_field = 0: the decoder never runs, so it gets no gradient and no optimiser state.

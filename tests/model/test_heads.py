@@ -9,7 +9,7 @@ import torch
 
 from read_vla.field import FieldGrid
 from read_vla.model import RiskFieldDecoder, TrajectoryHead, match_proposals, planning_losses, wrap_angle
-from read_vla.model.field_decoder import TokenStandardizer
+from read_vla.model.standardizer import TokenStandardizer
 from read_vla.statistics import check_statistics, default_statistics
 
 GRID = FieldGrid(x_max=20.0, y_min=-8.0, y_max=8.0)  # 20 x 16 cells, 8 slices

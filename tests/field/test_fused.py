@@ -10,6 +10,8 @@ import torch
 
 from read_vla.field import FieldGrid, GaussianRiskField, dense_field, fused
 
+from .test_gaussian import assert_weight_gradient_at_zero_weight_is_the_gaussian, random_params
+
 SMALL = FieldGrid(x_max=40.0, y_min=-16.0, y_max=16.0, num_slices=2)
 
 
@@ -18,15 +20,6 @@ def compiler_state():
     saved = dict(fused._state)
     yield
     fused._state.update(saved)
-
-
-def random_params(grid, batch=2, sigma_min=0.25, sigma_max=3.0, seed=0, dtype=torch.float32):
-    gen = torch.Generator().manual_seed(seed)
-    shape = (batch, grid.num_slices, grid.height, grid.width)
-    weight = torch.rand(shape, generator=gen, dtype=dtype)
-    sx = sigma_min + (sigma_max - sigma_min) * torch.rand(shape, generator=gen, dtype=dtype)
-    sy = sigma_min + (sigma_max - sigma_min) * torch.rand(shape, generator=gen, dtype=dtype)
-    return weight, sx, sy
 
 
 def fused_values(field: GaussianRiskField) -> torch.Tensor:
@@ -113,16 +106,7 @@ def test_window_sum_gradients_match_block_products():
 
 
 def test_weight_gradient_at_zero_weight_is_the_gaussian():
-    grid = FieldGrid(x_max=10.0, y_min=-4.0, y_max=4.0, num_slices=1)
-    shape = (1, 1, grid.height, grid.width)
-    sigma = torch.full(shape, 1.2)
-    probe = torch.rand(shape, generator=torch.Generator().manual_seed(11))
-    weight = torch.zeros(shape, requires_grad=True)
-    (fused_values(GaussianRiskField(grid, weight, sigma, sigma)) * probe).sum().backward()
-    exact = torch.zeros(shape, dtype=torch.float64, requires_grad=True)
-    (dense_field(grid, exact, sigma, sigma) * probe).sum().backward()
-    assert exact.grad.abs().min() > 0
-    assert torch.allclose(weight.grad.double(), exact.grad, rtol=1e-4)
+    assert_weight_gradient_at_zero_weight_is_the_gaussian(fused_values)
 
 
 def test_sample_grid_takes_the_window_sums_only_when_compiled_sampling_is_on(monkeypatch):

@@ -217,18 +217,26 @@ def test_chunks_of_slices_give_identical_values_and_gradients():
         assert torch.equal(one, many)
 
 
-def test_weight_gradient_at_zero_weight_is_the_gaussian():
+def assert_weight_gradient_at_zero_weight_is_the_gaussian(sample) -> None:
+    """``sample(field) -> (B, T, H, W)``: its weight gradient where ``w = 0`` is ``dense_field``'s."""
     # Eq. (2) is linear in w, so d R / d w = G even where w = 0.
     grid = FieldGrid(x_max=10.0, y_min=-4.0, y_max=4.0, num_slices=1)
     shape = (1, 1, grid.height, grid.width)
     sigma = torch.full(shape, 1.2)
     probe = torch.rand(shape, generator=torch.Generator().manual_seed(11))
     weight = torch.zeros(shape, requires_grad=True)
-    (GaussianRiskField(grid, weight, sigma, sigma).sample_grid() * probe).sum().backward()
+    (sample(GaussianRiskField(grid, weight, sigma, sigma)) * probe).sum().backward()
     exact = torch.zeros(shape, dtype=torch.float64, requires_grad=True)
     (dense_field(grid, exact, sigma, sigma) * probe).sum().backward()
     assert exact.grad.abs().min() > 0
     assert torch.allclose(weight.grad.double(), exact.grad, rtol=1e-4)
+
+
+def test_weight_gradient_at_zero_weight_is_the_gaussian():
+    assert_weight_gradient_at_zero_weight_is_the_gaussian(lambda field: field.sample_grid())
+    grid = FieldGrid(x_max=10.0, y_min=-4.0, y_max=4.0, num_slices=1)
+    shape = (1, 1, grid.height, grid.width)
+    sigma = torch.full(shape, 1.2)
     point = torch.tensor([[[4.3, 0.7]]])
     weight_q = torch.zeros(shape, requires_grad=True)
     GaussianRiskField(grid, weight_q, sigma, sigma).query(

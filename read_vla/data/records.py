@@ -129,6 +129,7 @@ EXAMPLE_RECORD = {
     ],
     "intersections": [[[25.0, -7.0], [40.0, -7.0], [40.0, 7.0], [25.0, 7.0]]],
     "red_lights": [],
+    "red_light_states": [],
     "ego_history": [[-9.0, 0.0, 0.0], [-6.0, 0.0, 0.0], [-3.0, 0.0, 0.0]],
     "has_history": True,
     "log_name": "log-0042",

@@ -460,6 +460,13 @@ LEVERS = {  # name -> (what it changes, tiny-base shape, planner config, image b
         None,
         None,
     ),
+    "stage1": (
+        "the stage-1 (driving QA) model of --stage1-base as the base, instead of the random tiny base",
+        {},
+        {},
+        None,
+        None,
+    ),
     "positions": (
         "the vision tower's position table 25x larger, on the scale of the patch features",
         {},
@@ -502,14 +509,24 @@ def set_risk_rows_to_cell_code(planner) -> None:
         weight[ids] = (mean + spread * code[:, :d]).to(weight.dtype)
 
 
-def lever_planner(name: str, folder: Path):
-    """A fresh planner for lever ``name``, on a tiny base of its own written to ``folder``."""
+def lever_planner(name: str, folder: Path, stage1_base: str | None = None):
+    """A fresh planner for lever ``name``, on a tiny base of its own written to ``folder``
+    (lever ``stage1``: on the stage-1 model ``stage1_base``)."""
     from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration
 
     from read_vla.model import ReadVLAConfig, ReadVLAForPlanning
     from read_vla.testing import TinyQwen3VLShape, make_tiny_base
 
     _, shape, config, min_pixels, init = LEVERS[name]
+    if name == "stage1":
+        if not stage1_base or not (Path(stage1_base) / "config.json").is_file():
+            raise SystemExit(
+                f"bench_image_path.py: lever stage1 needs a stage-1 model, {stage1_base!r} has none; make one "
+                "with `accelerate launch recipes/train_qa.py --set data.synthetic.image=bev --set "
+                "data.path=outputs/data/driving_qa_bev --set data.scenes=outputs/data/synthetic_qa_bev "
+                "--output-dir outputs/qa_tiny_bev` or pass --stage1-base"
+            )
+        return ReadVLAForPlanning.from_base(stage1_base, ReadVLAConfig(**{**PRESET, **config}))
     make_tiny_base(folder, shape=TinyQwen3VLShape(**shape), overwrite=True)
     inits = set(init.split("+")) if init else set()
     if inits & {"width", "positions"}:
@@ -557,7 +574,7 @@ def run_levers(args, rows: list[dict], train: int, truth: np.ndarray) -> None:
     print("| --- | ---: | ---: | ---: | ---: |")
     for name in names:
         with tempfile.TemporaryDirectory() as folder:
-            planner = lever_planner(name, Path(folder) / "base")
+            planner = lever_planner(name, Path(folder) / "base", args.stage1_base)
             grid = planner.config.grid
             if name == "preset":
                 prior = np.broadcast_to(truth[:train].mean(0), truth[train:].shape)
@@ -587,6 +604,11 @@ def main() -> None:
     parser.add_argument("--camera", choices=("bev", "camera"), default="bev", help="the synthetic image")
     parser.add_argument("--base", default="outputs/tiny_base", help="tiny base of a fresh planner")
     parser.add_argument("--model", default=None, help="a trained planner to read instead")
+    parser.add_argument(
+        "--stage1-base",
+        default="outputs/qa_tiny_bev/model",
+        help="the stage-1 (driving QA) model the lever stage1 starts from",
+    )
     parser.add_argument("--scenes", type=int, default=600, help="scenes: 80%% train, 20%% held out")
     parser.add_argument(
         "--decoder-steps", type=int, default=300, help="steps of each decoder fit (0: skip them)"

@@ -410,7 +410,7 @@ LEVERS = {  # name -> (what it changes, tiny-base shape, planner config, image b
     "decoder_reading": (
         "the decoder reads H_r standardised per token and feature, each cell by its own projection",
         {},
-        {"decoder_standardize_tokens": True, "decoder_cell_projection": True},
+        DECODER_READING,
         None,
         None,
     ),
@@ -569,9 +569,10 @@ def run_levers(args, rows: list[dict], train: int, truth: np.ndarray) -> None:
         f"{args.camera} images; each lever trained {args.lever_steps} steps on {train} scenes, scored on {len(held_out)}"
     )
     print(
-        "| lever | non-drivable AUROC | minus prior | agent AUROC (mean over slices) | shuffled-image ADE ratio |"
+        "| lever | non-drivable AUROC | minus prior | agent AUROC (mean over slices) | shuffled-image ADE ratio "
+        "| non-drivable AUROC, outer ring left out | agents at 0.5 s |"
     )
-    print("| --- | ---: | ---: | ---: | ---: |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
     for name in names:
         with tempfile.TemporaryDirectory() as folder:
             planner = lever_planner(name, Path(folder) / "base", args.stage1_base)
@@ -589,11 +590,15 @@ def run_levers(args, rows: list[dict], train: int, truth: np.ndarray) -> None:
                 values, truth[train:].reshape(-1, grid.height, grid.width) > 0.5, occupancy
             )
             prior = np.broadcast_to(truth[:train].mean(0), truth[train:].shape)
-            baseline = mask_auroc(prior, truth[train:], (grid.height, grid.width))
+            shape = (grid.height, grid.width)
+            baseline = mask_auroc(prior, truth[train:], shape)
+            flat = values.reshape(len(held_out), grid.num_slices, -1)
+            ring = mask_auroc(flat.mean(1), truth[train:], shape)  # as the read-outs score it
+            soon = mask_auroc(flat[:, 0], agents_soon(held_out, grid), shape, truth[train:] < 0.5)
             print(
                 f"| {LEVERS[name][0]} | {quality['auroc_non_drivable']:.3f} | "
                 f"{quality['auroc_non_drivable'] - baseline:+.3f} | {quality['auroc_agent']:.3f} | "
-                f"{shuffled_image_ratio(planner, held_out):.3f}x |",
+                f"{shuffled_image_ratio(planner, held_out):.3f}x | {ring:.3f} | {soon:.3f} |",
                 flush=True,
             )
 

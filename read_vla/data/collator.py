@@ -125,6 +125,21 @@ def row_inputs(row: Mapping, where: str = "row") -> RowInputs:
     )
 
 
+def processor_batch(processor, texts: list[str], images: list, padding_side: str) -> dict:
+    """The processor's tensors for ``texts`` and their ``images``, already sized by
+    ``resize_to_budget`` (the processor does not resize them again), padded on ``padding_side``."""
+    return dict(
+        processor(
+            text=texts,
+            images=images,
+            padding=True,
+            padding_side=padding_side,
+            do_resize=False,  # already sized to multiples of the patch factor
+            return_tensors="pt",
+        )
+    )
+
+
 def resize_to_budget(image, factor: int, min_pixels: int, max_pixels: int):
     """``image`` (PIL) resized so both sides are multiples of ``factor`` (the processor's patch
     size times its merge size) and its area lies within ``[min_pixels, max_pixels]``; returned
@@ -330,16 +345,7 @@ class ReadVLACollator:
             inputs.append(row_inputs(row, where))
             texts.append(self._text(row, inputs[-1], where))
             images.append(self.resize(load_image(row["image"], where)))
-        batch = dict(
-            self.processor(
-                text=texts,
-                images=images,
-                padding=True,
-                padding_side=self.padding_side,
-                do_resize=False,  # already sized to multiples of the patch factor
-                return_tensors="pt",
-            )
-        )
+        batch = processor_batch(self.processor, texts, images, self.padding_side)
         self._check_tokens(batch)
         batch["velocity"] = torch.tensor([i.velocity for i in inputs], dtype=torch.float32)  # (B, 2)
         batch["acceleration"] = torch.tensor([i.acceleration for i in inputs], dtype=torch.float32)  # (B, 2)

@@ -21,7 +21,7 @@ from collections.abc import Mapping, Sequence
 
 import torch
 
-from read_vla.data.collator import load_image, resize_to_budget
+from read_vla.data.collator import load_image, processor_batch, resize_to_budget
 
 IGNORE_INDEX = -100  # label of a position the loss leaves out (torch's cross-entropy default)
 QA_SYSTEM_PROMPT = "You answer questions about the driving scene in the front camera image, in a few words."
@@ -123,16 +123,7 @@ class DrivingQACollator:
             texts.append(context + reply)
             replies.append(reply)
             images.append(self.resize(load_image(sample["image"], where)))
-        batch = dict(
-            self.processor(
-                text=texts,
-                images=images,
-                padding=True,
-                padding_side=self.padding_side,
-                do_resize=False,  # already sized to multiples of the patch factor
-                return_tensors="pt",
-            )
-        )
+        batch = processor_batch(self.processor, texts, images, self.padding_side)
         if self.with_answers:
             batch["labels"] = self._labels(batch["input_ids"], batch["attention_mask"], replies)
         return batch

@@ -23,6 +23,17 @@ LLM_TRAINING_MODES = ("lora", "full", "frozen")
 BACKBONE_DTYPES = ("float32", "bfloat16", "float16")
 ATTN_IMPLEMENTATIONS = ("sdpa", "eager", "flash_attention_2", "flash_attention_3", "flex_attention")
 
+BOOLEAN_FIELDS = (
+    "decoder_standardize_tokens",
+    "decoder_cell_projection",
+    "head_uses_ego_state",
+    "predict_residual",
+    "head_standardize_states",
+    "train_vision",
+    "train_merger",
+    "gradient_checkpointing",
+)
+
 # The linear layers of Qwen3-VL's language model (the vision tower names its layers
 # ``qkv``/``proj``/``linear_fc*``, so these names never touch it).
 DEFAULT_LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
@@ -151,6 +162,9 @@ class ReadVLAConfig(PretrainedConfig):
             if value not in allowed:
                 fail(name, f"must be one of {', '.join(allowed)}; got {value!r}")
 
+        for name in BOOLEAN_FIELDS:
+            if not isinstance(getattr(self, name), bool):
+                fail(name, f"must be true or false, got {getattr(self, name)!r}")
         if not isinstance(self.base_model_name_or_path, str) or not self.base_model_name_or_path:
             fail("base_model_name_or_path", "must be a hub id or a local directory")
         choice("backbone_dtype", BACKBONE_DTYPES)

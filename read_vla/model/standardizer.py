@@ -44,7 +44,8 @@ class TokenStandardizer(nn.Module):
     def _track(self, x: torch.Tensor) -> None:
         mean = x.mean(dim=0)
         var = x.var(dim=0, unbiased=False)
-        rate = max(1.0 / (int(self.num_batches_tracked) + 1), self.momentum)
+        # A tensor, not a Python number: no device synchronisation on the training step.
+        rate = (1.0 / (self.num_batches_tracked + 1).float()).clamp(min=self.momentum)
         shift = mean - self.running_mean
         # The variance of the mixture of the old statistics and the batch's, weighted 1 - rate : rate.
         self.running_var.mul_(1.0 - rate).add_(rate * var + rate * (1.0 - rate) * shift.square())
@@ -54,6 +55,7 @@ class TokenStandardizer(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, N, d) -> (B, N, d)
         if self.training:
             self._track(x.detach())
-        if int(self.num_batches_tracked) == 0:
-            return x
-        return (x.float() - self.running_mean.float()) * torch.rsqrt(self.running_var.float() + self.eps)
+        standardized = (x.float() - self.running_mean.float()) * torch.rsqrt(
+            self.running_var.float() + self.eps
+        )
+        return torch.where(self.num_batches_tracked > 0, standardized, x.float())

@@ -39,6 +39,11 @@ def test_defaults_follow_the_paper_and_design():
             "ReadVLAConfig.num_risk_tokens must equal risk_grid rows * columns = 10 * 8 = 80",
         ),
         ({"llm_training": "qlora"}, "ReadVLAConfig.llm_training must be one of lora, full, frozen"),
+        (
+            {"decoder_cell_projection": "yes"},
+            "ReadVLAConfig.decoder_cell_projection must be true or false, got 'yes'",
+        ),
+        ({"train_vision": 1}, "ReadVLAConfig.train_vision must be true or false, got 1"),
         ({"sigma_min": 0.0}, "ReadVLAConfig.sigma_min must be > 0.0, got 0.0"),
         ({"sigma_max": 0.1}, "ReadVLAConfig.sigma_max must be >= 0.25, got 0.1"),
         ({"lora_dropout": 1.0}, "ReadVLAConfig.lora_dropout must lie in [0, 1)"),

@@ -50,6 +50,12 @@ class TrajectoryHead(nn.Module):
         standardize_states: standardise each query's state per feature by running statistics
             over training batches before the MLP (``TokenStandardizer``); needs ``num_queries``.
         num_queries: ``M``, the number of query states (only with ``standardize_states``).
+        cell_features: ``(channels, cells)`` to also read the field decoder's coarse map
+            ``(B, channels, h, w)`` with ``h * w = cells``: each cell's features are reduced to
+            ``cell_channels`` and the flattened map is projected into every query's hidden
+            layer, so the plan reads the scene where the field reads it (the paper's trajectory
+            queries attend to ``H_r``; a BEV planner's query to the shared BEV state).
+        cell_channels: features kept per cell.
     """
 
     def __init__(
@@ -63,6 +69,8 @@ class TrajectoryHead(nn.Module):
         predict_residual: bool = True,
         standardize_states: bool = False,
         num_queries: int | None = None,
+        cell_features: tuple[int, int] | None = None,
+        cell_channels: int = 8,
     ) -> None:
         super().__init__()
         if standardize_states and not num_queries:
@@ -79,6 +87,13 @@ class TrajectoryHead(nn.Module):
         self.input_norm = Float32LayerNorm(input_dim)
         self.input_proj = Float32Linear(input_dim, hidden_size)
         self.ego_proj = Float32Linear(EGO_FEATURES, hidden_size) if uses_ego_state else None
+        if cell_features is not None:
+            channels, cells = (int(n) for n in cell_features)
+            self.cell_norm = Float32LayerNorm(channels)
+            self.cell_reduce = Float32Linear(channels, cell_channels)
+            self.cell_proj = Float32Linear(cells * cell_channels, hidden_size)
+        else:
+            self.cell_norm = self.cell_reduce = self.cell_proj = None
         self.hidden = nn.ModuleList(Float32Linear(hidden_size, hidden_size) for _ in range(num_layers - 1))
         self.pose_out = Float32Linear(hidden_size, num_poses * 3)
         # No bias: a bias shared by all proposals cancels in the softmax and never learns.
@@ -96,6 +111,9 @@ class TrajectoryHead(nn.Module):
             self.input_norm,
             self.input_proj,
             self.ego_proj,
+            self.cell_norm,
+            self.cell_reduce,
+            self.cell_proj,
             *self.hidden,
             self.pose_out,
             self.score_out,
@@ -160,6 +178,7 @@ class TrajectoryHead(nn.Module):
         velocity: torch.Tensor | None = None,
         acceleration: torch.Tensor | None = None,
         command_index: torch.Tensor | None = None,
+        cell_map: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Decode proposals and scores.
 
@@ -168,6 +187,8 @@ class TrajectoryHead(nn.Module):
             velocity: ``(B, 2)`` m/s; required with ``predict_residual`` or ``uses_ego_state``.
             acceleration: ``(B, 2)`` m/s^2; required with ``uses_ego_state``.
             command_index: ``(B,)`` long, NAVSIM order; required with ``uses_ego_state``.
+            cell_map: ``(B, channels, h, w)`` the field decoder's coarse map; required with
+                ``cell_features``.
 
         Returns:
             ``proposals (B, M, K, 3)`` of ``(x, y, heading)`` in the ego frame, headings in
@@ -189,6 +210,11 @@ class TrajectoryHead(nn.Module):
                     )
                 ego = self.ego_proj(self.ego_features(velocity, acceleration, command_index))  # (B, W)
                 h = h + ego[:, None, :]
+            if self.cell_proj is not None:
+                if cell_map is None:
+                    raise ValueError("this head reads the field decoder's cells: pass cell_map (B, C, h, w)")
+                cells = self.cell_reduce(self.cell_norm(cell_map.float().flatten(2).transpose(1, 2)))
+                h = h + self.cell_proj(cells.flatten(1))[:, None, :]  # (B, Nr * c) -> every query
             h = F.gelu(h)
             for layer in self.hidden:
                 h = F.gelu(layer(h))

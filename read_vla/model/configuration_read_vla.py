@@ -26,9 +26,11 @@ ATTN_IMPLEMENTATIONS = ("sdpa", "eager", "flash_attention_2", "flash_attention_3
 BOOLEAN_FIELDS = (
     "decoder_standardize_tokens",
     "decoder_cell_projection",
+    "decoder_image_view",
     "head_uses_ego_state",
     "predict_residual",
     "head_standardize_states",
+    "head_reads_cells",
     "train_vision",
     "train_merger",
     "gradient_checkpointing",
@@ -67,12 +69,14 @@ class ReadVLAConfig(PretrainedConfig):
     decoder_initial_weight: float = 0.02  # field weight every cell starts at (a near-empty field)
     decoder_standardize_tokens: bool = False  # standardise H_r per token and feature (running statistics)
     decoder_cell_projection: bool = False  # a linear map of each risk token's own cell after the shared one
+    decoder_image_view: bool = False  # the decoder also reads the image-token states, a learned view per cell
     # ---- action head
     head_hidden_size: int = 512  # width of the per-query MLP
     head_num_layers: int = 2  # hidden layers of the per-query MLP
     head_uses_ego_state: bool = True  # feed normalised velocity, acceleration and command to the head
     predict_residual: bool = True  # predict offsets from the constant-velocity rollout v * t_k
     head_standardize_states: bool = False  # standardise the query states per feature (running statistics)
+    head_reads_cells: bool = False  # the head also reads the field decoder's coarse map, flattened
     # ---- loss: L = L_traj + lambda_score L_score + beta_field L_field
     lambda_score: float = 1.0  # weight of the proposal-score cross-entropy
     beta_field: float = 1.0  # beta of Sec. 3.3.2, weight of the whole field loss

@@ -32,6 +32,7 @@ from torch import nn
 
 from read_vla.field import FieldGrid, GaussianRiskField
 
+from .image_view import ImageView
 from .precision import Float32Conv2d, Float32GroupNorm, Float32LayerNorm, Float32Linear
 from .standardizer import TokenStandardizer
 
@@ -73,6 +74,9 @@ class RiskFieldDecoder(nn.Module):
             statistics before the shared projection (``TokenStandardizer``).
         cell_projection: after the shared projection, a ``C0 x C0`` linear map and a bias of
             each token's own cell (identity and zero at initialisation).
+        image_view: also read the image-token states, through each cell's learned view of
+            the image (``ImageView``), added to the projected risk states; ``forward`` then
+            needs ``image_maps``. ``image_dim`` is their width (default ``input_dim``).
     """
 
     def __init__(
@@ -86,6 +90,8 @@ class RiskFieldDecoder(nn.Module):
         initial_weight: float = 0.02,
         standardize_tokens: bool = False,
         cell_projection: bool = False,
+        image_view: bool = False,
+        image_dim: int | None = None,
     ) -> None:
         super().__init__()
         if not 0 < sigma_min <= sigma_max:
@@ -111,6 +117,7 @@ class RiskFieldDecoder(nn.Module):
         else:
             self.register_parameter("cell_weight", None)
             self.register_parameter("cell_bias", None)
+        self.image_view = ImageView(image_dim or input_dim, num_tokens, channels[0]) if image_view else None
         self.blocks = nn.ModuleList(_UpBlock(a, b) for a, b in zip(channels[:-1], channels[1:]))
         # One output per slice and parameter: (weight, sigma_x, sigma_y) x T.
         self.output = Float32Conv2d(channels[-1], 3 * grid.num_slices, kernel_size=1)
@@ -126,6 +133,8 @@ class RiskFieldDecoder(nn.Module):
         if self.cell_weight is not None:
             self.cell_weight.copy_(torch.eye(self.cell_weight.shape[-1]).expand_as(self.cell_weight))
             self.cell_bias.zero_()
+        if self.image_view is not None:
+            self.image_view.reset_parameters()
         for block in self.blocks:
             block.conv.reset_parameters()
             block.norm.reset_parameters()
@@ -137,7 +146,7 @@ class RiskFieldDecoder(nn.Module):
         self.output.bias.zero_()
         self.output.bias[:T] = math.log(self.initial_weight / (1.0 - self.initial_weight))
 
-    def forward(self, features: torch.Tensor) -> GaussianRiskField:
+    def forward(self, features: torch.Tensor, image_maps=None) -> GaussianRiskField:
         """Decode a batch into its risk field.
 
         Args:
@@ -145,13 +154,30 @@ class RiskFieldDecoder(nn.Module):
                 ``token_grid``, or a BEV feature map ``(B, C, h', w')`` with ``C == input_dim``
                 (rows along x, columns along y); a map whose upsampled size differs from the
                 field grid is resized bilinearly to it.
+            image_maps: with ``image_view``, each scene's image-token states on the image's
+                token grid: a list of ``(d, h, w)`` or a ``(B, d, h, w)`` tensor.
 
         Returns:
             ``GaussianRiskField`` with ``(B, T, H, W)`` float32 parameters: weight in (0, 1),
             sigmas in ``(sigma_min, sigma_max)``.
         """
+        return self.decode(self.coarse_map(features, image_maps))
+
+    def coarse_parameters(self) -> list[nn.Parameter]:
+        """The weights ``coarse_map`` uses (everything before the upsampling)."""
+        modules = [self.input_norm, self.input_proj, self.image_view]
+        parameters = [p for m in modules if m is not None for p in m.parameters()]
+        return parameters + [p for p in (self.cell_weight, self.cell_bias) if p is not None]
+
+    def coarse_map(self, features: torch.Tensor, image_maps=None) -> torch.Tensor:
+        """The decoder's input on the coarse grid, ``(B, C0, h, w)`` float32 (``forward``'s first half)."""
         with torch.autocast(device_type=features.device.type, enabled=False):
-            x = self._coarse_map(features.float())  # (B, C0, h, w)
+            return self._coarse_map(features.float(), image_maps)
+
+    def decode(self, x: torch.Tensor) -> GaussianRiskField:
+        """Upsample a coarse map ``(B, C0, h, w)`` into the field (``forward``'s second half)."""
+        with torch.autocast(device_type=x.device.type, enabled=False):
+            x = x.float()
             for block in self.blocks:
                 x = block(x)
             H, W = self.grid.height, self.grid.width
@@ -168,7 +194,7 @@ class RiskFieldDecoder(nn.Module):
                 self.grid, weight, sigma_x, sigma_y, self.sigma_min, self.sigma_max, validate=False
             )
 
-    def _coarse_map(self, features: torch.Tensor) -> torch.Tensor:
+    def _coarse_map(self, features: torch.Tensor, image_maps=None) -> torch.Tensor:
         if features.dim() == 3:
             B, N, d = features.shape
             h, w = self.token_grid
@@ -180,6 +206,13 @@ class RiskFieldDecoder(nn.Module):
             if self.standardizer is not None:
                 features = self.standardizer(features)
             x = self.input_proj(self.input_norm(features))  # (B, Nr, C0)
+            if self.image_view is not None:
+                if image_maps is None or len(image_maps) != B:
+                    raise ValueError(
+                        "this decoder reads the image (image_view): pass image_maps, one (d, h, w) map "
+                        f"of image-token states per scene ({B})"
+                    )
+                x = x + self.image_view(image_maps)
             if self.cell_weight is not None:  # each cell's own map: float32, as the layers
                 x = torch.einsum("bnc,ncd->bnd", x, self.cell_weight.float()) + self.cell_bias.float()
             return x.transpose(1, 2).reshape(B, -1, h, w)

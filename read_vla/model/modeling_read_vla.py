@@ -105,6 +105,7 @@ class ReadVLAForPlanning(PreTrainedModel):
                 config.decoder_initial_weight,
                 config.decoder_standardize_tokens,
                 config.decoder_cell_projection,
+                config.decoder_image_view,
             )
             self.trajectory_head = TrajectoryHead(
                 d,
@@ -116,10 +117,15 @@ class ReadVLAForPlanning(PreTrainedModel):
                 config.predict_residual,
                 config.head_standardize_states,
                 config.num_queries,
+                (config.decoder_channels[0], config.num_risk_tokens) if config.head_reads_cells else None,
             )
         if not config.uses_field:
-            # beta_field = 0: the decoder never runs, so it gets no gradient and no optimiser state.
+            # beta_field = 0: the decoder never runs, so it gets no gradient and no optimiser state;
+            # a head that reads its coarse map still trains the part that makes the map.
             self.field_decoder.requires_grad_(False)
+            if config.head_reads_cells:
+                for parameter in self.field_decoder.coarse_parameters():
+                    parameter.requires_grad_(True)
         self.register_buffer("risk_token_ids", torch.tensor(config.risk_token_ids), persistent=False)
         self.register_buffer("traj_token_ids", torch.tensor(config.traj_token_ids), persistent=False)
         self.post_init()
@@ -356,6 +362,38 @@ class ReadVLAForPlanning(PreTrainedModel):
             )
         return hidden[mask].view(B, n, hidden.shape[-1])
 
+    def _image_maps(
+        self, hidden: torch.Tensor, input_ids: torch.Tensor, image_grid_thw: torch.Tensor | None
+    ) -> list[torch.Tensor]:
+        """Each row's last hidden states at its image tokens, on the image's token grid: ``(d, h, w)``.
+
+        Qwen3-VL emits one token per ``merge x merge`` block of patches, row by row, so a row's
+        ``h * w`` image tokens reshape to its grid (``image_grid_thw`` over the merge size).
+        """
+        vlm_config = self.vision_language_model.config
+        if image_grid_thw is None:
+            raise ValueError("decoder_image_view needs the batch's images (pixel_values, image_grid_thw)")
+        merge = vlm_config.vision_config.spatial_merge_size
+        is_image = input_ids == vlm_config.image_token_id  # (B, L)
+        B = input_ids.shape[0]
+        if image_grid_thw.shape[0] != B:
+            raise ValueError(
+                f"decoder_image_view reads one image per row; the batch has {image_grid_thw.shape[0]} "
+                f"images for {B} rows"
+            )
+        maps = []
+        for row in range(B):
+            t, gh, gw = (int(v) for v in image_grid_thw[row])
+            h, w = gh // merge, gw // merge
+            states = hidden[row][is_image[row]]  # (t * h * w, d)
+            if states.shape[0] != t * h * w:
+                raise ValueError(
+                    f"input_ids row {row} holds {states.shape[0]} image tokens, its image_grid_thw "
+                    f"({t}, {gh}, {gw}) gives {t * h * w}"
+                )
+            maps.append(states.view(t, h, w, -1)[0].permute(2, 0, 1))  # the first (only) frame
+        return maps
+
     # ------------------------------------------------------------------ forward
     def forward(
         self,
@@ -404,8 +442,21 @@ class ReadVLAForPlanning(PreTrainedModel):
         )  # (B, M, d)
 
         # float32 parameters (B, T, H, W); beta_field = 0 skips the decoder and its losses.
-        field = self.field_decoder(risk_states) if self.config.uses_field else None
-        proposals, scores = self.trajectory_head(query_states, velocity, acceleration, command_index)
+        field, coarse = None, None
+        if self.config.uses_field or self.config.head_reads_cells:
+            image_maps = None
+            if self.config.decoder_image_view:
+                image_maps = self._image_maps(hidden, input_ids, image_grid_thw)
+            coarse = self.field_decoder.coarse_map(risk_states, image_maps)  # (B, C0, h, w)
+        if self.config.uses_field:
+            field = self.field_decoder.decode(coarse)
+        proposals, scores = self.trajectory_head(
+            query_states,
+            velocity,
+            acceleration,
+            command_index,
+            coarse if self.config.head_reads_cells else None,
+        )
         best = scores.argmax(dim=-1)  # (B,)
         chosen = proposals[torch.arange(proposals.shape[0], device=proposals.device), best]  # (B, K, 3)
 

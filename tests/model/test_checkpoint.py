@@ -39,7 +39,15 @@ def _statistics(model):
     return stats
 
 
-@pytest.mark.parametrize("mode, extra", [("lora", {"train_merger": True}), ("frozen", {}), ("full", {})])
+@pytest.mark.parametrize(
+    "mode, extra",
+    [
+        ("lora", {"train_merger": True}),
+        ("frozen", {}),
+        ("full", {}),
+        ("frozen", {"decoder_image_view": True, "head_reads_cells": True}),
+    ],
+)
 def test_save_then_load_gives_identical_outputs_bit_for_bit(tiny_base, tmp_path, mode, extra):
     model = ReadVLAForPlanning.from_base(tiny_base, small_config(llm_training=mode, **extra))
     model.set_statistics(_statistics(model))

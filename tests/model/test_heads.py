@@ -250,3 +250,78 @@ def test_a_decoder_with_standardised_tokens_reads_states_that_differ_by_little_a
     torch.testing.assert_close(
         standardized[1] - standardized[0], torch.full((20, 12), 2.0), atol=1e-3, rtol=0
     )
+
+
+def test_a_new_image_view_gives_every_cell_the_mean_of_the_normalised_image_states():
+    from read_vla.model.image_view import ImageView
+
+    torch.manual_seed(0)
+    view = ImageView(input_dim=6, num_cells=20, out_dim=5, view_grid=(4, 4))
+    image = torch.randn(6, 4, 4)  # already on the view grid: resizing is the identity
+    normalised = torch.nn.functional.layer_norm(image.flatten(1).T, (6,))  # (16, 6)
+    expected = view.proj(normalised.mean(0)).expand(20, 5)
+    torch.testing.assert_close(view([image])[0], expected)
+    assert torch.allclose(view.weights().sum(dim=(1, 2)), torch.ones(20))
+
+
+def test_each_cell_of_the_image_view_reads_the_image_where_its_weights_are():
+    from read_vla.model.image_view import ImageView
+
+    torch.manual_seed(0)
+    view = ImageView(input_dim=6, num_cells=20, out_dim=5, view_grid=(4, 4), gain=1.0)
+    with torch.no_grad():
+        view.logits[7, 9] = 60.0  # cell 7 reads view position (2, 1) alone
+    image = torch.randn(6, 4, 4)
+    bumped = image.clone()
+    bumped[:, 2, 1] = torch.randn(6)
+    normalised = torch.nn.functional.layer_norm(bumped[:, 2, 1], (6,))
+    torch.testing.assert_close(view([bumped])[0, 7], view.proj(normalised))
+    elsewhere = image.clone()
+    elsewhere[:, 0, 3] = torch.randn(6)
+    torch.testing.assert_close(view([elsewhere])[0, 7], view([image])[0, 7], atol=1e-5, rtol=0)
+
+
+def test_the_image_view_does_not_depend_on_the_images_token_grid():
+    from read_vla.model.image_view import ImageView
+
+    torch.manual_seed(0)
+    view = ImageView(input_dim=6, num_cells=20, out_dim=5)
+    with torch.no_grad():
+        view.logits.normal_()
+    features = torch.randn(6)
+    small, large = features.view(6, 1, 1).expand(6, 3, 5), features.view(6, 1, 1).expand(6, 13, 7)
+    out = view([small, large])  # one batch may hold images of different sizes
+    torch.testing.assert_close(out[0], out[1])
+    logits = view.logits
+    view(torch.randn(2, 6, 3, 5)).square().sum().backward()
+    assert logits.grad is not None and logits.grad.abs().sum() > 0
+
+
+def test_a_decoder_that_reads_the_image_needs_the_image_maps():
+    decoder = _decoder(image_view=True, image_dim=7)
+    states = torch.randn(2, 20, 12)
+    with pytest.raises(ValueError, match=r"reads the image \(image_view\): pass image_maps, one \(d, h, w\)"):
+        decoder(states)
+    image = torch.randn(2, 7, 3, 4)
+    other = image.clone()
+    other[1] += 1.0 + torch.randn(7, 3, 4)
+    a, b = decoder(states, image).weight, decoder(states, other).weight
+    torch.testing.assert_close(a[0], b[0])
+    assert not torch.allclose(a[1], b[1])
+    torch.testing.assert_close(decoder.decode(decoder.coarse_map(states, image)).weight, a)
+
+
+def test_a_head_that_reads_the_cells_needs_the_map_and_moves_its_plans_with_it():
+    torch.manual_seed(0)
+    head = TrajectoryHead(12, 8, TIMES, hidden_size=16, num_queries=2, cell_features=(8, 20))
+    states, v = torch.randn(3, 2, 12), torch.full((3, 2), 5.0)
+    a, command = torch.zeros(3, 2), torch.tensor([0, 1, 2])
+    with pytest.raises(ValueError, match=r"reads the field decoder's cells: pass cell_map \(B, C, h, w\)"):
+        head(states, v, a, command)
+    cells = torch.randn(3, 8, 5, 4)
+    moved = cells.clone()
+    moved[2, :, 3, 1] = torch.randn(8)  # a new cell, not only a shift (LayerNorm removes shifts)
+    before, _ = head(states, v, a, command, cells)
+    after, _ = head(states, v, a, command, moved)
+    torch.testing.assert_close(before[:2], after[:2])
+    assert not torch.allclose(before[2], after[2])

@@ -22,7 +22,12 @@ def _backward(model, batch):
 
 @pytest.mark.parametrize(
     "mode, extra",
-    [("lora", {"train_merger": True}), ("frozen", {}), ("full", {})],
+    [
+        ("lora", {"train_merger": True}),
+        ("frozen", {}),
+        ("full", {}),
+        ("full", {"decoder_image_view": True, "head_reads_cells": True}),
+    ],
 )
 def test_forward_backward_every_part_finite_and_only_trainable_parts_get_gradient(tiny_base, mode, extra):
     # The NAVSIM-sized field once (LoRA), the small field for the other modes.
@@ -328,3 +333,47 @@ def test_the_output_carries_the_decoders_field(tiny_base):
     for name in ("weight", "sigma_x", "sigma_y"):
         assert torch.equal(getattr(out.field, name), getattr(decoded, name)), name
     torch.testing.assert_close(out.field.sample_grid(), decoded.sample_grid())
+
+
+def test_the_image_view_reads_the_language_models_states_at_the_image_tokens_on_their_grid(tiny_base):
+    model = ReadVLAForPlanning.from_base(tiny_base, small_config(decoder_image_view=True)).eval()
+    batch = make_batch(model.processor, model.config, batch_size=2, targets=False)
+    vlm = model.vision_language_model
+    with torch.no_grad():
+        hidden = vlm(
+            **{
+                k: batch[k]
+                for k in (
+                    "input_ids",
+                    "attention_mask",
+                    "mm_token_type_ids",
+                    "pixel_values",
+                    "image_grid_thw",
+                )
+            }
+        ).last_hidden_state
+    maps = model._image_maps(hidden, batch["input_ids"], batch["image_grid_thw"])
+    merge = vlm.config.vision_config.spatial_merge_size
+    for row, grid in enumerate(batch["image_grid_thw"].tolist()):
+        h, w = grid[1] // merge, grid[2] // merge
+        states = hidden[row][batch["input_ids"][row] == vlm.config.image_token_id]  # (h * w, d)
+        assert maps[row].shape == (hidden.shape[-1], h, w)
+        # Token n of the image sits at row n // w, column n % w of its grid.
+        torch.testing.assert_close(maps[row][:, 1, 2], states[w + 2])
+        torch.testing.assert_close(maps[row].flatten(1).T, states)
+    with pytest.raises(ValueError, match=r"reads one image per row; the batch has 1 images for 2 rows"):
+        model._image_maps(hidden, batch["input_ids"], batch["image_grid_thw"][:1])
+
+
+def test_without_the_field_a_head_that_reads_the_cells_still_trains_what_makes_them(tiny_base):
+    config = small_config(
+        llm_training="frozen", beta_field=0.0, decoder_image_view=True, head_reads_cells=True
+    )
+    model = ReadVLAForPlanning.from_base(tiny_base, config)
+    out = _backward(model, make_batch(model.processor, model.config, batch_size=2))
+    assert out.field is None and out.loss_dict["field"] == 0
+    coarse = {id(p) for p in model.field_decoder.coarse_parameters()}
+    for name, parameter in model.field_decoder.named_parameters():
+        assert parameter.requires_grad == (id(parameter) in coarse), name
+        if id(parameter) in coarse:
+            assert parameter.grad is not None and parameter.grad.abs().sum() > 0, name

@@ -259,11 +259,13 @@ def train_decoder(
     seed: int,
     standardize_tokens: bool = False,
     cell_projection: bool = False,
+    image_maps: torch.Tensor | None = None,
 ) -> np.ndarray:
     """Fit a fresh field decoder of the planner's shape to the first ``train`` rows of ``inputs``
     (risk states ``(N, Nr, d)`` or a BEV map ``(N, d, h, w)``) with the planner's non-drivable and
     sparsity constraints; return the held-out rows' fields ``(N - train, T, H * W)``.
-    ``standardize_tokens`` and ``cell_projection`` choose the decoder's reading of risk states."""
+    ``standardize_tokens`` and ``cell_projection`` choose the decoder's reading of risk states;
+    ``image_maps`` ``(N, d, h, w)``, the LM's image-token states, adds its image view."""
     from read_vla.model.field_decoder import RiskFieldDecoder
 
     config = planner.config
@@ -279,7 +281,12 @@ def train_decoder(
         config.sigma_max,
         standardize_tokens=standardize_tokens,
         cell_projection=cell_projection,
+        image_view=image_maps is not None,
     )
+
+    def decode(index):
+        return decoder(inputs[index], None if image_maps is None else image_maps[index])
+
     optimizer = torch.optim.AdamW(decoder.parameters(), lr=5e-3)
     weights = FieldLossWeights(
         ndr=config.field_weight_ndr, agent=0.0, reg=config.field_weight_reg, gt=0.0, res=0.0
@@ -288,7 +295,7 @@ def train_decoder(
     B = inputs.shape[0]
     for _ in range(steps):
         index = torch.randint(train, (8,), generator=generator)
-        field = decoder(inputs[index])
+        field = decode(index)
         zeros = torch.zeros(len(index), 2)
         loss, _ = field_loss(
             field,
@@ -306,7 +313,8 @@ def train_decoder(
         optimizer.step()
     decoder.eval()
     with torch.no_grad():
-        values = torch.cat([decoder(inputs[b : b + 32]).sample_grid() for b in range(train, B, 32)])
+        chunks = [torch.arange(b, min(b + 32, B)) for b in range(train, B, 32)]
+        values = torch.cat([decode(index).sample_grid() for index in chunks])
     return values.flatten(2).numpy()  # (N_test, T, H * W)
 
 
@@ -707,11 +715,22 @@ def main() -> None:
         standardize_tokens=True,
         cell_projection=True,
     )
+    h, w = (int(v) // planner.processor.image_processor.merge_size for v in read["grid"][1:])
+    image_states = torch.tensor(read["states"]["LM states at the image tokens"]).view(len(rows), h, w, -1)
+    decoded(
+        "the frozen risk states and, through its image view, the LM image states (decoder_image_view)",
+        risk_states,
+        image_maps=image_states.permute(0, 3, 1, 2).contiguous(),
+    )
+    decoded(
+        "the same, and a projection of each cell's own (decoder_cell_projection)",
+        risk_states,
+        cell_projection=True,
+        image_maps=image_states.permute(0, 3, 1, 2).contiguous(),
+    )
     if args.camera == "bev":
         # The top-down raster's token grid is a BEV map (image rows far to near, columns left to
         # right): the same decoder on the LM's image states, as a BEV planner decodes its map.
-        h, w = (int(v) // planner.processor.image_processor.merge_size for v in read["grid"][1:])
-        image_states = torch.tensor(read["states"]["LM states at the image tokens"]).view(len(rows), h, w, -1)
         decoded(
             f"the frozen LM image states as a {h} x {w} BEV map",
             image_states.flip(1, 2).permute(0, 3, 1, 2).contiguous(),

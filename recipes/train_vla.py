@@ -403,7 +403,9 @@ def format_input_checks(results: dict) -> str:
         f"{model.get('command_following', float('nan')):.3f} (a command-blind plan: "
         f"{velocity.get('command_following', float('nan')):.3f})",
         f"turning scenes: ADE {model.get('ade_turning', float('nan')):.3f} m, constant velocity "
-        f"{velocity.get('ade_turning', float('nan')):.3f} m",
+        f"{velocity.get('ade_turning', float('nan')):.3f} m; final lateral error "
+        f"{model.get('fde_lateral_turning', float('nan')):.2f} m, constant velocity "
+        f"{velocity.get('fde_lateral_turning', float('nan')):.2f} m",
     ]
     if "field" not in results:
         return "\n".join([*lines, "field: none (beta_field = 0)"])

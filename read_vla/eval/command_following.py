@@ -12,7 +12,9 @@ branch of an intersection, each member with its own command and its own expert
 Beside it, ``CommandScorer`` splits ADE and FDE by command (``ade_turn_left``, ...) and by
 whether the expert turns (heading change above ``TURN_HEADING_THRESHOLD``: ``ade_turning``)
 or not (``ade_straight``); a scene outside a subset is NaN there, so ``evaluate`` averages
-each over its own scenes and reports how many.
+each over its own scenes and reports how many. ``fde_lateral`` (and ``fde_lateral_turning``)
+is the final position's error across the expert's final heading: how far beside the road the
+plan ends, whatever its progress along it.
 """
 
 from __future__ import annotations
@@ -100,9 +102,13 @@ class CommandScorer:
         experts = np.stack([s.trajectory for s in scenes]).astype(np.float64)
         distance = np.linalg.norm(plans[..., :2] - experts[..., :2], axis=-1)  # (N, K)
         ade, fde = distance.mean(axis=1), distance[:, -1]
+        heading = experts[:, -1, 2]
+        offset = plans[:, -1, :2] - experts[:, -1, :2]
+        lateral = np.abs(-np.sin(heading) * offset[:, 0] + np.cos(heading) * offset[:, 1])
         turning = turning_mask(experts, self.threshold)
+        out_lateral = {"fde_lateral": lateral, "fde_lateral_turning": np.where(turning, lateral, np.nan)}
         commands = np.array([s.command for s in scenes])
-        out: dict[str, np.ndarray] = {}
+        out: dict[str, np.ndarray] = dict(out_lateral)
         for name, subset in (("turning", turning), ("straight", ~turning)):
             out[f"ade_{name}"] = np.where(subset, ade, np.nan)
             out[f"fde_{name}"] = np.where(subset, fde, np.nan)

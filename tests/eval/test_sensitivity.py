@@ -107,3 +107,18 @@ def test_command_scorer_splits_by_command_and_turning():
     assert np.isnan(per_scene["ade_go_straight"]).tolist() == [True, False, True, False]
     assert per_scene["command_following"][:3].tolist() == [1.0, 1.0, 1.0]
     assert np.isnan(per_scene["command_following"][3])
+
+
+def test_the_final_lateral_error_is_the_offset_across_the_experts_final_heading():
+    experts, commands = _group()
+    scenes = [_scene(str(i), experts[i], commands[i], "g") for i in range(3)]
+    scenes.append(_scene("solo", _straight(9.0), "go straight"))
+    plans = np.stack([s.trajectory for s in scenes]).copy()
+    heading = plans[:, -1, 2]
+    normal = np.stack([-np.sin(heading), np.cos(heading)], axis=-1)  # (N, 2) left of the final heading
+    along = np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+    plans[:, -1, :2] += 0.7 * normal - 2.0 * along  # 0.7 m beside the road, 2 m short of the end
+    per_scene = CommandScorer()(plans, scenes)
+    np.testing.assert_allclose(per_scene["fde_lateral"], 0.7)
+    np.testing.assert_allclose(np.nanmean(per_scene["fde_turning"]), np.hypot(0.7, 2.0))
+    assert np.isnan(per_scene["fde_lateral_turning"]).tolist() == [False, True, False, True]

@@ -433,6 +433,34 @@ LEVERS = {  # name -> (what it changes, tiny-base shape, planner config, image b
         None,
         None,
     ),
+    "image_view": (
+        "each cell also reads the LM image states through its own learned view (decoder_image_view)",
+        {},
+        {"decoder_image_view": True},
+        None,
+        None,
+    ),
+    "image_view_cells": (
+        "that, and the head reads the decoder's coarse map (head_reads_cells)",
+        {},
+        {"decoder_image_view": True, "head_reads_cells": True},
+        None,
+        None,
+    ),
+    "image_view_cell_projection": (
+        "the image view, and each cell's own projection after it (decoder_cell_projection)",
+        {},
+        {"decoder_image_view": True, "decoder_cell_projection": True},
+        None,
+        None,
+    ),
+    "image_view_tokens128": (
+        "the image view with 143 image tokens (data.min_pixels=131072)",
+        {},
+        {"decoder_image_view": True, "decoder_cell_projection": True},
+        131072,
+        None,
+    ),
     "frozen": (
         "the backbone frozen (only the placeholder rows, the decoder and the head train)",
         {},
@@ -678,6 +706,19 @@ def main() -> None:
         [np.asarray(r["image"].convert("RGB").resize((32, 40))).reshape(-1) / 255.0 for r in rows]
     )
     read_out("linear read-out of the pixels (40 x 32 RGB)", pixels)
+    # One frame shows where the agents are, not where they go: the pixels' read-out per slice is
+    # the ceiling of the evaluation's agent AUROC (its mean over the slices).
+    occupancy = np.stack([agent_occupancy(r, grid).reshape(grid.num_slices, -1).numpy() for r in rows])
+    per_slice = []
+    for k in range(grid.num_slices):
+        target = occupancy[:, k].astype(np.float64)
+        prediction = ridge_predict(pixels[:train], target[:train], pixels[train:])
+        per_slice.append(mask_auroc(prediction, target[train:], shape, drivable))
+    print(
+        "| linear read-out of the pixels, agents at each slice 0.5-4 s | "
+        + ", ".join(f"{v:.3f}" for v in per_slice)
+        + f" | mean {np.mean(per_slice):.3f} | | |"
+    )
     read = planner_states(planner, rows)
     for name, x in read["states"].items():
         read_out(f"linear read-out of the {name}", x)

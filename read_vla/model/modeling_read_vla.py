@@ -5,7 +5,10 @@ The prompt's assistant turn holds ``Nr`` risk placeholders then ``M`` trajectory
 prefill; nothing is generated) gives their hidden states ``H_r`` and ``H_a``; under causal
 attention the queries see the image, the text and ``H_r``, while ``H_r`` never sees the
 queries. ``H_r`` is decoded into the Gaussian risk field, ``H_a`` into ``M`` proposals and
-their scores. Training minimises
+their scores. Two options go beyond the paper's reading: ``decoder_image_view`` lets each
+risk cell also read the language model's states at the image tokens through a learned view
+of its own (``image_view.py``), and ``head_reads_cells`` lets the action head read the
+decoder's coarse map beside ``H_a``. Training minimises
 
     L = L_traj + lambda_score * L_score + beta * L_field
 

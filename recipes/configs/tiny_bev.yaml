@@ -13,3 +13,10 @@ data:
   path: outputs/data/synthetic_tiny_bev
   synthetic:
     image: bev
+model:
+  config:
+    # Each risk cell reads the language model's image states through a learned view of its own,
+    # and the head reads the decoder's coarse map (400 steps, 265 test rows): non-drivable AUROC
+    # 0.853 -> 0.940, agents 0.606 -> 0.654, shuffled image 1.00x -> 1.23x, PDMS 0.790 -> 0.833.
+    decoder_image_view: true
+    head_reads_cells: true

@@ -454,6 +454,13 @@ LEVERS = {  # name -> (what it changes, tiny-base shape, planner config, image b
         None,
         None,
     ),
+    "image_view_cell_projection_no_agent": (
+        "that, without the agent constraint",
+        {},
+        {"decoder_image_view": True, "decoder_cell_projection": True, "field_weight_agent": 0.0},
+        None,
+        None,
+    ),
     "image_view_tokens128": (
         "the image view with 143 image tokens (data.min_pixels=131072)",
         {},

@@ -599,6 +599,13 @@ def main(argv: list[str] | None = None) -> int:
     threads = set_cpu_threads(config.train.cpu_threads, accelerator)
     if threads is not None:
         log(f"{threads} CPU threads per process (train.cpu_threads={config.train.cpu_threads})")
+    if config.train.field_compile and accelerator.device.type == "cpu":
+        from read_vla.field import compiled_sampling
+
+        compiled_sampling(True)
+        log(
+            "the risk field samples with compiled kernels on CPU (train.field_compile; compiling takes ~1 min)"
+        )
     if (
         accelerator.num_processes == 1
         and os.environ.get("MASTER_ADDR")

@@ -165,8 +165,17 @@ class TrainConfig:
     # among this machine's training processes. `accelerate launch` without a CPU config sets
     # OMP_NUM_THREADS=1, which leaves all but one core idle; N pins exactly N threads.
     cpu_threads: int = 0
+    # Sample the risk field on CPU with the compiled kernels (read_vla.field.compiled_sampling;
+    # the same values, about 3x faster, after about a minute of compiling on the first step).
+    # READ_VLA_FIELD_COMPILE=1 turns them on as well. No effect on GPU.
+    field_compile: bool = False
 
     def __post_init__(self) -> None:
+        _require(
+            isinstance(self.field_compile, bool),
+            "train.field_compile",
+            f"must be true or false, got {self.field_compile!r}",
+        )
         _require(
             (self.max_steps is None) != (self.epochs is None),
             "train.max_steps",

@@ -115,11 +115,33 @@ def test_parse_override_and_flatten():
     assert flatten({"a": {"b": 1, "c": [1, 2]}, "d": None}) == {"a.b": 1, "a.c": "[1, 2]", "d": "None"}
 
 
-@pytest.mark.parametrize("name", ["debug", "tiny", "qwen3vl_2b_navsim", "qwen3vl_2b_navsim_no_field"])
+@pytest.mark.parametrize(
+    "name", ["debug", "tiny", "tiny_bev", "small", "qwen3vl_2b_navsim", "qwen3vl_2b_navsim_no_field"]
+)
 def test_presets_load(name):
     config = load_config(PRESETS / f"{name}.yaml")
     assert config.preset == name
     assert config.resolved_output_dir == Path("outputs") / name
+
+
+def test_the_small_preset_is_the_tiny_one_reading_its_image_for_longer():
+    tiny = flatten(load_config(PRESETS / "tiny.yaml").to_dict())
+    small = flatten(load_config(PRESETS / "small.yaml").to_dict())
+    differences = {k: small.get(k) for k in set(tiny) | set(small) if tiny.get(k) != small.get(k)}
+    assert differences == {
+        "preset": "small",
+        "model.config.decoder_image_view": True,
+        "model.config.decoder_cell_projection": True,
+        "model.config.head_reads_cells": True,
+        "model.config.field_weight_agent": 0.1,
+        "train.max_steps": 1200,
+        "train.field_compile": True,
+    }
+
+
+def test_field_compile_must_be_a_boolean():
+    with pytest.raises(ConfigError, match=r"train.field_compile.*true or false"):
+        load_config(overrides=["train.field_compile=3"])
 
 
 def test_no_field_preset_differs_only_in_beta():

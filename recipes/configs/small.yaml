@@ -1,0 +1,24 @@
+# small: the camera world read from its image, the tiny demo's rows and base with a longer
+# budget (1,200 steps) and the reading that lets a small random model see:
+#   accelerate launch recipes/train_vla.py --config recipes/configs/small.yaml
+# Measured (one run, 265 test rows, README "Results"): ADE 0.953 m against the tiny demo's
+# 1.295 m, shuffled image 1.60x, command following 0.952, final lateral error on turning rows
+# 1.60 m, non-drivable AUROC 0.922 (scene-blind 0.878), PDMS 0.835 (constant acceleration
+# 0.789), off-road 0.060 (constant velocity 0.102); the agents are not placed (AUROC 0.509).
+# 13 min 10 s of training on one thread of a loaded 2-core machine.
+extends: tiny.yaml
+preset: small
+model:
+  config:
+    # Each risk cell reads the language model's image states through its own learned view,
+    # then by a projection of its own; the head reads the decoder's coarse map.
+    decoder_image_view: true
+    decoder_cell_projection: true
+    head_reads_cells: true
+    # A field that cannot yet place the camera's agents raises the road wherever they might
+    # be: at the tiny preset's agent weight the same 1,200 steps keep the non-drivable AUROC at
+    # the decoder's scene-blind level (0.861), without the agent term they reach 0.900.
+    field_weight_agent: 0.1
+train:
+  max_steps: 1200
+  field_compile: true       # the compiled field sampler: 0.6 s a step against 0.85 s without it (loaded machine)

@@ -146,7 +146,7 @@ class RiskFieldDecoder(nn.Module):
         self.output.bias.zero_()
         self.output.bias[:T] = math.log(self.initial_weight / (1.0 - self.initial_weight))
 
-    def forward(self, features: torch.Tensor, image_maps=None) -> GaussianRiskField:
+    def forward(self, features: torch.Tensor, image_maps=None, parts: str = "field"):
         """Decode a batch into its risk field.
 
         Args:
@@ -156,12 +156,21 @@ class RiskFieldDecoder(nn.Module):
                 field grid is resized bilinearly to it.
             image_maps: with ``image_view``, each scene's image-token states on the image's
                 token grid: a list of ``(d, h, w)`` or a ``(B, d, h, w)`` tensor.
+            parts: ``"field"``, ``"coarse_map"`` (the ``(B, C0, h, w)`` map before the
+                upsampling, which a head may read) or ``"both"`` (``(field, coarse_map)``).
+                Every part goes through this call, so hooks and sharding wrappers see it.
 
         Returns:
             ``GaussianRiskField`` with ``(B, T, H, W)`` float32 parameters: weight in (0, 1),
-            sigmas in ``(sigma_min, sigma_max)``.
+            sigmas in ``(sigma_min, sigma_max)``; or the coarse map, or both, as ``parts`` asks.
         """
-        return self.decode(self.coarse_map(features, image_maps))
+        if parts not in ("field", "coarse_map", "both"):
+            raise ValueError(f"parts must be 'field', 'coarse_map' or 'both', got {parts!r}")
+        coarse = self.coarse_map(features, image_maps)
+        if parts == "coarse_map":
+            return coarse
+        field = self.decode(coarse)
+        return (field, coarse) if parts == "both" else field
 
     def coarse_parameters(self) -> list[nn.Parameter]:
         """The weights ``coarse_map`` uses (everything before the upsampling)."""

@@ -447,12 +447,15 @@ class ReadVLAForPlanning(PreTrainedModel):
         # float32 parameters (B, T, H, W); beta_field = 0 skips the decoder and its losses.
         field, coarse = None, None
         if self.config.uses_field or self.config.head_reads_cells:
-            image_maps = None
+            inputs = [risk_states]
             if self.config.decoder_image_view:
-                image_maps = self._image_maps(hidden, input_ids, image_grid_thw)
-            coarse = self.field_decoder.coarse_map(risk_states, image_maps)  # (B, C0, h, w)
-        if self.config.uses_field:
-            field = self.field_decoder.decode(coarse)
+                inputs.append(self._image_maps(hidden, input_ids, image_grid_thw))
+            if not self.config.head_reads_cells:
+                field = self.field_decoder(*inputs)
+            elif self.config.uses_field:
+                field, coarse = self.field_decoder(*inputs, parts="both")  # coarse: (B, C0, h, w)
+            else:
+                coarse = self.field_decoder(*inputs, parts="coarse_map")
         proposals, scores = self.trajectory_head(
             query_states,
             velocity,

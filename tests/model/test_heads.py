@@ -325,3 +325,14 @@ def test_a_head_that_reads_the_cells_needs_the_map_and_moves_its_plans_with_it()
     after, _ = head(states, v, a, command, moved)
     torch.testing.assert_close(before[:2], after[:2])
     assert not torch.allclose(before[2], after[2])
+
+
+def test_the_decoder_hands_out_its_coarse_map_through_its_own_call():
+    decoder = _decoder()
+    states = torch.randn(2, 20, 12)
+    field, coarse = decoder(states, parts="both")
+    torch.testing.assert_close(coarse, decoder(states, parts="coarse_map"))
+    torch.testing.assert_close(field.weight, decoder(states).weight)
+    assert coarse.shape == (2, 8, 5, 4)
+    with pytest.raises(ValueError, match=r"parts must be 'field', 'coarse_map' or 'both', got 'map'"):
+        decoder(states, parts="map")

@@ -1,11 +1,12 @@
 # small: the camera world read from its image, the tiny demo's rows and base with a longer
 # budget (1,200 steps) and the reading that lets a small random model see:
 #   accelerate launch recipes/train_vla.py --config recipes/configs/small.yaml
-# Measured (one run, 265 test rows, README "Results"): ADE 0.953 m against the tiny demo's
+# Measured (seed 0, 265 test rows, README "Results"): ADE 0.953 m against the tiny demo's
 # 1.295 m, shuffled image 1.60x, command following 0.952, final lateral error on turning rows
 # 1.60 m, non-drivable AUROC 0.922 (scene-blind 0.878), PDMS 0.835 (constant acceleration
 # 0.789), off-road 0.060 (constant velocity 0.102); the agents are not placed (AUROC 0.509).
-# 13 min 10 s of training on one thread of a loaded 2-core machine.
+# Seed 1: 0.927 m, 1.54x, 0.944, 1.62 m, 0.919, PDMS 0.845, off-road 0.049. Training: 0.35-0.6 s
+# a step on one thread of the 2-core machine (7-13 min, as loaded), after ~40 s of compiling.
 extends: tiny.yaml
 preset: small
 model:

@@ -7,6 +7,7 @@
 # 0.789), off-road 0.060 (constant velocity 0.102); the agents are not placed (AUROC 0.509).
 # Seed 1: 0.927 m, 1.54x, 0.944, 1.62 m, 0.919, PDMS 0.845, off-road 0.049. Training: 0.35-0.6 s
 # a step on one thread of the 2-core machine (7-13 min, as loaded), after ~40 s of compiling.
+# From a fresh clone on 2 idle cores, install included: 9 min 23 s (1,200 steps in 5 min 27 s).
 extends: tiny.yaml
 preset: small
 model:

@@ -226,6 +226,11 @@ class RiskFieldDecoder(nn.Module):
                 x = torch.einsum("bnc,ncd->bnd", x, self.cell_weight.float()) + self.cell_bias.float()
             return x.transpose(1, 2).reshape(B, -1, h, w)
         if features.dim() == 4:
+            if self.image_view is not None:
+                raise ValueError(
+                    "this decoder reads the image through its risk cells (image_view); a BEV map has its "
+                    "own cells: build the decoder with image_view=False to decode a BEV map"
+                )
             if features.shape[1] != self.input_dim:
                 raise ValueError(
                     f"a BEV feature map must have {self.input_dim} channels (B, C, h, w), "

@@ -68,12 +68,21 @@ class ImageView(nn.Module):
 
     def forward(self, image_maps: list[torch.Tensor] | torch.Tensor) -> torch.Tensor:
         """``image_maps``: one ``(d, h, w)`` map per scene (a list, sizes may differ) or ``(B, d, h, w)``."""
-        resized = [
-            F.interpolate(m.float()[None], size=self.view_grid, mode="bilinear", align_corners=False)[0]
-            for m in image_maps
-        ]
-        maps = torch.stack(resized).flatten(2)  # (B, d, V)
-        maps = self.norm(maps.transpose(1, 2))  # (B, V, d)
-        weights = torch.softmax(self.gain * self.logits.float(), dim=-1)  # (N, V)
-        views = torch.einsum("nv,bvd->bnd", weights, maps)
+        if not torch.is_tensor(image_maps) and len({tuple(m.shape) for m in image_maps}) == 1:
+            image_maps = torch.stack(list(image_maps))  # one size: resize the batch at once
+        if torch.is_tensor(image_maps):
+            maps = F.interpolate(
+                image_maps.float(), size=self.view_grid, mode="bilinear", align_corners=False
+            )
+        else:
+            maps = torch.stack(
+                [
+                    F.interpolate(m.float()[None], size=self.view_grid, mode="bilinear", align_corners=False)[
+                        0
+                    ]
+                    for m in image_maps
+                ]
+            )
+        maps = self.norm(maps.flatten(2).transpose(1, 2))  # (B, V, d)
+        views = torch.einsum("nv,bvd->bnd", self.weights().flatten(1), maps)
         return self.proj(views)

@@ -309,6 +309,10 @@ def test_a_decoder_that_reads_the_image_needs_the_image_maps():
     torch.testing.assert_close(a[0], b[0])
     assert not torch.allclose(a[1], b[1])
     torch.testing.assert_close(decoder.decode(decoder.coarse_map(states, image)).weight, a)
+    with pytest.raises(
+        ValueError, match=r"a BEV map has its own cells: build the decoder with image_view=False"
+    ):
+        decoder(torch.randn(2, 12, 5, 4), image)
 
 
 def test_a_head_that_reads_the_cells_needs_the_map_and_moves_its_plans_with_it():

@@ -2,10 +2,13 @@
 # On a fresh machine with no GPU and no network it writes a tiny random Qwen3-VL
 # (outputs/tiny_base, ~0.3 M parameters) and 2000 sampled synthetic scenes, intersection-heavy
 # and with counterfactual groups (outputs/data/synthetic_tiny_v2, about 2700 rows), trains for
-# 400 steps (about 1.5 epochs), evaluates on the held-out test rows against the
+# 1,200 steps (about 4.5 epochs), evaluates on the held-out test rows against the
 # constant-velocity and constant-acceleration baselines, checks whether the model reads its
 # image and command and what its field marks (eval_results.json: sensitivity, field,
 # command following), and exports outputs/tiny/model for `read-vla infer`.
+# Each risk cell reads the language model's image states through its own learned view, so the
+# plan and the field follow the camera (README, "Results": shuffled image 1.6x, non-drivable
+# AUROC 0.92 against the scene-blind 0.88); the agents are not placed.
 preset: tiny
 seed: 0
 data:
@@ -51,6 +54,18 @@ model:
     beta_field: 0.5
     llm_training: full      # a random backbone has nothing for LoRA to adapt: train it all
     train_vision: true      # likewise the random vision tower (it must learn to see lead cars)
+    # Each risk cell reads the LM's image-token states through its own learned view (a softmax
+    # over a 16 x 16 view grid, model/image_view.py), then a projection of its own; the head
+    # reads the decoder's coarse map. Without them (the preset before, 400 steps) the plan
+    # ignored the image: shuffled image 1.00x, non-drivable AUROC 0.869 against the scene-blind
+    # 0.878. The paper decodes the field from H_r alone: these go beyond it.
+    decoder_image_view: true
+    decoder_cell_projection: true
+    head_reads_cells: true
+    # A field that cannot yet place the camera's agents raises the road wherever they might
+    # be: at agent weight 1 the same 1,200 steps keep the non-drivable AUROC at the decoder's
+    # scene-blind level (0.861); without the agent term they reach 0.900.
+    field_weight_agent: 0.1
 optim:
   lr: 1.0e-3                # small random model: a large rate for the backbone
   # Adam moves a weight by about lr per step: at 1e-3 the field decoder needed most of the
@@ -62,14 +77,15 @@ schedule:
   name: cosine
   warmup_ratio: 0.05
 train:
-  # 400 steps keep the one-command demo, install included, under 12 minutes on 2 idle cores
-  # (README, Results: 11 min 32 s, 0.7-0.9 s a step on the machine measured; 800 steps took
-  # 18 min 50 s).
-  max_steps: 400
+  # 1,200 steps keep the one-command demo, install included, under 12 minutes on 2 idle cores
+  # (README, Results: 0.27 s a step with the compiled field sampler; 400 steps without the
+  # image view learned nothing of the image).
+  max_steps: 1200
   epochs: null
   per_device_batch_size: 8  # one process on 2 cores: 8 scenes a step
   gradient_accumulation_steps: 1
   log_every_steps: 50
+  field_compile: true       # the compiled field sampler: 0.6 s a step against 0.85 s without it (loaded machine)
 checkpoint:
   every_steps: 500
   keep_last: 2

@@ -116,7 +116,7 @@ def test_parse_override_and_flatten():
 
 
 @pytest.mark.parametrize(
-    "name", ["debug", "tiny", "tiny_bev", "small", "qwen3vl_2b_navsim", "qwen3vl_2b_navsim_no_field"]
+    "name", ["debug", "tiny", "tiny_bev", "paper_head", "qwen3vl_2b_navsim", "qwen3vl_2b_navsim_no_field"]
 )
 def test_presets_load(name):
     config = load_config(PRESETS / f"{name}.yaml")
@@ -124,18 +124,20 @@ def test_presets_load(name):
     assert config.resolved_output_dir == Path("outputs") / name
 
 
-def test_the_small_preset_is_the_tiny_one_reading_its_image_for_longer():
+def test_the_demo_reads_its_image_and_tiny_bev_keeps_its_measured_settings():
     tiny = flatten(load_config(PRESETS / "tiny.yaml").to_dict())
-    small = flatten(load_config(PRESETS / "small.yaml").to_dict())
-    differences = {k: small.get(k) for k in set(tiny) | set(small) if tiny.get(k) != small.get(k)}
+    for key in ("decoder_image_view", "decoder_cell_projection", "head_reads_cells"):
+        assert tiny[f"model.config.{key}"] is True
+    bev = flatten(load_config(PRESETS / "tiny_bev.yaml").to_dict())
+    differences = {k: bev.get(k) for k in set(tiny) | set(bev) if tiny.get(k) != bev.get(k)}
     assert differences == {
-        "preset": "small",
-        "model.config.decoder_image_view": True,
-        "model.config.decoder_cell_projection": True,
-        "model.config.head_reads_cells": True,
-        "model.config.field_weight_agent": 0.1,
-        "train.max_steps": 1200,
-        "train.field_compile": True,
+        "preset": "tiny_bev",
+        "data.path": "outputs/data/synthetic_tiny_bev",
+        "data.synthetic.image": "bev",
+        "model.config.decoder_cell_projection": False,
+        "model.config.field_weight_agent": 1.0,
+        "train.max_steps": 400,
+        "train.field_compile": False,
     }
 
 

@@ -19,9 +19,12 @@ show that; these measures do, from the field's grid samples ``C`` (``(N, T, H, W
   same for every scene, whatever its shape.
 - ``mean_on_*``: the mean field on non-drivable, drivable, agent and free-drivable cells.
 
-``scene_blind_reference`` scores the best field that ignores the scene: each cell's
-frequency of being masked over the same scenes. A field that reads its scene should beat it;
-one that only learned where roads usually are matches it at best.
+``scene_blind_reference`` scores the best fields that ignore the scene, one per measure, each
+scene judged by the mask frequencies of the scenes outside its fold (5 folds, so the reference cannot
+memorise the scene it scores: frequencies from the same scenes mark every agent they hold):
+for the non-drivable AUROC each cell's share of non-drivable scenes; for the agent AUROC each cell's share of agent cover among the scenes where it is
+drivable. A field that reads its scene should beat both; one that only learned where roads
+and agents usually are matches them at best.
 """
 
 from __future__ import annotations
@@ -136,28 +139,64 @@ def field_quality(
     return out
 
 
-def scene_blind_reference(
-    non_drivable: np.ndarray, agent_occupancy: np.ndarray | None = None, border: int = DEFAULT_BORDER
-) -> dict:
-    """``field_quality`` of the per-cell mask frequencies over the same scenes (a scene-blind field).
+REFERENCE_FOLDS = 5
 
-    Its time-averaged value at a cell is the share of scenes where the cell is non-drivable;
-    its slice-``k`` value there also adds the share where an agent covers it at slice ``k``.
-    No field that ignores its scene separates masked cells better on these scenes.
+
+def scene_blind_fields(
+    non_drivable: np.ndarray, agent_occupancy: np.ndarray | None = None, folds: int = REFERENCE_FOLDS
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """The scene-blind fields of ``scene_blind_reference``: ``(N, 1, H, W)`` and ``(N, T, H, W)``.
+
+    Scene ``n`` lies in fold ``n % folds`` and gets the frequencies of the scenes outside its
+    fold: at cell ``c`` the share where ``c`` is non-drivable, and at slice ``k`` the share of
+    the scenes with ``c`` drivable where an agent covers ``c`` (0 where none has ``c``
+    drivable). Ranking drivable cells by that conditional share is the best one map can do
+    on the agent AUROC, which judges drivable cells only; the plain share would rank rarely
+    drivable cells low however often they hold an agent when they are drivable. Within a fold
+    the map is one constant per cell (ties, not a bias: leaving each scene out alone would
+    score it lower exactly where it is masked).
     """
     non_drivable = np.asarray(non_drivable, dtype=bool)
     N, H, W = non_drivable.shape
-    prior_ndr = non_drivable.mean(axis=0)  # (H, W)
-    if agent_occupancy is None:
-        values = np.broadcast_to(prior_ndr, (N, 1, H, W))
-        return field_quality(values, non_drivable, None, border)
-    agent_occupancy = np.asarray(agent_occupancy, dtype=bool)
-    T = agent_occupancy.shape[1]
-    prior_agent = agent_occupancy.mean(axis=0)  # (T, H, W)
-    # Agent frequencies ordered within the drivable range, non-drivable frequency on top of
-    # them: a single field that ranks both kinds of cell by how often they are masked.
-    values = np.broadcast_to(prior_ndr[None] + prior_agent, (N, T, H, W))
-    return field_quality(values, non_drivable, agent_occupancy, border)
+    folds = min(folds, N)
+    if folds < 2:
+        raise ValueError(f"the scene-blind reference needs at least 2 scenes (one fold held out), got {N}")
+    fold = np.arange(N) % folds
+    if agent_occupancy is not None:
+        agent_occupancy = np.asarray(agent_occupancy, dtype=bool)
+        if agent_occupancy.ndim != 4 or agent_occupancy.shape[0] != N or agent_occupancy.shape[2:] != (H, W):
+            raise ValueError(f"agent_occupancy must have shape ({N}, T, {H}, {W}), got {agent_occupancy.shape}")
+        drivable = ~non_drivable[:, None]  # (N, 1, H, W)
+        covered = agent_occupancy & drivable  # agents on drivable cells only, as the AUROC judges them
+        agents = np.zeros(agent_occupancy.shape)
+    ndr = np.zeros((N, 1, H, W))
+    for f in range(folds):
+        inside, outside = fold == f, fold != f
+        ndr[inside] = non_drivable[outside].mean(axis=0)
+        if agent_occupancy is not None:
+            count = drivable[outside].sum(axis=0)  # (1, H, W)
+            share = np.divide(covered[outside].sum(axis=0), count, out=np.zeros(covered.shape[1:]), where=count > 0)
+            agents[inside] = share
+    return ndr, (agents if agent_occupancy is not None else None)
+
+
+def scene_blind_reference(
+    non_drivable: np.ndarray, agent_occupancy: np.ndarray | None = None, border: int = DEFAULT_BORDER
+) -> dict:
+    """``field_quality`` of the scene-blind fields (``scene_blind_fields``), one per measure.
+
+    The non-drivable keys (``auroc_non_drivable``, ``mean_field``, ``mean_on_non_drivable``,
+    ``mean_on_drivable``, ``relative_spread``) come from the non-drivable frequencies, the agent
+    keys (``auroc_agent``, ``auroc_agent_per_slice``, ``mean_on_agent``, ``mean_on_free``) from
+    the conditional agent frequencies. Needs at least 2 scenes.
+    """
+    ndr, agents = scene_blind_fields(non_drivable, agent_occupancy)
+    out = field_quality(ndr, non_drivable, None, border)
+    if agents is not None:
+        agent_keys = ("auroc_agent", "auroc_agent_per_slice", "mean_on_agent", "mean_on_free")
+        judged = field_quality(agents, non_drivable, agent_occupancy, border)
+        out.update({key: judged[key] for key in agent_keys})
+    return out
 
 
 def _mean(values: np.ndarray) -> float:

@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from read_vla.eval.field_quality import auroc, field_quality, interior_mask, scene_blind_reference
+from read_vla.eval.field_quality import (
+    auroc,
+    field_quality,
+    interior_mask,
+    scene_blind_fields,
+    scene_blind_reference,
+)
 
 
 def test_auroc_closed_forms():
@@ -79,8 +85,56 @@ def test_border_cells_are_left_out():
 def test_scene_blind_reference_ignores_the_scene():
     non_drivable, agents = _scenes()
     reference = scene_blind_reference(non_drivable, agents, border=2)
-    assert reference["relative_spread"] == pytest.approx(0.0, abs=1e-12)  # the same field for every scene
+    # One map per fold, each from the scenes outside it: nearly the same field for every scene.
+    assert 0 < reference["relative_spread"] < 0.5
     assert 0.5 < reference["auroc_non_drivable"] < 1.0  # roads are often, not always, that wide
+    assert 0.5 < reference["auroc_agent"] < 1.0
+
+
+def test_scene_blind_fields_are_the_frequencies_outside_each_fold():
+    non_drivable, agents = _scenes(num=7)
+    ndr, agent = scene_blind_fields(non_drivable, agents, folds=3)
+    for n in range(7):
+        others = [m for m in range(7) if m % 3 != n % 3]
+        np.testing.assert_allclose(ndr[n, 0], non_drivable[others].mean(axis=0))
+        drivable = ~non_drivable[others][:, None]
+        covered = (agents[others] & drivable).sum(axis=0)
+        count = drivable.sum(axis=0)
+        expected = np.where(count > 0, covered / np.maximum(count, 1), 0.0)
+        np.testing.assert_allclose(agent[n], expected)
+
+
+def test_the_agent_reference_ranks_by_cover_among_drivable_scenes():
+    # Four kinds of scene, one of each in every fold, so each fold's map is the frequencies of
+    # all scenes. Cell a is drivable in kinds 0 and 1 and then always holds an agent; cell b is
+    # always drivable and holds one in kinds 0-2. Among drivable cells a is the surer bet
+    # (1 against 3/4), although it is drivable half as often (plain shares 1/2 against 3/4).
+    kind = np.arange(20) // 5
+    non_drivable = np.zeros((20, 1, 2), dtype=bool)
+    agents = np.zeros((20, 1, 1, 2), dtype=bool)
+    non_drivable[kind >= 2, 0, 0] = True
+    agents[kind <= 1, 0, 0, 0] = True
+    agents[kind <= 2, 0, 0, 1] = True
+    _, agent = scene_blind_fields(non_drivable, agents)
+    np.testing.assert_allclose(agent[:, 0, 0], np.broadcast_to([1.0, 0.75], (20, 2)))
+    # 10 agents on a above the 5 free b cells, 15 on b tied with them: (50 + 37.5) / 125 pairs.
+    assert scene_blind_reference(non_drivable, agents, border=0)["auroc_agent"] == pytest.approx(0.7)
+
+
+def test_a_reference_that_cannot_memorise_scenes_scores_scattered_agents_at_chance():
+    # Each scene's agent sits on a cell of its own: a map fitted on the same scenes would mark
+    # exactly those cells (AUROC near 1); the other folds' frequencies know nothing of them.
+    rng = np.random.default_rng(0)
+    N, H, W = 40, 12, 12
+    non_drivable = np.zeros((N, H, W), dtype=bool)
+    agents = np.zeros((N, 1, H, W), dtype=bool)
+    cells = rng.permutation(H * W)[:N]
+    agents[np.arange(N), 0, cells // W, cells % W] = True
+    assert scene_blind_reference(non_drivable, agents, border=0)["auroc_agent"] < 0.55
+    with pytest.raises(ValueError, match="at least 2 scenes"):
+        scene_blind_reference(non_drivable[:1], agents[:1])
+    with pytest.raises(ValueError, match=r"agent_occupancy must have shape \(40, T, 12, 12\)"):
+        scene_blind_reference(non_drivable, agents[:, :, :-1])
 
 
 def test_shapes_are_checked():

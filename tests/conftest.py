@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
+import sys
+import types
+
+import numpy as np
 import pytest
 import torch
 
@@ -38,3 +43,73 @@ def tiny_planner(tmp_path_factory):
     model = ReadVLAForPlanning.from_base(make_tiny_base(root / "base"), tiny_config())
     model.save_pretrained(root / "planner")
     return root / "planner"
+
+
+@pytest.fixture
+def fake_navsim(monkeypatch):
+    """Stand-ins for the NAVSIM and nuPlan classes a submission names, registered as modules."""
+
+    @dataclasses.dataclass
+    class TrajectorySampling:
+        num_poses: int | None = None
+        time_horizon: float | None = None
+        interval_length: float | None = None
+
+        def __post_init__(self):
+            if self.num_poses and self.interval_length and not self.time_horizon:
+                self.time_horizon = self.num_poses * self.interval_length
+
+    @dataclasses.dataclass
+    class Trajectory:
+        poses: np.ndarray
+        trajectory_sampling: TrajectorySampling = dataclasses.field(
+            default_factory=lambda: TrajectorySampling(8, 4.0, 0.5)
+        )
+
+    @dataclasses.dataclass
+    class SensorConfig:
+        cam_f0: object
+        cam_l0: object
+        cam_l1: object
+        cam_l2: object
+        cam_r0: object
+        cam_r1: object
+        cam_r2: object
+        cam_b0: object
+        lidar_pc: object
+
+    class AbstractAgent:
+        def __init__(self, trajectory_sampling, requires_scene: bool = False):
+            self._trajectory_sampling = trajectory_sampling
+            self.requires_scene = requires_scene
+
+    modules = {}
+    for name in (
+        "navsim",
+        "navsim.common",
+        "navsim.common.dataclasses",
+        "navsim.agents",
+        "navsim.agents.abstract_agent",
+        "nuplan",
+        "nuplan.planning",
+        "nuplan.planning.simulation",
+        "nuplan.planning.simulation.trajectory",
+        "nuplan.planning.simulation.trajectory.trajectory_sampling",
+    ):
+        modules[name] = types.ModuleType(name)
+        monkeypatch.setitem(sys.modules, name, modules[name])
+    for cls, module in (
+        (Trajectory, "navsim.common.dataclasses"),
+        (SensorConfig, "navsim.common.dataclasses"),
+        (AbstractAgent, "navsim.agents.abstract_agent"),
+        (TrajectorySampling, "nuplan.planning.simulation.trajectory.trajectory_sampling"),
+    ):
+        cls.__module__ = module
+        cls.__qualname__ = cls.__name__
+        setattr(modules[module], cls.__name__, cls)
+    from read_vla.integrations import navsim
+
+    monkeypatch.setattr(navsim, "_AGENT_CLASS", None)  # the agent class is built on first use
+    return types.SimpleNamespace(
+        Trajectory=Trajectory, TrajectorySampling=TrajectorySampling, SensorConfig=SensorConfig
+    )

@@ -6,7 +6,7 @@ JSON (``.json``)::
 
 in the ego frame of the scene (NAVSIM's: rear axle, x forward, y left, heading in radians).
 NAVSIM's submission pickle (``.pkl``) is read and written by
-``read_vla.integrations.navsim`` (safely: nothing in the file is executed). Both are
+``read_vla.eval.submission`` (safely: nothing in the file is executed). Both are
 written back in the layout they were read in, so a refined file drops in where the
 original went.
 """
@@ -23,6 +23,8 @@ import numpy as np
 
 from read_vla.conventions import NUM_POSES
 from read_vla.files import temporary_path
+
+from .submission import SUBMISSION_SUFFIXES, SubmissionError, read_submission, write_submission
 
 JSON_SUFFIXES = (".json",)
 
@@ -48,18 +50,12 @@ class TrajectoryFile:
     submission: object = None
 
 
-def _navsim():
-    from read_vla.integrations import navsim
-
-    return navsim
-
-
 def file_format(path) -> str:
     """``json`` or ``navsim`` from the suffix of ``path``."""
     suffix = Path(path).suffix.lower()
     if suffix in JSON_SUFFIXES:
         return "json"
-    if suffix in _navsim().SUBMISSION_SUFFIXES:
+    if suffix in SUBMISSION_SUFFIXES:
         return "navsim"
     raise TrajectoryFileError(
         f"{path}: unknown trajectory file type {suffix or '(no suffix)'!r}; use .json (token -> poses) "
@@ -91,11 +87,10 @@ def read_trajectory_file(path) -> TrajectoryFile:
     if not path.is_file():
         raise TrajectoryFileError(f"{path}: file not found")
     if kind == "navsim":
-        navsim = _navsim()
         try:
-            submission = navsim.read_submission(path)
+            submission = read_submission(path)
             trajectories = submission.trajectories()
-        except navsim.SubmissionError as error:
+        except SubmissionError as error:
             raise TrajectoryFileError(str(error)) from None
         trajectories = {t: np.asarray(p, dtype=np.float64) for t, p in trajectories.items()}
         if not trajectories:
@@ -133,10 +128,9 @@ def write_trajectory_file(
         raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
     kind = file_format(path)
     if kind == "navsim":
-        navsim = _navsim()
         source = like.submission if like is not None and like.submission is not None else None
         content = source.replaced(trajectories) if source is not None else trajectories
-        return navsim.write_submission(path, content, overwrite=overwrite)
+        return write_submission(path, content, overwrite=overwrite)
     data = {}
     for token, poses in trajectories.items():
         array = np.asarray(poses, dtype=np.float64)

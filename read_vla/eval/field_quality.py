@@ -165,7 +165,9 @@ def scene_blind_fields(
     if agent_occupancy is not None:
         agent_occupancy = np.asarray(agent_occupancy, dtype=bool)
         if agent_occupancy.ndim != 4 or agent_occupancy.shape[0] != N or agent_occupancy.shape[2:] != (H, W):
-            raise ValueError(f"agent_occupancy must have shape ({N}, T, {H}, {W}), got {agent_occupancy.shape}")
+            raise ValueError(
+                f"agent_occupancy must have shape ({N}, T, {H}, {W}), got {agent_occupancy.shape}"
+            )
         drivable = ~non_drivable[:, None]  # (N, 1, H, W)
         covered = agent_occupancy & drivable  # agents on drivable cells only, as the AUROC judges them
         agents = np.zeros(agent_occupancy.shape)
@@ -175,7 +177,9 @@ def scene_blind_fields(
         ndr[inside] = non_drivable[outside].mean(axis=0)
         if agent_occupancy is not None:
             count = drivable[outside].sum(axis=0)  # (1, H, W)
-            share = np.divide(covered[outside].sum(axis=0), count, out=np.zeros(covered.shape[1:]), where=count > 0)
+            share = np.divide(
+                covered[outside].sum(axis=0), count, out=np.zeros(covered.shape[1:]), where=count > 0
+            )
             agents[inside] = share
     return ndr, (agents if agent_occupancy is not None else None)
 

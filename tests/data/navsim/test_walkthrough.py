@@ -32,7 +32,7 @@ def walkthrough_commands() -> list[list[str]]:
 
 
 def test_the_walkthrough_builds_evaluates_and_refines(tiny_planner, tmp_path, monkeypatch, capsys):
-    import read_vla.cli_evaluate as cli_evaluate
+    import read_vla.cli.evaluate as cli_evaluate
     from read_vla.cli import main
 
     drawn = []  # the worst-scene figures are tested with the CLI; here they would only cost time

@@ -1,0 +1,7 @@
+"""``python -m read_vla.cli``: the ``read-vla`` command."""
+
+import sys
+
+from read_vla.cli import main
+
+sys.exit(main())

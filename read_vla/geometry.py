@@ -10,6 +10,7 @@ front-right), NAVSIM's ``BBCoordsIndex`` order. Angles are radians wrapped to (-
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -20,8 +21,37 @@ OVERLAP_EPS = 1e-9
 
 
 def wrap_angle(angle):
-    """Wrap radians to (-pi, pi] (numpy arrays or floats)."""
+    """Wrap radians to (-pi, pi]: numpy arrays and floats, or torch tensors (differentiable:
+    the identity almost everywhere; a tensor keeps its dtype and device)."""
+    if hasattr(angle, "remainder"):  # a torch tensor, without importing torch here
+        return math.pi - (math.pi - angle).remainder(2.0 * math.pi)
     return np.pi - np.mod(np.pi - np.asarray(angle, dtype=np.float64), 2.0 * np.pi)
+
+
+# ---------------------------------------------------------------------------- frames
+def to_frame(points: np.ndarray, pose) -> np.ndarray:
+    """``(..., 2)`` points in the frame of ``pose = (x, y, heading)`` (given in the points' frame)."""
+    points = np.asarray(points, dtype=np.float64)
+    x, y, h = (float(v) for v in pose[:3])
+    c, s = math.cos(h), math.sin(h)
+    dx, dy = points[..., 0] - x, points[..., 1] - y
+    return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
+
+
+def from_frame(points: np.ndarray, pose) -> np.ndarray:
+    """The inverse of ``to_frame``: ``(..., 2)`` points of ``pose``'s frame in the outer frame."""
+    points = np.asarray(points, dtype=np.float64)
+    x, y, h = (float(v) for v in pose[:3])
+    c, s = math.cos(h), math.sin(h)
+    px, py = points[..., 0], points[..., 1]
+    return np.stack([x + c * px - s * py, y + s * px + c * py], axis=-1)
+
+
+def poses_to_frame(poses: np.ndarray, pose) -> np.ndarray:
+    """``(..., 3)`` poses ``(x, y, heading)`` in the frame of ``pose``, headings wrapped."""
+    poses = np.asarray(poses, dtype=np.float64)
+    xy = to_frame(poses[..., :2], pose)
+    return np.concatenate([xy, wrap_angle(poses[..., 2:3] - float(pose[2]))], axis=-1)
 
 
 def box_corners(boxes: np.ndarray) -> np.ndarray:

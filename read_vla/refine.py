@@ -52,6 +52,7 @@ from dataclasses import dataclass, fields
 import torch
 
 from read_vla.field.grid import FieldGrid
+from read_vla.geometry import wrap_angle
 
 __all__ = [
     "RefineConfig",
@@ -323,12 +324,6 @@ def _driven(positions: torch.Tensor) -> torch.Tensor:
     return steps.cumsum(dim=-1)
 
 
-def _wrap(angles: torch.Tensor) -> torch.Tensor:
-    """Angles wrapped to (-pi, pi]."""
-    wrapped = torch.atan2(torch.sin(angles), torch.cos(angles))
-    return torch.where(wrapped <= -math.pi, wrapped + 2.0 * math.pi, wrapped)
-
-
 # ---------------------------------------------------------------------------- optimisation
 def _double_sum(K: int, device) -> torch.Tensor:
     """``(K, K)`` lower-triangular ``L[k, j] = k - j + 1``: positions from second differences.
@@ -479,7 +474,7 @@ def refine_trajectories(
         for start in range(0, per_sample, chunk):
             part = slice(start, start + chunk)
             result[:, part] = _optimise(field, packed[:, part], valid[:, part], times, config).detach()
-        result[..., 2] = _wrap(result[..., 2])
+        result[..., 2] = wrap_angle(result[..., 2])
         chosen = result[b_idx, rank[b_idx, m_idx]].to(out.dtype)  # (R, K, 3)
         out4[b_idx, m_idx] = chosen
         with torch.no_grad():

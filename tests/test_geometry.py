@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import shapely
+import torch
 
 from read_vla.geometry import (
     as_polygon,
@@ -14,10 +15,13 @@ from read_vla.geometry import (
     boxes_overlap,
     cell_centres_in_polygons,
     contains_points,
+    from_frame,
     points_in_any,
     points_in_boxes,
     points_in_polygon,
     polygons_from_corners,
+    poses_to_frame,
+    to_frame,
     wrap_angle,
 )
 
@@ -26,6 +30,29 @@ def test_wrap_angle_lands_in_half_open_interval():
     angles = np.array([np.pi, -np.pi, 3 * np.pi / 2, -3 * np.pi / 2, 0.25, 7.0])
     expected = np.array([np.pi, np.pi, -np.pi / 2, np.pi / 2, 0.25, 7.0 - 2 * np.pi])
     np.testing.assert_allclose(wrap_angle(angles), expected, atol=1e-12)
+
+
+def test_wrap_angle_of_a_tensor_matches_the_array_and_keeps_its_gradient():
+    angles = torch.tensor([np.pi, -np.pi, 3 * np.pi / 2, -3 * np.pi / 2, 0.25, 7.0], dtype=torch.float64)
+    angles.requires_grad_(True)
+    wrapped = wrap_angle(angles)
+    np.testing.assert_array_equal(wrapped.detach().numpy(), wrap_angle(angles.detach().numpy()))
+    wrapped.sum().backward()
+    assert torch.equal(angles.grad, torch.ones_like(angles))  # the identity almost everywhere
+    assert wrap_angle(torch.zeros(2, dtype=torch.float32)).dtype == torch.float32
+
+
+def test_frames_closed_forms_and_round_trip():
+    pose = (10.0, -2.0, math.pi / 2)  # at (10, -2), facing +y
+    np.testing.assert_allclose(
+        to_frame(np.array([[10.0, 3.0], [12.0, -2.0]]), pose), [[5.0, 0.0], [0.0, -2.0]], atol=1e-12
+    )
+    points = np.random.default_rng(0).normal(size=(7, 2)) * 20
+    np.testing.assert_allclose(from_frame(to_frame(points, pose), pose), points, atol=1e-12)
+    poses = np.array([[10.0, 3.0, math.pi], [10.0, -2.0, -math.pi / 2]])
+    np.testing.assert_allclose(
+        poses_to_frame(poses, pose), [[5.0, 0.0, math.pi / 2], [0.0, 0.0, math.pi]], atol=1e-12
+    )
 
 
 def test_box_corners_are_counter_clockwise_from_front_left():

@@ -16,6 +16,8 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from read_vla import geometry
+
 from .grid import FieldGrid
 
 
@@ -124,33 +126,19 @@ def rasterize_boxes(boxes, grid: FieldGrid, valid=None, include_center_cell: boo
 
 
 def points_in_polygon(points: torch.Tensor, polygon: torch.Tensor) -> torch.Tensor:
-    """Even-odd point-in-polygon test; points on an edge count as inside.
+    """Even-odd point-in-polygon test; points on an edge count as inside (``read_vla.geometry``'s).
 
     Args:
         points: ``(P, 2)``.
         polygon: ``(V, 2)`` vertices, open or closed (the last vertex may repeat the first).
 
     Returns:
-        ``(P,)`` bool.
+        ``(P,)`` bool, on the points' device.
     """
-    poly = polygon.to(torch.float64)
-    pts = points.to(torch.float64)
-    a = poly
-    b = torch.roll(poly, shifts=-1, dims=0)
-    px, py = pts[:, None, 0], pts[:, None, 1]  # (P, 1)
-    ax, ay, bx, by = a[None, :, 0], a[None, :, 1], b[None, :, 0], b[None, :, 1]  # (1, V)
-    straddles = (ay > py) != (by > py)
-    denom = torch.where(by == ay, torch.ones_like(by), by - ay)
-    x_cross = ax + (py - ay) * (bx - ax) / denom
-    crossings = (straddles & (px < x_cross)).sum(dim=1)
-    inside = crossings % 2 == 1
-    # Boundary: distance from the point to each segment is (numerically) zero.
-    ex, ey = bx - ax, by - ay
-    seg_len2 = (ex * ex + ey * ey).clamp_min(1e-18)
-    s = (((px - ax) * ex + (py - ay) * ey) / seg_len2).clamp(0.0, 1.0)
-    dist2 = (ax + s * ex - px) ** 2 + (ay + s * ey - py) ** 2
-    on_edge = (dist2 <= 1e-12).any(dim=1)
-    return inside | on_edge
+    inside = geometry.points_in_polygon(
+        points.detach().to("cpu", torch.float64).numpy(), polygon.detach().to("cpu", torch.float64).numpy()
+    )
+    return torch.from_numpy(inside).to(points.device)
 
 
 def rasterize_polygons(polygons: Sequence, grid: FieldGrid) -> torch.Tensor:

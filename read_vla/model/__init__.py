@@ -2,9 +2,10 @@
 
 from transformers import AutoConfig
 
+from read_vla.geometry import wrap_angle
 from read_vla.statistics import check_statistics, default_statistics, read_statistics, write_statistics
 
-from .action_head import TrajectoryHead, match_proposals, planning_losses, wrap_angle
+from .action_head import TrajectoryHead, match_proposals, planning_losses
 from .configuration_read_vla import ConfigError, ReadVLAConfig
 from .field_decoder import RiskFieldDecoder
 from .modeling_read_vla import LOSS_PARTS, ReadVLAForPlanning, ReadVLAOutput

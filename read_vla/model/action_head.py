@@ -14,25 +14,19 @@ and near and far poses alike.
 
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from read_vla.conventions import COMMANDS
 from read_vla.field.targets import constant_velocity_rollout
+from read_vla.geometry import wrap_angle
 from read_vla.statistics import check_statistics, default_statistics
 
 from .precision import Float32LayerNorm, Float32Linear
 from .standardizer import TokenStandardizer
 
 EGO_FEATURES = 4 + len(COMMANDS)  # vx, vy, ax, ay (normalised) + command one-hot
-
-
-def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
-    """Wrap radians to ``(-pi, pi]`` (differentiable: the identity almost everywhere)."""
-    return math.pi - torch.remainder(math.pi - angle, 2.0 * math.pi)
 
 
 class TrajectoryHead(nn.Module):

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from read_vla.conventions import NUM_POSES
-from read_vla.geometry import wrap_angle
+from read_vla.geometry import from_frame, poses_to_frame, to_frame
 
 from .pickles import NavsimDataError
 
@@ -206,23 +206,14 @@ def global_ego_pose(frame: dict) -> np.ndarray:
 def to_ego_frame(origin: np.ndarray, poses: np.ndarray) -> np.ndarray:
     """Global ``(..., 3)`` poses relative to the global ``origin`` pose (NAVSIM's
     ``convert_absolute_to_relative_se2_array``), headings wrapped to (-pi, pi]."""
-    poses = np.asarray(poses, dtype=np.float64)
-    points = to_ego_points(origin, poses[..., :2])
-    heading = wrap_angle(poses[..., 2] - origin[2])
-    return np.concatenate([points, heading[..., None]], axis=-1)
+    return poses_to_frame(poses, origin)
 
 
 def to_ego_points(origin: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Global ``(..., 2)`` points in the frame of the global pose ``origin``."""
-    points = np.asarray(points, dtype=np.float64)
-    c, s = np.cos(origin[2]), np.sin(origin[2])
-    dx, dy = points[..., 0] - origin[0], points[..., 1] - origin[1]
-    return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
+    return to_frame(points, origin)
 
 
 def to_global_points(origin: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Ego-frame ``(..., 2)`` points of the global pose ``origin`` in global coordinates."""
-    points = np.asarray(points, dtype=np.float64)
-    c, s = np.cos(origin[2]), np.sin(origin[2])
-    x, y = points[..., 0], points[..., 1]
-    return np.stack([origin[0] + c * x - s * y, origin[1] + s * x + c * y], axis=-1)
+    return from_frame(points, origin)

@@ -11,7 +11,14 @@ import math
 import numpy as np
 
 from read_vla.field.grid import FieldGrid
-from read_vla.geometry import box_corners, boxes_overlap, wrap_angle  # noqa: F401 (re-exported)
+from read_vla.geometry import (  # noqa: F401 (re-exported for the world's modules)
+    box_corners,
+    boxes_overlap,
+    points_in_any,
+    poses_to_frame,
+    to_frame,
+    wrap_angle,
+)
 
 # Arcs are sampled at this angular step: the chord of a 25 m radius arc then deviates from
 # the arc by under 4 mm, far below any tolerance a scorer or raster cares about.
@@ -146,23 +153,8 @@ def strip_polygon(path: Path, left: float, right: float) -> np.ndarray:
     return np.concatenate([right_edge, left_edge[::-1]])
 
 
-# ---------------------------------------------------------------------------- frames
-def to_frame(points: np.ndarray, pose: tuple[float, float, float]) -> np.ndarray:
-    """Express ``(..., 2)`` world points in the frame of ``pose = (x, y, heading)``."""
-    x, y, h = pose
-    c, s = math.cos(h), math.sin(h)
-    dx, dy = points[..., 0] - x, points[..., 1] - y
-    return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
-
-
-def poses_to_frame(poses: np.ndarray, pose: tuple[float, float, float]) -> np.ndarray:
-    """Express ``(..., 3)`` world poses ``(x, y, heading)`` in the frame of ``pose``."""
-    xy = to_frame(poses[..., :2], pose)
-    return np.concatenate([xy, wrap_angle(poses[..., 2:3] - pose[2])], axis=-1)
-
-
 # ---------------------------------------------------------------------------- rasters
-# Boxes (corners, overlap) and angle wrapping live in read_vla.geometry (imported above).
+# Boxes, frames, point-in-polygon tests and angle wrapping live in read_vla.geometry (imported above).
 def rasterize_polygons_fast(polygons: list[np.ndarray], grid: FieldGrid) -> np.ndarray:
     """``(H, W)`` bool union of filled polygons by the cell-centre rule of ``rasterize_polygons``.
 
@@ -194,25 +186,3 @@ def rasterize_polygons_fast(polygons: list[np.ndarray], grid: FieldGrid) -> np.n
         np.add.at(counts, (rows, column), 1)
         mask |= (np.cumsum(counts, axis=1)[:, :W] % 2) == 1
     return mask
-
-
-def points_in_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
-    """``(P,)`` bool: even-odd test of ``(P, 2)`` points against one ``(V, 2)`` polygon."""
-    a = np.asarray(polygon, dtype=np.float64)
-    b = np.roll(a, -1, axis=0)
-    px, py = points[:, None, 0], points[:, None, 1]
-    straddle = (a[None, :, 1] > py) != (b[None, :, 1] > py)
-    denom = np.where(b[:, 1] == a[:, 1], 1.0, b[:, 1] - a[:, 1])
-    x_cross = a[None, :, 0] + (py - a[None, :, 1]) * (b[None, :, 0] - a[None, :, 0]) / denom[None, :]
-    return (np.sum(straddle & (px < x_cross), axis=1) % 2) == 1
-
-
-def points_in_any(points: np.ndarray, polygons: list[np.ndarray]) -> np.ndarray:
-    """``(P,)`` bool: whether each point lies inside at least one of ``polygons``."""
-    inside = np.zeros(len(points), dtype=bool)
-    for polygon in polygons:
-        lo, hi = polygon.min(axis=0), polygon.max(axis=0)
-        near = np.all((points >= lo) & (points <= hi), axis=1) & ~inside
-        if near.any():
-            inside[near] = points_in_polygon(points[near], polygon)
-    return inside

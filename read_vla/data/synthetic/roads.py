@@ -166,7 +166,7 @@ def _body_fits(road_map: RoadMap, ahead: float = 75.0) -> bool:
     along = EGO_REAR_TO_CENTER + EGO_LENGTH * np.array([0.5, -0.5, -0.5, 0.5])
     across = EGO_WIDTH * np.array([0.5, 0.5, -0.5, -0.5])
     corners = np.stack([xy[:, :1] + along * c - across * n, xy[:, 1:] + along * n + across * c], axis=-1)
-    return bool(points_in_any(corners.reshape(-1, 2), road_map.drivable_polygons()).all())
+    return bool(points_in_any(corners.reshape(-1, 2), road_map.drivable_polygons(), boundary=False).all())
 
 
 # ---------------------------------------------------------------------------- open roads

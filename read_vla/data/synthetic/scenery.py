@@ -332,7 +332,7 @@ def _scenery(world: World, rng, pose, urban: bool, drivable_map: list[np.ndarray
         boxes[mine, 2] = heading
     boxes[:, 3], boxes[:, 4] = length, depth
     points = np.concatenate([box_corners(boxes), boxes[:, None, :2]], axis=1)  # (count, 5, 2)
-    clear = ~points_in_any(points.reshape(-1, 2), drivable_map).reshape(count, 5).any(axis=1)
+    clear = ~points_in_any(points.reshape(-1, 2), drivable_map, boundary=False).reshape(count, 5).any(axis=1)
     local = to_frame(boxes[:, :2], pose)
     objects = []
     for index in np.nonzero(clear)[0]:

@@ -577,7 +577,9 @@ def _prune(agents: list[Agent], hazard: list[int], route: Path, s: np.ndarray, r
     if (sidewalk & keep).any():
         corners = box_corners(boxes[sidewalk][:, slices]).reshape(-1, 2)
         on_road = (
-            points_in_any(corners, road_map.drivable_polygons()).reshape(int(sidewalk.sum()), -1).any(axis=1)
+            points_in_any(corners, road_map.drivable_polygons(), boundary=False)
+            .reshape(int(sidewalk.sum()), -1)
+            .any(axis=1)
         )
         keep[np.nonzero(sidewalk)[0][on_road]] = False
     at_slices = boxes[:, slices]

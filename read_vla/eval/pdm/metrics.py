@@ -17,7 +17,7 @@ from scipy.signal import savgol_filter
 
 from read_vla.geometry import box_corners, boxes_overlap, polygons_from_corners
 
-from . import config as C
+from . import config
 from .scene import Observation, PDMMap, ego_box
 
 
@@ -35,7 +35,9 @@ class EgoGeometry:
     rear_axle_in_intersection: np.ndarray  # (N, T) bool
 
 
-def ego_geometry(states: np.ndarray, pdm_map: PDMMap, vehicle: C.Vehicle = C.PACIFICA) -> EgoGeometry:
+def ego_geometry(
+    states: np.ndarray, pdm_map: PDMMap, vehicle: config.Vehicle = config.PACIFICA
+) -> EgoGeometry:
     """pdm_scorer.py ``_calculate_ego_area``: multiple lanes, off the drivable area, oncoming."""
     boxes = ego_box(states[..., :3], vehicle)
     corners = box_corners(boxes)
@@ -73,11 +75,11 @@ def _relative_angle(ego_pose: np.ndarray, point: np.ndarray) -> float:
     return float(np.arccos(dot))
 
 
-def _is_ahead(ego_pose, point, cfg: C.ScorerConfig) -> bool:
+def _is_ahead(ego_pose, point, cfg: config.ScorerConfig) -> bool:
     return _relative_angle(ego_pose, point) < np.deg2rad(cfg.agent_ahead_angle_deg)
 
 
-def _is_behind(ego_pose, point, cfg: C.ScorerConfig) -> bool:
+def _is_behind(ego_pose, point, cfg: config.ScorerConfig) -> bool:
     return _relative_angle(ego_pose, point) > np.deg2rad(cfg.agent_behind_angle_deg)
 
 
@@ -99,7 +101,7 @@ def no_at_fault_collisions(
     states: np.ndarray,
     geometry: EgoGeometry,
     observation: Observation,
-    cfg: C.ScorerConfig = C.SCORER,
+    cfg: config.ScorerConfig = config.SCORER,
 ) -> np.ndarray:
     """NC ``(N,)``: 0 for an at-fault collision with an agent, 0.5 with a static object, else 1.
 
@@ -117,7 +119,7 @@ def no_at_fault_collisions(
             continue
         state = states[p, t]
         agent_box = observation.boxes[a, t]
-        ego_speed = np.hypot(state[C.VX], state[C.VY])
+        ego_speed = np.hypot(state[config.VX], state[config.VY])
         if ego_speed <= cfg.collision_ego_stopped_speed:
             at_fault = False
         elif observation.stopped[a]:
@@ -144,14 +146,16 @@ def drivable_area_compliance(geometry: EgoGeometry) -> np.ndarray:
     return np.where(geometry.non_drivable.any(axis=-1), 0.0, 1.0)
 
 
-def driving_direction_compliance(geometry: EgoGeometry, cfg: C.ScorerConfig = C.SCORER) -> np.ndarray:
+def driving_direction_compliance(
+    geometry: EgoGeometry, cfg: config.ScorerConfig = config.SCORER
+) -> np.ndarray:
     """DDC ``(N,)``: distance driven against traffic (centre in no on-route lane, outside
     intersections) summed over 1 s windows; its maximum < 2 m -> 1, < 6 m -> 0.5, else 0."""
     centres = geometry.centres
     step = np.zeros(centres.shape[:2])
     step[:, 1:] = np.hypot(*(centres[:, 1:] - centres[:, :-1]).transpose(2, 0, 1))
     step[~geometry.oncoming | geometry.centre_in_intersection] = 0.0
-    horizon = int(cfg.driving_direction_horizon / C.INTERVAL)
+    horizon = int(cfg.driving_direction_horizon / config.INTERVAL)
     cumulative = np.concatenate([np.zeros((len(step), 1)), np.cumsum(step, axis=1)], axis=1)
     T = step.shape[1]
     ends = np.arange(T) + 1
@@ -196,7 +200,7 @@ def time_to_collision_within_bound(
     geometry: EgoGeometry,
     observation: Observation,
     version: str,
-    cfg: C.ScorerConfig = C.SCORER,
+    cfg: config.ScorerConfig = config.SCORER,
 ) -> np.ndarray:
     """TTC ``(N,)``: 0 when the ego box, moved ahead 0 / 0.3 / 0.6 / 0.9 s at its current speed,
     meets an agent ahead (or one not behind while the ego is in several lanes, off-road or in
@@ -205,8 +209,8 @@ def time_to_collision_within_bound(
     shifts = np.arange(0, int(cfg.future_collision_horizon_window * 10), cfg.ttc_shift_stride)
     last = (T - 1) - shifts.max() if version == "v2" else T - 1
     steps = np.arange(last + 1)
-    speed = np.hypot(states[..., C.VX], states[..., C.VY])
-    heading = states[..., C.HEADING]
+    speed = np.hypot(states[..., config.VX], states[..., config.VY])
+    heading = states[..., config.HEADING]
     scores = np.ones(N)
     cleared: list[set[int]] = [set() for _ in range(N)]
     A = len(observation.boxes)
@@ -216,7 +220,7 @@ def time_to_collision_within_bound(
     candidates = []
     for j, shift in enumerate(shifts):
         moved = geometry.boxes[:, steps].copy()
-        dt = shift * C.INTERVAL
+        dt = shift * config.INTERVAL
         moved[..., 0] += np.cos(heading[:, steps]) * speed[:, steps] * dt
         moved[..., 1] += np.sin(heading[:, steps]) * speed[:, steps] * dt
         target = np.minimum(steps + shift, observation.num_steps - 1)
@@ -243,11 +247,13 @@ def time_to_collision_within_bound(
     return scores
 
 
-def lane_keeping(geometry: EgoGeometry, pdm_map: PDMMap, cfg: C.ScorerConfig = C.SCORER) -> np.ndarray:
+def lane_keeping(
+    geometry: EgoGeometry, pdm_map: PDMMap, cfg: config.ScorerConfig = config.SCORER
+) -> np.ndarray:
     """LK ``(N,)``: 0 when the centre stays > 0.5 m from the centreline for 2 s running
     (steps in intersections are skipped without resetting the count)."""
     deviation = pdm_map.centerline.distance(geometry.centres) > cfg.lane_keeping_deviation_limit  # (N, T)
-    required = int(np.ceil(cfg.lane_keeping_horizon_window / C.INTERVAL))
+    required = int(np.ceil(cfg.lane_keeping_horizon_window / config.INTERVAL))
     scores = np.ones(len(deviation))
     for p in range(len(deviation)):
         count = 0
@@ -262,11 +268,11 @@ def lane_keeping(geometry: EgoGeometry, pdm_map: PDMMap, cfg: C.ScorerConfig = C
 
 
 # ---------------------------------------------------------------------------- comfort
-def _center_acceleration(states: np.ndarray, vehicle: C.Vehicle) -> np.ndarray:
+def _center_acceleration(states: np.ndarray, vehicle: config.Vehicle) -> np.ndarray:
     """``(N, T, 2)`` acceleration at the box centre (pdm_geometry_utils.py ``get_acceleration_shifted``)."""
     d = vehicle.rear_axle_to_center
-    w, alpha = states[..., C.YAW_RATE], states[..., C.YAW_ACCEL]
-    return np.stack([states[..., C.AX] + d * w**2 + d * alpha, states[..., C.AY]], axis=-1)
+    w, alpha = states[..., config.YAW_RATE], states[..., config.YAW_ACCEL]
+    return np.stack([states[..., config.AX] + d * w**2 + d * alpha, states[..., config.AY]], axis=-1)
 
 
 @lru_cache(maxsize=64)
@@ -278,7 +284,7 @@ def _savgol_matrix(length: int, window: int, poly_order: int, deriv: int) -> np.
     """
     eye = np.eye(length)
     return savgol_filter(
-        eye, polyorder=poly_order, window_length=window, deriv=deriv, delta=C.INTERVAL, axis=0
+        eye, polyorder=poly_order, window_length=window, deriv=deriv, delta=config.INTERVAL, axis=0
     )
 
 
@@ -302,7 +308,7 @@ def _unwrap(headings: np.ndarray) -> np.ndarray:
 
 
 def comfort_features(
-    states: np.ndarray, vehicle: C.Vehicle = C.PACIFICA, rule: str = "v2"
+    states: np.ndarray, vehicle: config.Vehicle = config.PACIFICA, rule: str = "v2"
 ) -> dict[str, np.ndarray]:
     """Savitzky-Golay estimates ``(N, T)`` as pdm_comfort_metrics.py computes them.
 
@@ -311,17 +317,17 @@ def comfort_features(
     accelerations smoothed over the whole horizon, jerks differentiated over it.
     """
     T = states.shape[-2]
-    magnitude = np.hypot(states[..., C.AX], states[..., C.AY])
+    magnitude = np.hypot(states[..., config.AX], states[..., config.AY])
     mag = _smoothed(magnitude, 8)
     if rule == "v1":
-        lon_raw, lat_raw = states[..., C.AX], states[..., C.AY]
+        lon_raw, lat_raw = states[..., config.AX], states[..., config.AY]
         lon, lat = _smoothed(lon_raw, T), _smoothed(lat_raw, T)
         lon_for_jerk, jerk_window = _smoothed(lon_raw, 8), T
     else:
         centre = _center_acceleration(states, vehicle)
         lon, lat = _smoothed(centre[..., 0], 8), _smoothed(centre[..., 1], 8)
         lon_for_jerk, jerk_window = lon, 15
-    headings = _unwrap(states[..., C.HEADING])
+    headings = _unwrap(states[..., config.HEADING])
     return {
         "lon_acceleration": lon,
         "lat_acceleration": lat,
@@ -341,16 +347,18 @@ def _within(values: np.ndarray, low: float | None, high: float | None) -> np.nda
     return ((values > low) & (values < high)).all(axis=-1)
 
 
-def is_comfortable(states: np.ndarray, vehicle: C.Vehicle = C.PACIFICA, rule: str = "v2") -> np.ndarray:
+def is_comfortable(
+    states: np.ndarray, vehicle: config.Vehicle = config.PACIFICA, rule: str = "v2"
+) -> np.ndarray:
     """``(N,)`` float: 1 when every comfort bound holds at every step (``ego_is_comfortable``)."""
     f = comfort_features(states, vehicle, rule)
     ok = (
-        _within(f["lon_acceleration"], C.MIN_LON_ACCEL, C.MAX_LON_ACCEL)
-        & _within(f["lat_acceleration"], -C.MAX_ABS_LAT_ACCEL, C.MAX_ABS_LAT_ACCEL)
-        & _within(f["jerk"], -C.MAX_ABS_MAG_JERK, C.MAX_ABS_MAG_JERK)
-        & _within(f["lon_jerk"], -C.MAX_ABS_LON_JERK, C.MAX_ABS_LON_JERK)
-        & _within(f["yaw_accel"], -C.MAX_ABS_YAW_ACCEL, C.MAX_ABS_YAW_ACCEL)
-        & _within(f["yaw_rate"], -C.MAX_ABS_YAW_RATE, C.MAX_ABS_YAW_RATE)
+        _within(f["lon_acceleration"], config.MIN_LON_ACCEL, config.MAX_LON_ACCEL)
+        & _within(f["lat_acceleration"], -config.MAX_ABS_LAT_ACCEL, config.MAX_ABS_LAT_ACCEL)
+        & _within(f["jerk"], -config.MAX_ABS_MAG_JERK, config.MAX_ABS_MAG_JERK)
+        & _within(f["lon_jerk"], -config.MAX_ABS_LON_JERK, config.MAX_ABS_LON_JERK)
+        & _within(f["yaw_accel"], -config.MAX_ABS_YAW_ACCEL, config.MAX_ABS_YAW_ACCEL)
+        & _within(f["yaw_rate"], -config.MAX_ABS_YAW_RATE, config.MAX_ABS_YAW_RATE)
     )
     return ok.astype(np.float64)
 
@@ -381,9 +389,9 @@ def two_frame_extended_comfort(current: np.ndarray, previous: np.ndarray, overla
         return float(np.sqrt(np.mean((a[key] - b[key]) ** 2)))
 
     ok = (
-        rms("acceleration") <= C.EC_ACCELERATION
-        and rms("jerk") <= C.EC_JERK
-        and rms("yaw_rate") <= C.EC_YAW_RATE
-        and rms("yaw_accel_ec") <= C.EC_YAW_ACCEL
+        rms("acceleration") <= config.EC_ACCELERATION
+        and rms("jerk") <= config.EC_JERK
+        and rms("yaw_rate") <= config.EC_YAW_RATE
+        and rms("yaw_accel_ec") <= config.EC_YAW_ACCEL
     )
     return 1.0 if ok else 0.0

@@ -20,11 +20,11 @@ from shapely.ops import substring
 
 from read_vla.geometry import box_corners, polygons_from_corners, wrap_angle
 
-from . import config as C
+from . import config
 from .scene import CenterlinePath, Observation, PDMMap, ego_box
 
 
-def starting_speed_limit(pdm_map: PDMMap, vehicle: C.Vehicle = C.PACIFICA) -> float | None:
+def starting_speed_limit(pdm_map: PDMMap, vehicle: config.Vehicle = config.PACIFICA) -> float | None:
     """The speed limit of PDM-Closed's starting lane (abstract_pdm_planner.py ``_get_starting_lane``).
 
     The on-route lane under the rear axle with the smallest heading error; else the on-route
@@ -76,9 +76,9 @@ def idm_proposals(
     start: np.ndarray,
     pdm_map: PDMMap,
     observation: Observation,
-    idm: C.IDMConfig = C.IDM,
-    vehicle: C.Vehicle = C.PACIFICA,
-    num_steps: int = C.NUM_STEPS,
+    idm: config.IDMConfig = config.IDM,
+    vehicle: config.Vehicle = config.PACIFICA,
+    num_steps: int = config.NUM_STEPS,
 ) -> np.ndarray:
     """``(P, num_steps + 1, 3)`` reference poses of every (path, policy) proposal.
 
@@ -90,7 +90,7 @@ def idm_proposals(
     fractions = np.asarray(idm.speed_limit_fractions)
     target = np.maximum(fractions * (limit if limit is not None else idm.fallback_target_velocity), 1e-6)
     F = len(fractions)
-    dt = C.INTERVAL
+    dt = config.INTERVAL
     all_poses = []
     A = len(observation.boxes)
     steps = np.arange(num_steps + 1)
@@ -102,7 +102,7 @@ def idm_proposals(
     agent_speed = np.hypot(observation.velocity[:, 0], observation.velocity[:, 1])
     for path in paths:
         progress = np.full(F, float(path.project(np.zeros(2))))
-        speed = np.full(F, float(start[C.VX]))
+        speed = np.full(F, float(start[config.VX]))
         travelled = np.zeros((F, num_steps + 1))  # IDM progress per step; poses follow at the end
         travelled[:, 0] = progress
         corridor = _corridor(path, progress[0], abs(target.max()) * idm.trajectory_steps * dt, vehicle.width)
@@ -172,7 +172,7 @@ def pdm_closed(
     pdm_map: PDMMap,
     observation: Observation,
     score: Callable[[np.ndarray], np.ndarray],
-    idm: C.IDMConfig = C.IDM,
+    idm: config.IDMConfig = config.IDM,
 ) -> tuple[np.ndarray, np.ndarray]:
     """PDM-Closed's chosen reference poses ``(41, 3)`` and all its proposals ``(P, 41, 3)``.
 

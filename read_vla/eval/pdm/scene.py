@@ -26,7 +26,7 @@ import shapely
 from read_vla.data.schema import NUM_AGENT_SLICES, red_light_states
 from read_vla.geometry import as_polygon, box_corners, boxes_overlap, wrap_angle
 
-from . import config as C
+from . import config
 from .simulation import interpolate_poses
 
 
@@ -180,11 +180,11 @@ def slice_of_step(num_steps: int) -> np.ndarray:
     repeat for the steps up to the next frame (steps 0-4 slice 0, .., step 40 slice 8);
     steps past 4 s keep the last slice.
     """
-    per_slice = int(round(C.PLAN_DT / C.INTERVAL))
+    per_slice = int(round(config.PLAN_DT / config.INTERVAL))
     return np.minimum(np.arange(num_steps + 1) // per_slice, NUM_AGENT_SLICES - 1)
 
 
-def logged_red_lights(row: Mapping, num_steps: int = C.NUM_STEPS) -> RedLights:
+def logged_red_lights(row: Mapping, num_steps: int = config.NUM_STEPS) -> RedLights:
     """The row's red lights at every 0.1 s step as the log has them (``red_light_states``)."""
     zones = _polygons(row.get("red_lights", []))
     if not zones:
@@ -193,7 +193,7 @@ def logged_red_lights(row: Mapping, num_steps: int = C.NUM_STEPS) -> RedLights:
     return RedLights(zones, states[:, slice_of_step(num_steps)], np.zeros(len(zones), dtype=bool))
 
 
-def current_red_lights(row: Mapping, num_steps: int = C.NUM_STEPS) -> RedLights:
+def current_red_lights(row: Mapping, num_steps: int = config.NUM_STEPS) -> RedLights:
     """The lights red at t = 0, red for the whole horizon: PDM-Closed's view (pdm_observation.py
     ``update``); a zone the ego already lies within is a collided token it never stops for."""
     zones = [z for z, red in zip(_polygons(row.get("red_lights", [])), red_light_states(row)[:, 0]) if red]
@@ -246,7 +246,7 @@ def _agent_arrays(row: Mapping) -> tuple[np.ndarray, np.ndarray, list[str], np.n
     return boxes, valid, kinds, velocity
 
 
-def ego_box(state: np.ndarray, vehicle: C.Vehicle = C.PACIFICA) -> np.ndarray:
+def ego_box(state: np.ndarray, vehicle: config.Vehicle = config.PACIFICA) -> np.ndarray:
     """``(..., 5)`` ego footprint of ``(..., >= 3)`` rear-axle states."""
     state = np.asarray(state, dtype=np.float64)
     h = state[..., 2]
@@ -256,7 +256,7 @@ def ego_box(state: np.ndarray, vehicle: C.Vehicle = C.PACIFICA) -> np.ndarray:
 
 
 def logged_observation(
-    row: Mapping, num_steps: int = C.NUM_STEPS, remove_colliding: bool = True
+    row: Mapping, num_steps: int = config.NUM_STEPS, remove_colliding: bool = True
 ) -> Observation:
     """Logged agents interpolated to ``num_steps + 1`` states at 0.1 s (NAVSIM's metric cache).
 
@@ -269,8 +269,8 @@ def logged_observation(
     boxes, valid, kinds, velocity0 = _agent_arrays(row)
     A = len(boxes)
     T = num_steps + 1
-    times = C.INTERVAL * np.arange(T)
-    slice_times = C.PLAN_DT * np.arange(9)
+    times = config.INTERVAL * np.arange(T)
+    slice_times = config.PLAN_DT * np.arange(9)
     out = np.full((A, T, 5), np.nan)
     present = np.zeros((A, T), dtype=bool)
     velocity = np.zeros((A, 2))
@@ -299,8 +299,8 @@ def logged_observation(
                 slice_times[seen[1]] - slice_times[seen[0]]
             )
     out[~present] = np.nan
-    dynamic = np.array([k in C.VEHICLE_TYPES for k in kinds], dtype=bool)
-    stopped = ~dynamic | (np.hypot(velocity[:, 0], velocity[:, 1]) <= C.SCORER.track_stopped_speed)
+    dynamic = np.array([k in config.VEHICLE_TYPES for k in kinds], dtype=bool)
+    stopped = ~dynamic | (np.hypot(velocity[:, 0], velocity[:, 1]) <= config.SCORER.track_stopped_speed)
     lights = logged_red_lights(row, num_steps)
     observation = Observation(out, present, dynamic, stopped, velocity, np.zeros(A, dtype=bool), lights)
     if remove_colliding and A:
@@ -311,7 +311,7 @@ def logged_observation(
 
 
 def forecast_observation(
-    row: Mapping, num_steps: int = C.NUM_STEPS + 10, map_radius: float = C.IDM.map_radius
+    row: Mapping, num_steps: int = config.NUM_STEPS + 10, map_radius: float = config.IDM.map_radius
 ) -> Observation:
     """Agents seen at t = 0, moved at constant velocity: what PDM-Closed plans against.
 
@@ -327,17 +327,17 @@ def forecast_observation(
     boxes, velocity = boxes[near, 0], velocity[near]
     kinds = [k for k, n in zip(kinds, near) if n]
     A = len(boxes)
-    dynamic = np.array([k in C.VEHICLE_TYPES for k in kinds], dtype=bool)
+    dynamic = np.array([k in config.VEHICLE_TYPES for k in kinds], dtype=bool)
     speed = np.hypot(velocity[:, 0], velocity[:, 1])
     forward = np.abs(wrap_angle(boxes[:, 2] - np.arctan2(velocity[:, 1], velocity[:, 0]))) < np.pi / 2
     direction = np.where(forward, boxes[:, 2], boxes[:, 2] + np.pi)
     dxy = np.where(
         dynamic[:, None], speed[:, None] * np.stack([np.cos(direction), np.sin(direction)], -1), 0.0
     )
-    times = C.INTERVAL * np.arange(num_steps + 1)
+    times = config.INTERVAL * np.arange(num_steps + 1)
     out = np.repeat(boxes[:, None], num_steps + 1, axis=1)
     out[..., :2] += times[None, :, None] * dxy[:, None]
-    stopped = ~dynamic | (speed <= C.SCORER.track_stopped_speed)
+    stopped = ~dynamic | (speed <= config.SCORER.track_stopped_speed)
     ignored = boxes_overlap(boxes, ego_box(np.zeros(3))[None]) if A else np.zeros(0, dtype=bool)
     present = np.ones((A, num_steps + 1), dtype=bool)
     lights = current_red_lights(row, num_steps)

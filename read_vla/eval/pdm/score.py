@@ -25,8 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import config as C
-from . import metrics as M
+from . import config, metrics
 from .planner import idm_proposals
 from .scene import Observation, PDMMap, build_map, forecast_observation, logged_observation
 from .simulation import initial_state, interpolate_poses, plan_to_reference, simulate
@@ -96,7 +95,7 @@ def _check_version(version: str) -> None:
         raise ValueError(f"version must be one of {', '.join(VERSIONS)}, got {version!r}")
 
 
-def _weights(version: str, cfg: C.ScorerConfig) -> dict[str, float]:
+def _weights(version: str, cfg: config.ScorerConfig) -> dict[str, float]:
     if version == "v1":
         return {
             "ego_progress": cfg.progress_weight,
@@ -119,29 +118,29 @@ def evaluate_states(
     observation: Observation,
     version: str,
     history: np.ndarray | None = None,
-    cfg: C.ScorerConfig = C.SCORER,
+    cfg: config.ScorerConfig = config.SCORER,
 ) -> dict[str, np.ndarray]:
     """Every sub-score ``(N,)`` of simulated states ``(N, 41, 11)`` scored together.
 
     EP is normalised over this batch (NAVSIM scores the plan with PDM-Closed's trajectory);
     ``score`` here leaves out EC (``finalise`` adds it). Also returns ``raw_progress``.
     """
-    geometry = M.ego_geometry(states, pdm_map)
+    geometry = metrics.ego_geometry(states, pdm_map)
     out = {
-        "no_at_fault_collisions": M.no_at_fault_collisions(states, geometry, observation, cfg),
-        "drivable_area_compliance": M.drivable_area_compliance(geometry),
-        "time_to_collision_within_bound": M.time_to_collision_within_bound(
+        "no_at_fault_collisions": metrics.no_at_fault_collisions(states, geometry, observation, cfg),
+        "drivable_area_compliance": metrics.drivable_area_compliance(geometry),
+        "time_to_collision_within_bound": metrics.time_to_collision_within_bound(
             states, geometry, observation, version, cfg
         ),
     }
-    raw = M.raw_progress(geometry, pdm_map)
+    raw = metrics.raw_progress(geometry, pdm_map)
     if version == "v1":
-        out["comfort"] = M.is_comfortable(states, rule="v1")
+        out["comfort"] = metrics.is_comfortable(states, rule="v1")
     else:
-        out["driving_direction_compliance"] = M.driving_direction_compliance(geometry, cfg)
-        out["traffic_light_compliance"] = M.traffic_light_compliance(geometry, observation)
-        out["lane_keeping"] = M.lane_keeping(geometry, pdm_map, cfg)
-        out["history_comfort"] = M.history_comfort(states, history)
+        out["driving_direction_compliance"] = metrics.driving_direction_compliance(geometry, cfg)
+        out["traffic_light_compliance"] = metrics.traffic_light_compliance(geometry, observation)
+        out["lane_keeping"] = metrics.lane_keeping(geometry, pdm_map, cfg)
+        out["history_comfort"] = metrics.history_comfort(states, history)
     multiplicative = np.prod([out[k] for k in MULTIPLICATIVE[version]], axis=0)
     masked = raw * multiplicative
     norm = masked.max()
@@ -164,7 +163,9 @@ def evaluate_states(
     return out
 
 
-def finalise(values: dict[str, float], version: str, cfg: C.ScorerConfig = C.SCORER) -> dict[str, float]:
+def finalise(
+    values: dict[str, float], version: str, cfg: config.ScorerConfig = config.SCORER
+) -> dict[str, float]:
     """Recompute the product, the weighted mean and ``score`` of one plan's sub-scores
     (EC's weight dropped when EC is NaN), as ``compute_final_scores`` does."""
     values = dict(values)
@@ -185,13 +186,13 @@ def _history_states(row: Mapping) -> np.ndarray | None:
     history = np.asarray(row["ego_history"], dtype=np.float64).reshape(-1, 3)
     poses = np.concatenate([history, np.zeros((1, 3))])[None]
     times = np.array([-1.5, -1.0, -0.5, 0.0])
-    count = int(round(C.HISTORY_SECONDS / C.INTERVAL)) - 1
-    query = -C.HISTORY_SECONDS + C.INTERVAL * np.arange(count)
-    states = np.zeros((count, C.STATE_SIZE))
+    count = int(round(config.HISTORY_SECONDS / config.INTERVAL)) - 1
+    query = -config.HISTORY_SECONDS + config.INTERVAL * np.arange(count)
+    states = np.zeros((count, config.STATE_SIZE))
     states[:, :3] = interpolate_poses(poses, times, query)[0]
     # The schema keeps no history velocity or acceleration: the current ones stand in.
-    states[:, [C.VX, C.VY]] = np.asarray(row["ego_velocity"], dtype=np.float64)[:2]
-    states[:, [C.AX, C.AY]] = np.asarray(row["ego_acceleration"], dtype=np.float64)[:2]
+    states[:, [config.VX, config.VY]] = np.asarray(row["ego_velocity"], dtype=np.float64)[:2]
+    states[:, [config.AX, config.AY]] = np.asarray(row["ego_acceleration"], dtype=np.float64)[:2]
     return states
 
 
@@ -201,13 +202,13 @@ class PreparedScene:
 
     row: Mapping
     version: str
-    cfg: C.ScorerConfig = field(default_factory=lambda: C.SCORER)
+    cfg: config.ScorerConfig = field(default_factory=lambda: config.SCORER)
 
     def __post_init__(self) -> None:
         _check_version(self.version)
         self.map = build_map(self.row)
         self.start = initial_state(self.row["ego_velocity"], self.row["ego_acceleration"])
-        steps = C.NUM_STEPS + (10 if self.version == "v1" else 0)
+        steps = config.NUM_STEPS + (10 if self.version == "v1" else 0)
         self.observation = (
             logged_observation(self.row, steps, remove_colliding=self.version == "v2")
             if self.map is not None
@@ -303,7 +304,7 @@ class PreparedScene:
             values["two_frame_extended_comfort"] = math.nan
             if previous is not None:
                 previous_plan, previous_scene = previous
-                values["two_frame_extended_comfort"] = M.two_frame_extended_comfort(
+                values["two_frame_extended_comfort"] = metrics.two_frame_extended_comfort(
                     states[1], previous_scene.plan_states(previous_plan)
                 )
         values = finalise(values, self.version, self.cfg)
@@ -412,7 +413,7 @@ def _previous_index(rows: Sequence[Mapping]) -> list[int | None]:
     for entries in by_log.values():
         entries.sort()
         for (t0, i0), (t1, i1) in zip(entries, entries[1:]):
-            if 0 < t1 - t0 <= C.ADJACENT_GAP_S * 1e6:
+            if 0 < t1 - t0 <= config.ADJACENT_GAP_S * 1e6:
                 previous[i1] = i0
     return previous
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from read_vla.geometry import wrap_angle
 
-from . import config as C
+from . import config
 
 
 def initial_state(velocity, acceleration) -> np.ndarray:
@@ -28,9 +28,9 @@ def initial_state(velocity, acceleration) -> np.ndarray:
     As NAVSIM's ``ego_status_to_ego_state``: steering angle, steering rate, yaw rate and yaw
     acceleration start at 0; velocity and acceleration are the logged rear-axle values.
     """
-    state = np.zeros(C.STATE_SIZE)
-    state[[C.VX, C.VY]] = np.asarray(velocity, dtype=np.float64)[:2]
-    state[[C.AX, C.AY]] = np.asarray(acceleration, dtype=np.float64)[:2]
+    state = np.zeros(config.STATE_SIZE)
+    state[[config.VX, config.VY]] = np.asarray(velocity, dtype=np.float64)[:2]
+    state[[config.AX, config.AY]] = np.asarray(acceleration, dtype=np.float64)[:2]
     return state
 
 
@@ -52,13 +52,13 @@ def interpolate_poses(poses: np.ndarray, times: np.ndarray, query: np.ndarray) -
     return out
 
 
-def plan_to_reference(plans: np.ndarray, num_steps: int = C.NUM_STEPS) -> np.ndarray:
+def plan_to_reference(plans: np.ndarray, num_steps: int = config.NUM_STEPS) -> np.ndarray:
     """``(N, 8, 3)`` ego-frame plans -> ``(N, num_steps + 1, 3)`` poses at 0.1 s, t = 0 first."""
     plans = np.asarray(plans, dtype=np.float64)
     N, K, _ = plans.shape
     poses = np.concatenate([np.zeros((N, 1, 3)), plans], axis=1)
-    times = C.PLAN_DT * np.arange(K + 1)
-    return interpolate_poses(poses, times, C.INTERVAL * np.arange(num_steps + 1))
+    times = config.PLAN_DT * np.arange(K + 1)
+    return interpolate_poses(poses, times, config.INTERVAL * np.arange(num_steps + 1))
 
 
 # ---------------------------------------------------------------------------- LQR profile fit
@@ -77,7 +77,9 @@ def _penalty_rows(rows: int) -> np.ndarray:
     return band
 
 
-def _fit_profiles(poses: np.ndarray, dt: float, tracker: C.TrackerConfig) -> tuple[np.ndarray, np.ndarray]:
+def _fit_profiles(
+    poses: np.ndarray, dt: float, tracker: config.TrackerConfig
+) -> tuple[np.ndarray, np.ndarray]:
     """Velocity and curvature profiles ``(N, T - 1)`` of reference poses ``(N, T, 3)``.
 
     batch_lqr_utils.py ``get_velocity_curvature_profiles_with_derivatives_from_poses``: two
@@ -130,18 +132,18 @@ def _track_step(
     velocity_profile: np.ndarray,
     curvature_profile: np.ndarray,
     dt: float,
-    tracker: C.TrackerConfig,
+    tracker: config.TrackerConfig,
     wheel_base: float,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Acceleration and steering-rate commands ``(N,)`` at step ``index`` (batch_lqr.py ``track_trajectory``)."""
     N = len(states)
     H = tracker.tracking_horizon
     target = reference[:, index]
-    dx, dy = states[:, C.X] - target[:, 0], states[:, C.Y] - target[:, 1]
+    dx, dy = states[:, config.X] - target[:, 0], states[:, config.Y] - target[:, 1]
     lateral_error = -dx * np.sin(target[:, 2]) + dy * np.cos(target[:, 2])
-    heading_error = wrap_angle(states[:, C.HEADING] - target[:, 2])
-    velocity = states[:, C.VX]
-    lateral = np.stack([lateral_error, heading_error, states[:, C.STEER]], axis=-1)
+    heading_error = wrap_angle(states[:, config.HEADING] - target[:, 2])
+    velocity = states[:, config.VX]
+    lateral = np.stack([lateral_error, heading_error, states[:, config.STEER]], axis=-1)
 
     num_profile = velocity_profile.shape[1]
     ref_index = min(index + H, num_profile - 1)
@@ -176,7 +178,7 @@ def _lateral_lqr(
     velocity: np.ndarray,
     curvature: np.ndarray,
     dt: float,
-    tracker: C.TrackerConfig,
+    tracker: config.TrackerConfig,
     wheel_base: float,
 ) -> np.ndarray:
     """Steering rate ``(n,)`` minimising the lateral state error H steps ahead (batch_lqr.py)."""
@@ -213,43 +215,43 @@ def _propagate(
     accel_cmd: np.ndarray,
     steering_rate_cmd: np.ndarray,
     dt: float,
-    bicycle: C.BicycleConfig,
+    bicycle: config.BicycleConfig,
     wheel_base: float,
 ) -> np.ndarray:
     """One Euler step of the kinematic bicycle with actuator lags (batch_kinematic_bicycle.py)."""
     out = states.copy()
-    accel, steer = states[:, C.AX], states[:, C.STEER]
+    accel, steer = states[:, config.AX], states[:, config.STEER]
     # First-order lags on acceleration and steering angle.
     ideal_steer = dt * steering_rate_cmd + steer
     new_accel = dt / (dt + bicycle.accel_time_constant) * (accel_cmd - accel) + accel
     new_steer = dt / (dt + bicycle.steering_angle_time_constant) * (ideal_steer - steer) + steer
     new_steering_rate = (new_steer - steer) / dt
     # The derivatives use the current speed and steering angle, the lagged commands.
-    speed = states[:, C.VX]
-    heading = states[:, C.HEADING]
-    out[:, C.X] = states[:, C.X] + dt * speed * np.cos(heading)
-    out[:, C.Y] = states[:, C.Y] + dt * speed * np.sin(heading)
-    out[:, C.HEADING] = wrap_angle(heading + dt * speed * np.tan(steer) / wheel_base)
-    out[:, C.VX] = speed + dt * new_accel
-    out[:, C.VY] = 0.0
-    out[:, C.STEER] = np.clip(
+    speed = states[:, config.VX]
+    heading = states[:, config.HEADING]
+    out[:, config.X] = states[:, config.X] + dt * speed * np.cos(heading)
+    out[:, config.Y] = states[:, config.Y] + dt * speed * np.sin(heading)
+    out[:, config.HEADING] = wrap_angle(heading + dt * speed * np.tan(steer) / wheel_base)
+    out[:, config.VX] = speed + dt * new_accel
+    out[:, config.VY] = 0.0
+    out[:, config.STEER] = np.clip(
         steer + dt * new_steering_rate, -bicycle.max_steering_angle, bicycle.max_steering_angle
     )
-    out[:, C.YAW_RATE] = out[:, C.VX] * np.tan(out[:, C.STEER]) / wheel_base
-    out[:, C.AX] = new_accel
-    out[:, C.AY] = 0.0
-    out[:, C.YAW_ACCEL] = (out[:, C.YAW_RATE] - states[:, C.YAW_RATE]) / dt
-    out[:, C.STEER_RATE] = new_steering_rate
+    out[:, config.YAW_RATE] = out[:, config.VX] * np.tan(out[:, config.STEER]) / wheel_base
+    out[:, config.AX] = new_accel
+    out[:, config.AY] = 0.0
+    out[:, config.YAW_ACCEL] = (out[:, config.YAW_RATE] - states[:, config.YAW_RATE]) / dt
+    out[:, config.STEER_RATE] = new_steering_rate
     return out
 
 
 def simulate(
     reference: np.ndarray,
     start: np.ndarray,
-    dt: float = C.INTERVAL,
-    tracker: C.TrackerConfig = C.TRACKER,
-    bicycle: C.BicycleConfig = C.BICYCLE,
-    vehicle: C.Vehicle = C.PACIFICA,
+    dt: float = config.INTERVAL,
+    tracker: config.TrackerConfig = config.TRACKER,
+    bicycle: config.BicycleConfig = config.BICYCLE,
+    vehicle: config.Vehicle = config.PACIFICA,
 ) -> np.ndarray:
     """Track reference poses with the LQR controller and the kinematic bicycle.
 
@@ -262,7 +264,7 @@ def simulate(
     """
     reference = np.asarray(reference, dtype=np.float64)
     N, T, _ = reference.shape
-    states = np.zeros((N, T, C.STATE_SIZE))
+    states = np.zeros((N, T, config.STATE_SIZE))
     states[:, 0] = start
     velocity_profile, curvature_profile = _fit_profiles(reference, dt, tracker)
     for index in range(1, T):

@@ -94,10 +94,10 @@ def test_port_agrees_with_the_official_scorer(path, tmp_path):
 def test_tracker_velocity_fit_keeps_navsims_penalty_matrix():
     """A uniform 2.5 m/s^2 stop from 10 m/s: navsim's fit (batch_lqr_utils.py, v2.2 and v1.1)
     gives these velocities, not the exact 10, 7.5, 5, 0.25 that a true jerk penalty would."""
-    from read_vla.eval.pdm import config as C
+    from read_vla.eval.pdm import config
     from read_vla.eval.pdm.simulation import _fit_profiles
 
     t = 0.1 * np.arange(41)
     poses = np.stack([10 * t - 1.25 * t**2, np.zeros(41), np.zeros(41)], axis=-1)[None]
-    velocity, _ = _fit_profiles(poses, 0.1, C.TRACKER)
+    velocity, _ = _fit_profiles(poses, 0.1, config.TRACKER)
     np.testing.assert_allclose(velocity[0, [0, 10, 20, 39]], [9.720492, 7.37499, 4.875, 0.101653], atol=2e-6)

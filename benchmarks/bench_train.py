@@ -61,7 +61,7 @@ def synthetic_rows(count: int, seed: int = 1000) -> list[dict]:
 def statistics_of(rows: list[dict]):
     import numpy as np
 
-    from read_vla.data.statistics import compute_statistics
+    from read_vla.data.dataset_statistics import compute_statistics
 
     return compute_statistics(
         np.stack([r["trajectory"] for r in rows]),

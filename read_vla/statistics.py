@@ -1,6 +1,6 @@
 """Dataset statistics: the one schema of ``statistics.json``, shared by ``data`` and ``model``.
 
-The data builders compute the statistics of a training split (``read_vla.data.statistics``)
+The data builders compute the statistics of a training split (``read_vla.data.dataset_statistics``)
 and write them beside the data; the model normalises its targets and ego state with them and
 saves them beside every checkpoint. Both read and write the file through this module, which
 imports nothing of the project but ``read_vla.conventions``. For ``K`` poses it holds:

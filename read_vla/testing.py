@@ -240,7 +240,7 @@ def make_tiny_processor(
 
 
 # ---------------------------------------------------------------------------- model
-def tiny_config(tokenizer, shape: TinyQwen3VLShape | None = None):
+def tiny_qwen3vl_config(tokenizer, shape: TinyQwen3VLShape | None = None):
     """The ``Qwen3VLConfig`` of the tiny model, with token ids taken from ``tokenizer``."""
     from transformers import Qwen3VLConfig
 
@@ -321,7 +321,7 @@ def make_tiny_base(
         raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
     shape = shape or TinyQwen3VLShape()
     processor = make_tiny_processor(sizes=sizes, shape=shape)
-    config = tiny_config(processor.tokenizer, shape)
+    config = tiny_qwen3vl_config(processor.tokenizer, shape)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         model = Qwen3VLForConditionalGeneration(config).eval()

@@ -72,7 +72,7 @@ def _check_dataset(path: Path, splits: list[str]) -> None:
         raise ConfigError(
             f"config key 'data.path': {path} has no {STATISTICS_FILE} beside the data; the data_prep builders "
             "write it, and for data built another way create it with "
-            f"python -c \"from read_vla.data.io import write_statistics; write_statistics('{path}')\""
+            f"python -c \"from read_vla.data.io import write_dataset_statistics; write_dataset_statistics('{path}')\""
         )
     if (path / "dataset_dict.json").is_file():
         import json

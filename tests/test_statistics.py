@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from read_vla.data.statistics import compute_statistics
+from read_vla.data.dataset_statistics import compute_statistics
 from read_vla.statistics import (
     STATISTICS_FILE,
     DatasetStatistics,

@@ -169,7 +169,7 @@ class RuleBasedSource:
     needs_images = False
 
     def __call__(self, rows) -> _Chunk:
-        from read_vla.data.rule_based import agent_inputs, stored_non_drivable
+        from read_vla.data.field_inputs import agent_inputs, stored_non_drivable
         from read_vla.field import FieldGrid
         from read_vla.field.rule_based import rule_based_field
 

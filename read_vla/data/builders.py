@@ -1,7 +1,7 @@
 """Builders that write scene datasets: the synthetic world and user records (JSONL + images).
 
 Both stream rows from worker processes into Arrow files, compute the statistics of the
-train split on the way (``read_vla.data.statistics``), and write the result to a temporary
+train split on the way (``read_vla.data.dataset_statistics``), and write the result to a temporary
 folder beside ``out`` that is renamed into place only when the build succeeds: a failed or
 interrupted build leaves nothing, and an existing ``out`` is replaced only with
 ``overwrite=True``.
@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from read_vla.data.dataset_statistics import STATISTICS_FILE, DatasetStatistics, StatisticsAccumulator
 from read_vla.data.records import (
     SPLITS,
     RecordError,
@@ -42,7 +43,6 @@ from read_vla.data.records import (
     reverses,
 )
 from read_vla.data.schema import SCHEMA_VERSION, encode_row, scene_features
-from read_vla.data.statistics import STATISTICS_FILE, DatasetStatistics, StatisticsAccumulator
 
 FORMATS = ("arrow", "parquet")
 REJECTS_FILE = "rejects.jsonl"

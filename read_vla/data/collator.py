@@ -18,8 +18,8 @@ import numpy as np
 import torch
 
 from read_vla.conventions import COMMANDS, POSE_DT, normalize_command, risk_tokens, traj_tokens
+from read_vla.data.field_inputs import rule_based_target
 from read_vla.data.prompt import DEFAULT_SYSTEM_PROMPT, build_messages, render_prompt
-from read_vla.data.rule_based import rule_based_target
 from read_vla.data.schema import ARRAY_FIELDS, NON_DRIVABLE_SHAPE, NUM_AGENT_SLICES
 from read_vla.field.grid import FieldGrid
 from read_vla.field.targets import rasterize_boxes, rasterize_polygons
@@ -174,7 +174,7 @@ class ReadVLACollator:
         system_prompt: system turn text (``None`` leaves it out).
         rule_based_target: with targets, also ``rule_based_target`` (B, T, H, W): the
             rule-based field's grid values, the dense target of the Table-5 control
-            (``ReadVLAConfig.field_weight_dense``; ``read_vla.data.rule_based``).
+            (``ReadVLAConfig.field_weight_dense``; ``read_vla.data.field_inputs``).
 
     Calling it on a list of rows returns a dict of tensors: the processor's ``input_ids``,
     ``attention_mask`` (B, L), ``mm_token_type_ids`` (B, L), ``pixel_values`` (sum of patches,

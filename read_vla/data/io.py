@@ -10,9 +10,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from read_vla.data.dataset_statistics import STATISTICS_FILE, DatasetStatistics, compute_statistics
 from read_vla.data.records import SPLITS
 from read_vla.data.schema import check_compatible
-from read_vla.data.statistics import STATISTICS_FILE, DatasetStatistics, compute_statistics
 
 
 def _parquet_files(path: Path) -> dict[str, list[str]]:
@@ -56,7 +56,7 @@ def load_statistics(path) -> DatasetStatistics:
         raise FileNotFoundError(
             f"{path} has no {STATISTICS_FILE} (residual scales and normalisation statistics of the "
             "train split). The data_prep builders write it; for a dataset built another way, create it "
-            f"with: python -c \"from read_vla.data.io import write_statistics; write_statistics('{path}')\""
+            f"with: python -c \"from read_vla.data.io import write_dataset_statistics; write_dataset_statistics('{path}')\""
         )
     return DatasetStatistics.from_json(file)
 
@@ -90,7 +90,7 @@ def load_scenes(path, split: str | None = None, *, cache_dir=None):
     return splits[split], statistics
 
 
-def write_statistics(path, *, overwrite: bool = False, cache_dir=None) -> DatasetStatistics:
+def write_dataset_statistics(path, *, overwrite: bool = False, cache_dir=None) -> DatasetStatistics:
     """Compute ``statistics.json`` from the train split of a dataset folder that lacks it.
 
     Args:

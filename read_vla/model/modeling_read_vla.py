@@ -28,7 +28,7 @@ from transformers.utils import ModelOutput
 from read_vla.field import FieldTargets, GaussianRiskField, field_loss
 
 from . import backbone as backbone_lib
-from . import checkpoint, hub
+from . import hub, saving
 from .action_head import TrajectoryHead, planning_losses
 from .configuration_read_vla import ConfigError, ReadVLAConfig
 from .field_decoder import RiskFieldDecoder
@@ -223,7 +223,7 @@ class ReadVLAForPlanning(PreTrainedModel):
                 export loaded this way in ``lora`` mode gets fresh adapters on the merged weights.
             trust_remote_code: passed to transformers; never needed for Qwen3-VL.
         """
-        return checkpoint.load(
+        return saving.load(
             cls,
             directory,
             base_model_name_or_path=base_model_name_or_path,
@@ -250,7 +250,7 @@ class ReadVLAForPlanning(PreTrainedModel):
         if kwargs.get("safe_serialization") is False:
             raise ValueError("read_vla checkpoints are safetensors only; drop safe_serialization=False")
         card = hub.card_for(self, save_directory, model_card)
-        checkpoint.save(self, save_directory, overwrite=overwrite, merged=False, card=card)
+        saving.save(self, save_directory, overwrite=overwrite, merged=False, card=card)
 
     def push_to_hub(self, repo_id: str, **kwargs):
         """Upload the folder ``save_pretrained`` writes to the Hub model repo ``repo_id``.
@@ -271,7 +271,7 @@ class ReadVLAForPlanning(PreTrainedModel):
         (and needs memory for a second backbone while exporting).
         """
         card = hub.card_for(self, save_directory, model_card, merged=True)
-        checkpoint.save(self, save_directory, overwrite=overwrite, merged=True, card=card)
+        saving.save(self, save_directory, overwrite=overwrite, merged=True, card=card)
 
     # ------------------------------------------------------------------ statistics
     def set_statistics(self, statistics: dict, source: str = "statistics") -> None:

@@ -299,8 +299,8 @@ def test_build_from_records_script(workspace, capsys):
 # ---------------------------------------------------------------------------- synthetic
 def test_synthetic_build_has_disjoint_reproducible_splits(tmp_path):
     from read_vla.data.builders import build_synthetic
+    from read_vla.data.dataset_statistics import compute_statistics
     from read_vla.data.schema import decode_row
-    from read_vla.data.statistics import compute_statistics
     from read_vla.data.synthetic import SyntheticConfig
 
     single = SyntheticConfig(counterfactual_prob=0.0)  # one row per scene; groups are tested below

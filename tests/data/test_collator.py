@@ -208,9 +208,9 @@ def test_none_pixel_budget_takes_the_processors_own(processor):
 def test_batch_runs_through_the_tiny_qwen3_vl(processor):
     from transformers import Qwen3VLForConditionalGeneration
 
-    from read_vla.testing import tiny_config
+    from read_vla.testing import tiny_qwen3vl_config
 
-    config = tiny_config(processor.tokenizer)
+    config = tiny_qwen3vl_config(processor.tokenizer)
     torch.manual_seed(0)
     model = Qwen3VLForConditionalGeneration(config).eval()
     model.resize_token_embeddings(len(processor.tokenizer))

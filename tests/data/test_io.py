@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from read_vla.data.builders import build_from_records
-from read_vla.data.io import load_scenes, write_statistics
-from read_vla.data.statistics import MIN_STD, DatasetStatistics, compute_statistics
+from read_vla.data.dataset_statistics import MIN_STD, DatasetStatistics, compute_statistics
+from read_vla.data.io import load_scenes, write_dataset_statistics
 from tests.data.test_builders import write_records
 from tests.data.test_records import good_record, straight_trajectory
 
@@ -92,12 +92,12 @@ def test_missing_statistics_say_how_to_create_them(built, tmp_path):
     copy = tmp_path / "copy"
     shutil.copytree(built, copy)
     (copy / "statistics.json").unlink()
-    with pytest.raises(FileNotFoundError, match=r"has no statistics.json .* write_statistics\('"):
+    with pytest.raises(FileNotFoundError, match=r"has no statistics.json .* write_dataset_statistics\('"):
         load_scenes(copy)
-    written = write_statistics(copy)
+    written = write_dataset_statistics(copy)
     assert written == load_scenes(built)[1].__class__.from_json(built / "statistics.json")
     with pytest.raises(FileExistsError, match="overwrite=True"):
-        write_statistics(copy)
+        write_dataset_statistics(copy)
 
 
 def test_other_schema_version_fails_saying_what_differs(built, tmp_path):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from read_vla.data.rule_based import agent_inputs, rule_based_target, stored_non_drivable
+from read_vla.data.field_inputs import agent_inputs, rule_based_target, stored_non_drivable
 from read_vla.data.schema import NUM_AGENT_SLICES
 from read_vla.field import FieldGrid, rule_based_values
 

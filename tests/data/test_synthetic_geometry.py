@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from read_vla.data.synthetic import CameraConfig, PinholeCamera, make_scene
-from read_vla.data.synthetic.geometry import Path, boxes_overlap, rasterize_polygons_fast
+from read_vla.data.synthetic.paths import Path, boxes_overlap, rasterize_polygons_fast
 from read_vla.data.synthetic.render import Renderer, Solid, View
 from read_vla.field.grid import FieldGrid
 from read_vla.field.targets import points_in_boxes, points_in_polygon, rasterize_polygons

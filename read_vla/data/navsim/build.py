@@ -38,9 +38,9 @@ from read_vla.data.builders import (
     hashed_split,
     worker_context,
 )
+from read_vla.data.dataset_statistics import StatisticsAccumulator
 from read_vla.data.records import SPLITS
 from read_vla.data.schema import SCHEMA_VERSION, encode_row, scene_features
-from read_vla.data.statistics import StatisticsAccumulator
 
 from .pickles import NavsimDataError, load_log
 from .scenes import SceneFilter, select_scenes

@@ -22,8 +22,8 @@ from read_vla.data.builders import (
     _write_metadata,
     _write_rejects,
 )
+from read_vla.data.dataset_statistics import StatisticsAccumulator
 from read_vla.data.schema import SCHEMA_VERSION
-from read_vla.data.statistics import StatisticsAccumulator
 
 from .build import _STATISTICS_COLUMNS, _TableWriters, shard_name
 

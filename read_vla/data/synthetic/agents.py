@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import Path
+from .paths import Path
 
 # Vehicle classes: (name, length range, width range, height range, sampling weight).
 VEHICLE_CLASSES = (

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import Path
+from .paths import Path
 
 # The ego vehicle: NAVSIM's Chrysler Pacifica, pose at the rear axle.
 EGO_LENGTH = 5.176

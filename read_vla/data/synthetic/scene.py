@@ -13,7 +13,7 @@ from read_vla.conventions import NUM_POSES, POSE_DT
 
 from .config import SyntheticConfig
 from .expert import SIM_DT, history_arc_lengths
-from .geometry import poses_to_frame, rasterize_polygons_fast, strip_polygon, to_frame
+from .paths import poses_to_frame, rasterize_polygons_fast, strip_polygon, to_frame
 from .render import Renderer
 from .scenery import build_view
 from .topdown import render_top_down

@@ -11,7 +11,7 @@ import math
 import numpy as np
 
 from .agents import Agent
-from .geometry import Path, box_corners, points_in_any, strip_polygon, to_frame
+from .paths import Path, box_corners, points_in_any, strip_polygon, to_frame
 from .render import Solid, View
 from .roads import Road
 from .world import World

@@ -30,7 +30,7 @@ from .expert import (
     sim_times,
     stop_speed,
 )
-from .geometry import Path, box_corners, boxes_overlap, concat_paths, points_in_any
+from .paths import Path, box_corners, boxes_overlap, concat_paths, points_in_any
 from .roads import Road, RoadMap, route_segment, sample_road_map
 
 COMFORT_STOP = 3.0  # m/s^2: the expert only faces stops it can make at this deceleration

@@ -201,7 +201,7 @@ class Planner:
     @classmethod
     def from_pretrained(
         cls,
-        directory,
+        pretrained_model_name_or_path,
         *,
         device=None,
         base_model_name_or_path=None,
@@ -209,20 +209,32 @@ class Planner:
         refine_config=None,
         min_pixels: int | None = None,
         max_pixels: int | None = None,
+        revision: str | None = None,
+        token: str | bool | None = None,
+        cache_dir=None,
+        local_files_only: bool = False,
     ) -> Planner:
         """Load a planner checkpoint (``ReadVLAForPlanning.save_pretrained`` or ``save_merged``).
 
         Args:
-            directory: the checkpoint directory.
+            pretrained_model_name_or_path: the checkpoint folder, or a Hub model repo id.
             device: where to run (e.g. ``"cuda"``); default CPU. A device this machine does
                 not have is a ``ValueError``, before anything is loaded.
             base_model_name_or_path: where the base model of an adapter checkpoint lives.
             trust_remote_code: passed to transformers; Qwen3-VL never needs it.
             refine_config, min_pixels, max_pixels: as for ``Planner``.
+            revision, token, cache_dir, local_files_only: for a repo id, as for
+                ``huggingface_hub.snapshot_download``.
         """
         device = None if device is None else check_device(device)
         model = ReadVLAForPlanning.from_pretrained(
-            directory, base_model_name_or_path=base_model_name_or_path, trust_remote_code=trust_remote_code
+            pretrained_model_name_or_path,
+            base_model_name_or_path=base_model_name_or_path,
+            trust_remote_code=trust_remote_code,
+            revision=revision,
+            token=token,
+            cache_dir=cache_dir,
+            local_files_only=local_files_only,
         )
         if device is not None:
             model = model.to(device)

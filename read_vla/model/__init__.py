@@ -1,6 +1,6 @@
 """The READ VLA planner: configuration, heads and the Qwen3-VL model (Sec. 3.3.2)."""
 
-from transformers import AutoConfig
+from transformers import AutoConfig, AutoModel
 
 from read_vla.geometry import wrap_angle
 from read_vla.statistics import check_statistics, default_statistics, read_statistics, write_statistics
@@ -11,6 +11,7 @@ from .field_decoder import RiskFieldDecoder
 from .modeling_read_vla import LOSS_PARTS, ReadVLAForPlanning, ReadVLAOutput
 
 AutoConfig.register(ReadVLAConfig.model_type, ReadVLAConfig, exist_ok=True)
+AutoModel.register(ReadVLAConfig, ReadVLAForPlanning, exist_ok=True)
 
 __all__ = [
     "LOSS_PARTS",

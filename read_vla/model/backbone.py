@@ -20,7 +20,7 @@ import warnings
 import torch
 from torch import nn
 
-from .configuration_read_vla import ReadVLAConfig
+from .configuration_read_vla import ConfigError, ReadVLAConfig
 from .precision import upcast_trainable
 
 # Embedding tables are padded to a multiple of this many rows (as Qwen's own tables are).
@@ -53,6 +53,33 @@ def load_qwen3_vl(path, config: ReadVLAConfig, trust_remote_code: bool = False):
         attn_implementation=config.backbone_attn_implementation,
         trust_remote_code=trust_remote_code,
     )
+
+
+def build_qwen3_vl(config: ReadVLAConfig):
+    """A randomly initialised ``Qwen3VLForConditionalGeneration`` of ``config.backbone_config``.
+
+    Its embedding table has ``config.backbone_vocab_size`` rows (the placeholders included), in
+    the config's dtype and attention implementation; the weights are transformers' own
+    initialisation, for ``ReadVLAForPlanning(config)`` and ``AutoModel.from_config``.
+    """
+    from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration
+
+    if config.backbone_config is None:
+        raise ConfigError(
+            "ReadVLAConfig.backbone_config is unset, so the backbone cannot be built from the config alone; "
+            "build the planner with ReadVLAForPlanning.from_base(base, config), or load a saved one with "
+            "from_pretrained (checkpoints written before backbone_config was recorded load that way too)"
+        )
+    settings = {
+        k: v for k, v in config.backbone_config.items() if k not in ("model_type", "transformers_version")
+    }
+    base_config = Qwen3VLConfig(**settings)
+    base_config._attn_implementation = config.backbone_attn_implementation
+    model = Qwen3VLForConditionalGeneration(base_config).to(torch_dtype(config.backbone_dtype))
+    rows = model.get_input_embeddings().weight.shape[0]
+    if config.backbone_vocab_size is not None and rows != config.backbone_vocab_size:
+        model.resize_token_embeddings(config.backbone_vocab_size, mean_resizing=False)
+    return model
 
 
 def unwrap(backbone) -> nn.Module:

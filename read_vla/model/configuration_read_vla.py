@@ -45,9 +45,9 @@ DEFAULT_LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up
 class ReadVLAConfig(PretrainedConfig):
     """Everything that defines a READ VLA planner, saved as ``config.json`` with every checkpoint.
 
-    The fields ``risk_token_ids``, ``traj_token_ids``, ``backbone_hidden_size`` and
-    ``backbone_vocab_size`` are filled by ``ReadVLAForPlanning.from_base`` from the base
-    model and its tokenizer; leave them ``None`` when writing a config by hand.
+    The fields ``risk_token_ids``, ``traj_token_ids``, ``backbone_hidden_size``,
+    ``backbone_vocab_size`` and ``backbone_config`` are filled by ``ReadVLAForPlanning.from_base``
+    from the base model and its tokenizer; leave them ``None`` when writing a config by hand.
     """
 
     model_type = "read_vla"
@@ -104,6 +104,9 @@ class ReadVLAConfig(PretrainedConfig):
     traj_token_ids: list[int] | None = None  # token ids of <|traj_0|> ... in order
     backbone_hidden_size: int | None = None  # width d of the backbone's hidden states
     backbone_vocab_size: int | None = None  # rows of the embedding matrix after adding placeholders
+    # The base's Qwen3-VL config (``to_dict()``), so ``ReadVLAForPlanning(config)`` and
+    # ``AutoModel.from_config(config)`` can build the whole planner (random weights) from it alone.
+    backbone_config: dict | None = None
 
     def __post_init__(self, **kwargs):
         super().__post_init__(**kwargs)
@@ -269,6 +272,14 @@ class ReadVLAConfig(PretrainedConfig):
         for name in ("backbone_hidden_size", "backbone_vocab_size"):
             if getattr(self, name) is not None:
                 positive_int(name)
+        if self.backbone_config is not None:
+            if (
+                not isinstance(self.backbone_config, dict)
+                or self.backbone_config.get("model_type") != "qwen3_vl"
+            ):
+                fail(
+                    "backbone_config", "must be a Qwen3-VL config as a dict (model_type 'qwen3_vl'), or None"
+                )
 
     @property
     def placeholder_ids(self) -> list[int]:

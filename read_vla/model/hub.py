@@ -8,7 +8,9 @@ inside a training run's output folder (the recipe's layout: ``config.yaml`` and
 ``eval_results.json`` beside ``model/``) picks them up from there.
 
 ``push_to_hub`` uploads exactly the folder ``save_pretrained`` writes (saved into a fresh
-temporary directory), so what a Hub user downloads is what ``from_pretrained`` reads.
+temporary directory), so what a Hub user downloads is what ``from_pretrained`` reads; and
+``resolve_checkpoint`` is how ``from_pretrained`` takes a Hub repo id as well as a folder
+(``huggingface_hub.snapshot_download``: revision, token, cache and offline use as there).
 """
 
 from __future__ import annotations
@@ -214,21 +216,112 @@ def push_to_hub(
     Returns:
         ``huggingface_hub.CommitInfo`` of the upload.
     """
+    if not isinstance(repo_id, str) or not _REPO_ID.match(repo_id):
+        raise ValueError(f"repo_id must be 'owner/name', got {repo_id!r}")
+    with tempfile.TemporaryDirectory(prefix="read_vla_push_") as work:
+        folder = Path(work) / "checkpoint"  # does not exist yet: save_pretrained writes it
+        model.save_pretrained(folder, model_card=model_card)
+        return upload_folder(
+            folder,
+            repo_id,
+            commit_message=commit_message,
+            private=private,
+            token=token,
+            revision=revision,
+            create_pr=create_pr,
+            mirror=mirror,
+        )
+
+
+def upload_folder(
+    folder,
+    repo_id: str,
+    *,
+    commit_message: str = "Upload READ VLA planner",
+    private: bool | None = None,
+    token: str | bool | None = None,
+    revision: str | None = None,
+    create_pr: bool = False,
+    mirror: bool = True,
+):
+    """Upload a saved planner ``folder`` to the model repo ``repo_id`` (created when missing).
+
+    Keywords as ``push_to_hub``. Returns ``huggingface_hub.CommitInfo``.
+    """
     from huggingface_hub import HfApi
 
     if not isinstance(repo_id, str) or not _REPO_ID.match(repo_id):
         raise ValueError(f"repo_id must be 'owner/name', got {repo_id!r}")
     api = HfApi(token=token)
-    with tempfile.TemporaryDirectory(prefix="read_vla_push_") as work:
-        folder = Path(work) / "checkpoint"  # does not exist yet: save_pretrained writes it
-        model.save_pretrained(folder, model_card=model_card)
-        api.create_repo(repo_id, private=private, repo_type="model", exist_ok=True)
-        return api.upload_folder(
-            repo_id=repo_id,
-            folder_path=folder,
-            repo_type="model",
-            commit_message=commit_message,
-            revision=revision,
-            create_pr=create_pr,
-            delete_patterns=["*"] if mirror else None,
+    api.create_repo(repo_id, private=private, repo_type="model", exist_ok=True)
+    return api.upload_folder(
+        repo_id=repo_id,
+        folder_path=Path(folder),
+        repo_type="model",
+        commit_message=commit_message,
+        revision=revision,
+        create_pr=create_pr,
+        delete_patterns=["*"] if mirror else None,
+    )
+
+
+def resolve_checkpoint(
+    name_or_path,
+    *,
+    revision: str | None = None,
+    token: str | bool | None = None,
+    cache_dir=None,
+    local_files_only: bool = False,
+    force_download: bool = False,
+) -> Path:
+    """The local folder of a planner checkpoint: ``name_or_path`` itself, or a Hub repo's snapshot.
+
+    A path that exists is used as it is. Otherwise an ``owner/name`` is fetched (or found in
+    the cache, with ``local_files_only``) by ``huggingface_hub.snapshot_download``.
+
+    Raises:
+        FileNotFoundError: neither a folder nor a repo id; or a repo, revision or cached copy
+            that cannot be found (the message says which, and how to fix it).
+    """
+    path = Path(name_or_path)
+    if path.exists():
+        return path
+    name = str(name_or_path)
+    if not _REPO_ID.match(name):
+        raise FileNotFoundError(f"{name}: no such checkpoint folder, and not a Hub repo id (owner/name)")
+    from huggingface_hub import snapshot_download
+    from huggingface_hub.errors import (
+        GatedRepoError,
+        LocalEntryNotFoundError,
+        RepositoryNotFoundError,
+        RevisionNotFoundError,
+    )
+
+    try:
+        return Path(
+            snapshot_download(
+                name,
+                repo_type="model",
+                revision=revision,
+                token=token,
+                cache_dir=cache_dir,
+                local_files_only=local_files_only,
+                force_download=force_download,
+            )
         )
+    except RevisionNotFoundError:
+        raise FileNotFoundError(f"{name}: the Hub repo has no revision {revision!r}") from None
+    except GatedRepoError:
+        raise FileNotFoundError(
+            f"{name}: the Hub repo is gated; accept its terms and pass token=..."
+        ) from None
+    except RepositoryNotFoundError:
+        raise FileNotFoundError(
+            f"{name}: no such Hub model repo (or it is private: pass token=...); a local folder of that name "
+            "does not exist either"
+        ) from None
+    except LocalEntryNotFoundError:
+        raise FileNotFoundError(
+            f"{name}: not in the Hub cache{f' {cache_dir}' if cache_dir else ''} and downloading is off "
+            "(local_files_only or HF_HUB_OFFLINE); download it once online, or pass the local folder"
+        ) from None

@@ -19,6 +19,7 @@ Sec. 3.2 (``read_vla.field.field_loss``), evaluated in float32.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 
 import torch
@@ -87,7 +88,9 @@ class ReadVLAForPlanning(PreTrainedModel):
     main_input_name = "input_ids"
     supports_gradient_checkpointing = True
 
-    def __init__(self, config: ReadVLAConfig, backbone) -> None:
+    def __init__(self, config: ReadVLAConfig, backbone=None) -> None:
+        """The planner on ``backbone``; without one, on a random Qwen3-VL of ``config.backbone_config``
+        (wrapped for the training mode), as ``AutoModel.from_config(config)`` builds it."""
         super().__init__(config)
         config.check()
         if config.risk_token_ids is None or config.backbone_hidden_size is None:
@@ -95,6 +98,8 @@ class ReadVLAForPlanning(PreTrainedModel):
                 "ReadVLAConfig has no placeholder token ids / backbone width; build the model with "
                 "ReadVLAForPlanning.from_base(base, config) or load one with from_pretrained(directory)"
             )
+        if backbone is None:
+            backbone = backbone_lib.apply_training_mode(backbone_lib.build_qwen3_vl(config), config)
         d = config.backbone_hidden_size
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(config.init_seed)
@@ -195,6 +200,8 @@ class ReadVLAForPlanning(PreTrainedModel):
         config.traj_token_ids = list(traj_ids)
         config.backbone_hidden_size = backbone.config.text_config.hidden_size
         config.backbone_vocab_size = backbone.get_input_embeddings().weight.shape[0]
+        # As config.json holds it (JSON keys are strings), so a saved config equals the live one.
+        config.backbone_config = json.loads(json.dumps(backbone.config.to_diff_dict()))
         config.check()
         wrapped = backbone_lib.apply_training_mode(backbone, config)
         planner = cls(config, wrapped)
@@ -206,23 +213,63 @@ class ReadVLAForPlanning(PreTrainedModel):
     @classmethod
     def from_pretrained(
         cls,
-        directory,
+        pretrained_model_name_or_path,
         *,
         base_model_name_or_path=None,
         is_trainable: bool = False,
         trust_remote_code: bool = False,
+        revision: str | None = None,
+        token: str | bool | None = None,
+        cache_dir=None,
+        local_files_only: bool = False,
+        force_download: bool = False,
+        **kwargs,
     ) -> ReadVLAForPlanning:
-        """Load a planner saved by ``save_pretrained`` or ``save_merged``.
+        """Load a planner saved by ``save_pretrained`` or ``save_merged``: a local folder or a Hub repo.
 
         Args:
-            directory: the checkpoint directory.
+            pretrained_model_name_or_path: the checkpoint folder, or a Hub model repo id
+                (``owner/name``) holding one, fetched with ``huggingface_hub.snapshot_download``.
             base_model_name_or_path: where the base model lives, overriding the path recorded
                 in the config (adapter checkpoints only; e.g. a local copy of the hub model).
             is_trainable: keep the training mode's trainable weights trainable (resume);
                 otherwise every weight is frozen and the model is in eval mode. A merged
                 export loaded this way in ``lora`` mode gets fresh adapters on the merged weights.
             trust_remote_code: passed to transformers; never needed for Qwen3-VL.
+            revision, token, cache_dir, local_files_only, force_download: as for
+                ``huggingface_hub.snapshot_download``, for a repo id.
+            kwargs: what ``AutoModel.from_pretrained`` passes along (``config``, ignored: the
+                checkpoint's own is used; ``subfolder``); anything else is an error.
         """
+        # What AutoModel.from_pretrained passes along: its config (the checkpoint's own is used)
+        # and hub settings that are empty unless a user set them.
+        kwargs.pop("config", None)
+        kwargs.pop("_from_auto", None)
+        kwargs.pop("_commit_hash", None)
+        subfolder = kwargs.pop("subfolder", "") or ""
+        if not kwargs.get("proxies"):
+            kwargs.pop("proxies", None)
+        adapter = kwargs.pop("adapter_kwargs", None) or {}
+        if any(value is not None for key, value in adapter.items() if key not in ("revision", "token")):
+            raise TypeError(
+                f"ReadVLAForPlanning.from_pretrained: adapter_kwargs {sorted(adapter)} are not supported"
+            )
+        if kwargs:
+            raise TypeError(
+                f"ReadVLAForPlanning.from_pretrained got unexpected arguments {sorted(kwargs)}; it takes "
+                "base_model_name_or_path, is_trainable, trust_remote_code, revision, token, cache_dir, "
+                "local_files_only and force_download"
+            )
+        directory = hub.resolve_checkpoint(
+            pretrained_model_name_or_path,
+            revision=revision,
+            token=token,
+            cache_dir=cache_dir,
+            local_files_only=local_files_only,
+            force_download=force_download,
+        )
+        if subfolder:
+            directory = directory / subfolder
         return saving.load(
             cls,
             directory,
@@ -237,7 +284,10 @@ class ReadVLAForPlanning(PreTrainedModel):
         *,
         overwrite: bool = False,
         model_card: hub.ModelCardInfo | None = None,
-        **kwargs,
+        push_to_hub: bool = False,
+        is_main_process: bool = True,
+        safe_serialization: bool = True,
+        **push_kwargs,
     ) -> None:
         """Write config, heads, statistics, processor, the adapter (or full backbone) and a model card.
 
@@ -246,11 +296,30 @@ class ReadVLAForPlanning(PreTrainedModel):
         ``model_card``: the training preset, dataset and evaluation results the card
         (``README.md``) reports; by default those of the training run folder around
         ``save_directory``, if any (``read_vla.model.hub``).
+
+        As in transformers: ``is_main_process=False`` writes nothing (call it on every process
+        of a distributed run), and ``push_to_hub=True`` uploads the folder afterwards to
+        ``repo_id`` (default: the folder's name), with ``push_to_hub``'s keywords
+        (``commit_message``, ``private``, ``token``, ``revision``, ``create_pr``).
         """
-        if kwargs.get("safe_serialization") is False:
+        if safe_serialization is False:
             raise ValueError("read_vla checkpoints are safetensors only; drop safe_serialization=False")
+        allowed = {"repo_id", "commit_message", "private", "token", "revision", "create_pr"}
+        unknown = sorted(set(push_kwargs) - (allowed if push_to_hub else set()))
+        if unknown:
+            hint = "" if push_to_hub else " (the Hub keywords need push_to_hub=True)"
+            raise TypeError(f"save_pretrained got unexpected arguments {unknown}{hint}")
+        repo_id = push_kwargs.pop("repo_id", None)
+        if push_to_hub and not repo_id:
+            raise ValueError(
+                "save_pretrained(push_to_hub=True) needs repo_id='owner/name', the model repo to upload to"
+            )
+        if not is_main_process:
+            return
         card = hub.card_for(self, save_directory, model_card)
         saving.save(self, save_directory, overwrite=overwrite, merged=False, card=card)
+        if push_to_hub:
+            hub.upload_folder(save_directory, repo_id, **push_kwargs)
 
     def push_to_hub(self, repo_id: str, **kwargs):
         """Upload the folder ``save_pretrained`` writes to the Hub model repo ``repo_id``.

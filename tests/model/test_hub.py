@@ -6,9 +6,10 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 import yaml
 
-from read_vla.model import ReadVLAForPlanning
+from read_vla.model import ConfigError, ReadVLAForPlanning
 from read_vla.model.hub import ModelCardInfo, render_card, results_table
 
 from .conftest import small_config
@@ -152,3 +153,80 @@ def test_push_to_hub_uploads_exactly_the_folder_save_pretrained_writes(model, tm
     assert FakeApi.calls[1][2]["commit_message"] == "step 40"
     with pytest.raises(ValueError, match=r"repo_id must be 'owner/name', got 'no-owner'"):
         model.push_to_hub("no-owner")
+
+
+def test_save_pretrained_pushes_when_asked_and_refuses_what_it_does_not_know(model, tmp_path, monkeypatch):
+    import huggingface_hub
+
+    FakeApi.calls = []
+    monkeypatch.setattr(huggingface_hub, "HfApi", FakeApi)
+    model.save_pretrained(
+        tmp_path / "pushed", push_to_hub=True, repo_id="someone/read-vla-tiny", private=True
+    )
+    (create, repo, create_kwargs), (upload, _, _, uploaded) = FakeApi.calls
+    assert repo == "someone/read-vla-tiny" and create_kwargs["private"] is True
+    assert uploaded == files_of(tmp_path / "pushed")
+    with pytest.raises(ValueError, match=r"push_to_hub=True\) needs repo_id='owner/name'"):
+        model.save_pretrained(tmp_path / "nowhere", push_to_hub=True)
+    with pytest.raises(
+        TypeError, match=r"unexpected arguments \['private'\] \(the Hub keywords need push_to_hub=True\)"
+    ):
+        model.save_pretrained(tmp_path / "nowhere", private=True)
+    with pytest.raises(TypeError, match=r"unexpected arguments \['max_shard_size'\]"):
+        model.save_pretrained(tmp_path / "nowhere", max_shard_size="1GB")
+    model.save_pretrained(tmp_path / "other_rank", is_main_process=False)
+    assert not (tmp_path / "nowhere").exists() and not (tmp_path / "other_rank").exists()
+
+
+def _hub_cache(folder: Path, repo_id: str, commit: str, cache: Path) -> Path:
+    """The layout huggingface_hub keeps a downloaded model repo in (refs/main -> snapshots/<commit>)."""
+    import shutil
+
+    root = cache / ("models--" + repo_id.replace("/", "--"))
+    (root / "refs").mkdir(parents=True)
+    (root / "refs" / "main").write_text(commit)
+    shutil.copytree(folder, root / "snapshots" / commit)
+    return root / "snapshots" / commit
+
+
+def test_from_pretrained_takes_a_hub_repo_id_offline_from_the_cache(model, tmp_path):
+    from read_vla.planner import Planner
+
+    model.save_pretrained(tmp_path / "ckpt")
+    commit = "0123456789abcdef0123456789abcdef01234567"
+    _hub_cache(tmp_path / "ckpt", "someone/read-vla-tiny", commit, tmp_path / "cache")
+    for revision in (None, commit):
+        loaded = ReadVLAForPlanning.from_pretrained(
+            "someone/read-vla-tiny", cache_dir=tmp_path / "cache", local_files_only=True, revision=revision
+        )
+        for name, value in model.trajectory_head.state_dict().items():
+            assert torch.equal(loaded.trajectory_head.state_dict()[name], value), name
+    planner = Planner.from_pretrained(
+        "someone/read-vla-tiny", cache_dir=tmp_path / "cache", local_files_only=True
+    )
+    assert planner.model.config.to_diff_dict() == loaded.config.to_diff_dict()
+    with pytest.raises(FileNotFoundError, match=r"someone/other: not in the Hub cache .* downloading is off"):
+        ReadVLAForPlanning.from_pretrained(
+            "someone/other", cache_dir=tmp_path / "cache", local_files_only=True
+        )
+    with pytest.raises(FileNotFoundError, match=r"no such checkpoint folder, and not a Hub repo id"):
+        ReadVLAForPlanning.from_pretrained(tmp_path / "missing" / "ckpt")
+    with pytest.raises(TypeError, match=r"unexpected arguments \['device_map'\]"):
+        ReadVLAForPlanning.from_pretrained(tmp_path / "ckpt", device_map="auto")
+
+
+def test_the_planner_builds_from_its_config_alone_and_through_the_auto_classes(model, tmp_path):
+    from transformers import AutoModel
+
+    shapes = {name: tuple(p.shape) for name, p in model.named_parameters()}
+    for built in (ReadVLAForPlanning(model.config), AutoModel.from_config(model.config)):
+        assert type(built) is ReadVLAForPlanning
+        assert {name: tuple(p.shape) for name, p in built.named_parameters()} == shapes
+    model.save_pretrained(tmp_path / "ckpt")
+    loaded = AutoModel.from_pretrained(tmp_path / "ckpt")
+    assert type(loaded) is ReadVLAForPlanning and not loaded.training
+    for name, value in model.field_decoder.state_dict().items():
+        assert torch.equal(loaded.field_decoder.state_dict()[name], value), name
+    config = ReadVLAForPlanning.config_class(**{**model.config.to_diff_dict(), "backbone_config": None})
+    with pytest.raises(ConfigError, match=r"backbone_config is unset.*from_base"):
+        ReadVLAForPlanning(config)

@@ -1,4 +1,5 @@
-"""Project-wide conventions shared by every package: commands, poses, placeholder tokens.
+"""Project-wide conventions shared by every package: commands, poses, the ego state's limits,
+placeholder tokens.
 
 This module imports nothing of the project so that ``data`` and ``model`` can both use it.
 """
@@ -28,6 +29,13 @@ COMMAND_SYNONYMS = {
     "none": "unknown",
 }
 
+# The ego state a car can have: beyond these a value is a unit mistake, not a scene. Records,
+# ``Planner.plan`` and ``read-vla infer`` all refuse it (``check_ego_state``).
+MAX_SPEED = 70.0  # m/s (252 km/h)
+MAX_ACCELERATION = 20.0  # m/s^2 (about 2 g)
+# The planner plans forward driving; a small negative forward speed is a standstill's sensor noise.
+MIN_FORWARD_SPEED = -0.5  # m/s
+
 RISK_TOKEN = "<|risk_{}|>"  # risk latent placeholder i (Z_r)
 TRAJ_TOKEN = "<|traj_{}|>"  # trajectory query placeholder m (Z_a)
 
@@ -47,6 +55,32 @@ def normalize_command(command: str) -> str:
             f"(synonyms: left, straight, right)"
         )
     return COMMAND_SYNONYMS[key]
+
+
+def check_ego_state(velocity, acceleration, where: str = "ego state") -> None:
+    """Refuse an ego state no car has: ``(vx, vy)`` m/s and ``(ax, ay)`` m/s^2 in the ego frame.
+
+    Raises:
+        ValueError: naming ``where``, the value and the allowed range (``MAX_SPEED``,
+            ``MIN_FORWARD_SPEED``, ``MAX_ACCELERATION``).
+    """
+    vx, vy = (float(v) for v in velocity)
+    ax, ay = (float(a) for a in acceleration)
+    speed, accel = (vx * vx + vy * vy) ** 0.5, (ax * ax + ay * ay) ** 0.5
+    if speed > MAX_SPEED:
+        raise ValueError(
+            f"{where}: speed {speed:g} m/s exceeds {MAX_SPEED:g} m/s (252 km/h); velocities are in m/s"
+        )
+    if vx < MIN_FORWARD_SPEED:
+        raise ValueError(
+            f"{where}: forward speed {vx:g} m/s is below {MIN_FORWARD_SPEED:g} m/s; the planner plans forward "
+            "driving (velocity is (vx, vy) in the ego frame, x forward)"
+        )
+    if accel > MAX_ACCELERATION:
+        raise ValueError(
+            f"{where}: acceleration {accel:g} m/s^2 exceeds {MAX_ACCELERATION:g} m/s^2 (about 2 g); "
+            "accelerations are in m/s^2"
+        )
 
 
 def command_index(command: str) -> int:

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import torch
 
-from read_vla.conventions import POSE_DT
+from read_vla.conventions import POSE_DT, check_ego_state
 from read_vla.field import GaussianRiskField
 from read_vla.model import ReadVLAForPlanning
 
@@ -306,6 +306,9 @@ class Planner:
             for index in range(n)
         ]
         batch, understood = self.collator.collate(rows)
+        for index, inputs in enumerate(understood):
+            where = "the scene" if n == 1 else f"scene {index}"
+            check_ego_state(inputs.velocity, inputs.acceleration, where)
         device = self.device
         batch = {key: value.to(device) for key, value in batch.items()}
         # no_grad rather than inference_mode: the plans' fields stay usable in autograd

@@ -90,7 +90,7 @@ def test_version_and_a_missing_gpu(files, capsys):
         (["--command", "left", "--speed", "fast"], "--speed must be a number in m/s, got 'fast'"),
         (
             ["--command", "left", "--speed", "3", "--accel", "40"],
-            "--accel must lie in [-15, 15] m/s^2, got 40",
+            "--accel must lie in [-20, 20] m/s^2, got 40",
         ),
         (
             ["--command", "left", "--speed", "3", "--plot", "plan.jpg"],

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from PIL import Image
 
 from read_vla.field import GaussianRiskField
 from read_vla.model import ReadVLAForPlanning
@@ -176,6 +177,29 @@ def test_bad_inputs_name_the_scene_and_the_problem(planner, tmp_path):
         planner.plan(tmp_path / "missing.png", "left", 3.0)
     with pytest.raises(ValueError, match="commands has 1 entries for 2 images"):
         planner.plan_batch([random_image(0), random_image(1)], ["left"], [1.0, 2.0])
+
+
+def test_the_api_refuses_what_the_command_line_refuses(planner):
+    with pytest.raises(ValueError, match=r"^the scene: speed 1e\+06 m/s exceeds 70 m/s \(252 km/h\)"):
+        planner.plan(random_image(0), "left", velocity=(1e6, 0.0))
+    with pytest.raises(
+        ValueError, match=r"^the scene: forward speed -30 m/s is below -0.5 m/s; the planner plans forward"
+    ):
+        planner.plan(random_image(0), "left", velocity=(-30.0, 0.0))
+    with pytest.raises(ValueError, match=r"^scene 1: acceleration 25 m/s\^2 exceeds 20 m/s\^2"):
+        planner.plan_batch([random_image(0)] * 2, ["left"] * 2, [3.0, 3.0], [0.0, (0.0, 25.0)])
+    planner.plan(random_image(0), "left", velocity=(-0.2, 0.0))  # a standstill's sensor noise is fine
+    nan = np.full((96, 128, 3), np.nan, dtype=np.float32)
+    with pytest.raises(
+        ValueError, match=r"^row 0: an image array must be uint8 \(0-255\), got float32 \(for values"
+    ):
+        planner.plan(nan, "left", 3.0)
+    for width, height in ((1, 1), (0, 0), (256, 8)):
+        image = Image.new("RGB", (width, height)) if width else np.zeros((0, 0, 3), dtype=np.uint8)
+        with pytest.raises(
+            ValueError, match=rf"^row 0: the image is {width} x {height} px; the planner needs at least 32"
+        ):
+            planner.plan(image, "left", 3.0)
 
 
 def test_plot_plan_draws_the_field_slices_with_every_trajectory(planner, tmp_path):

@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import sys
 
+from read_vla.conventions import MAX_ACCELERATION, MAX_SPEED
 from read_vla.errors import CLIError
 
-MAX_SPEED = 70.0  # m/s (252 km/h): beyond this a speed is a unit mistake, not a scene
-MAX_ACCELERATION = 15.0  # m/s^2 (about 1.5 g)
 PLOT_SUFFIXES = (".png", ".pdf", ".svg")
 
 

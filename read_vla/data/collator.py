@@ -24,6 +24,8 @@ from read_vla.data.schema import ARRAY_FIELDS, NON_DRIVABLE_SHAPE, NUM_AGENT_SLI
 from read_vla.field.grid import FieldGrid
 from read_vla.field.targets import rasterize_boxes, rasterize_polygons
 
+# Below one image token (32 x 32 pixels) a side, an image shows nothing the model could read.
+MIN_IMAGE_SIDE = 32
 # Image budget per sample: 16 to 256 image tokens of 32 x 32 pixels (Qwen3-VL: 16 px patches
 # merged 2 x 2). A 512 x 256 front camera gives 128 tokens.
 DEFAULT_MIN_PIXELS = 16 * 32 * 32
@@ -48,11 +50,25 @@ def load_image(image, where: str = "image"):
             raise ValueError(f"{where}: image file {str(image)!r} does not exist")
         image = Image.open(image)
     elif isinstance(image, np.ndarray) and image.ndim == 3 and image.shape[-1] in (3, 4):
-        image = Image.fromarray(image.astype(np.uint8))
+        if image.dtype != np.uint8:
+            hint = (
+                " (for values in [0, 1]: (array * 255).round().astype(np.uint8))"
+                if image.dtype.kind == "f"
+                else ""
+            )
+            raise ValueError(f"{where}: an image array must be uint8 (0-255), got {image.dtype}{hint}")
+        image = Image.fromarray(image)
     else:
         raise ValueError(
             f"{where}: expected a PIL image, a datasets image dict, a file path or an (H, W, 3) uint8 array, "
             f"got {type(image).__name__}"
+            + (f" of shape {image.shape}" if isinstance(image, np.ndarray) else "")
+        )
+    width, height = image.size
+    if min(width, height) < MIN_IMAGE_SIDE:
+        raise ValueError(
+            f"{where}: the image is {width} x {height} px; the planner needs at least {MIN_IMAGE_SIDE} px a side "
+            "(one image token); pass the camera frame itself"
         )
     return image if image.mode == "RGB" else image.convert("RGB")
 

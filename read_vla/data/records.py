@@ -49,7 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
-from read_vla.conventions import NUM_POSES, POSE_DT, normalize_command
+from read_vla.conventions import MAX_ACCELERATION, MAX_SPEED, NUM_POSES, POSE_DT, normalize_command
 from read_vla.data.schema import (
     AGENT_TYPES,
     FIELD_NAMES,
@@ -209,8 +209,8 @@ _PASSTHROUGH_FORMATS = ("PNG", "JPEG", "WEBP")
 class RecordLimits:
     """Bounds beyond which a record is physically absurd for a car (see the module docstring)."""
 
-    max_speed: float = 70.0  # m/s (252 km/h); bounds ego speed and the speed implied by each 0.5 s step
-    max_acceleration: float = 20.0  # m/s^2 (about 2 g); bounds ego and implied acceleration
+    max_speed: float = MAX_SPEED  # m/s (252 km/h); bounds ego speed and the speed implied by each 0.5 s step
+    max_acceleration: float = MAX_ACCELERATION  # m/s^2 (about 2 g); bounds ego and implied acceleration
     max_velocity_gap: float = 10.0  # m/s between ego_velocity and the mean velocity of the first step
 
     def __post_init__(self) -> None:

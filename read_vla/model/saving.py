@@ -206,12 +206,25 @@ def load(cls, directory, *, base_model_name_or_path=None, is_trainable=False, tr
             f"{directory / HEADS_FILE}: does not match the config's heads "
             f"(missing {missing[:3]}, unexpected {unexpected[:3]})"
         )
+    built = _heads_state(planner)
+    for name in sorted(state):
+        if state[name].shape != built[name].shape:
+            raise ValueError(
+                f"{directory / HEADS_FILE}: weight {name} has shape {tuple(state[name].shape)} but "
+                f"{directory / 'config.json'} builds {tuple(built[name].shape)}; the config no longer matches "
+                "the weights: restore it from the training run (its model/config.json)"
+            )
     for prefix in ("field_decoder", "trajectory_head"):
         part = {k[len(prefix) + 1 :]: v for k, v in state.items() if k.startswith(prefix + ".")}
         getattr(planner, prefix).load_state_dict(part, strict=False)
-    if (directory / STATISTICS_FILE).is_file():
-        statistics, extra = read_statistics(directory / STATISTICS_FILE, config.num_poses)
-        planner.set_statistics({**statistics, **extra}, source=str(directory / STATISTICS_FILE))
+    if not (directory / STATISTICS_FILE).is_file():
+        # Without them the targets would be de-normalised with the identity: different plans, no error.
+        raise FileNotFoundError(
+            f"{directory}: missing {STATISTICS_FILE}, the dataset statistics its targets were normalised with; "
+            "the checkpoint is incomplete: copy it from the training run's model folder"
+        )
+    statistics, extra = read_statistics(directory / STATISTICS_FILE, config.num_poses)
+    planner.set_statistics({**statistics, **extra}, source=str(directory / STATISTICS_FILE))
     if (directory / PROCESSOR_DIR).is_dir():
         from transformers import AutoProcessor
 

@@ -150,6 +150,21 @@ def test_incomplete_or_foreign_checkpoints_fail_with_the_path(tiny_base, tmp_pat
     with pytest.raises(ValueError, match=r"statistics.json: 'velocity_std' must be positive everywhere"):
         ReadVLAForPlanning.from_pretrained(tmp_path / "bad-stats")
 
+    model.save_pretrained(tmp_path / "no-stats")
+    (tmp_path / "no-stats" / "statistics.json").unlink()
+    with pytest.raises(FileNotFoundError, match=r"no-stats: missing statistics.json, the dataset statistics"):
+        ReadVLAForPlanning.from_pretrained(tmp_path / "no-stats")
+
+    model.save_pretrained(tmp_path / "edited")
+    config = json.loads((tmp_path / "edited" / "config.json").read_text())
+    config["head_hidden_size"] = 2 * model.config.head_hidden_size
+    (tmp_path / "edited" / "config.json").write_text(json.dumps(config))
+    message = (
+        r"heads.safetensors: weight trajectory_head\.\S+ has shape \(32,\) but .*config.json builds \(64,\)"
+    )
+    with pytest.raises(ValueError, match=message):
+        ReadVLAForPlanning.from_pretrained(tmp_path / "edited")
+
     with pytest.raises(ValueError, match="built on Qwen3-VL"):
         foreign = tmp_path / "foreign"
         foreign.mkdir()

@@ -89,6 +89,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         default=limits.max_velocity_gap,
         help="m/s; largest difference between ego_velocity and the mean velocity up to the first pose",
     )
+    parser.add_argument(
+        "--max-heading-offset",
+        type=float,
+        default=limits.max_heading_offset,
+        help="rad; largest angle between a moving pose's heading and its direction of travel (or its reverse)",
+    )
     parser.add_argument("--format", choices=("arrow", "parquet"), default="arrow", help="storage format")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return parser.parse_args(argv)
@@ -103,6 +109,7 @@ def main(argv=None) -> int:
             max_speed=args.max_speed,
             max_acceleration=args.max_acceleration,
             max_velocity_gap=args.max_velocity_gap,
+            max_heading_offset=args.max_heading_offset,
         )
         report = build_from_records(
             args.records,

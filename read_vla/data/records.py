@@ -29,7 +29,11 @@ Physical plausibility (``RecordLimits``, every bound an option of ``build_from_r
 - the acceleration implied by consecutive steps (the change of their mean velocity over
   0.5 s, as vectors, so turning counts too) may not exceed ``max_acceleration``;
 - the mean velocity over the first step may differ from ``ego_velocity`` by at most
-  ``max_velocity_gap`` (10 m/s): the poses must continue the motion the ego state describes.
+  ``max_velocity_gap`` (10 m/s): the poses must continue the motion the ego state describes;
+- where the ego moves (at least ``HEADING_CHECK_SPEED``, 2 m/s, around a pose), the pose's
+  heading may differ from its direction of travel, or from the reverse of it, by at most
+  ``max_heading_offset`` (0.6 rad, 34 degrees): a heading in degrees, of the world frame or
+  wrapped from a bad value lies far off the path it belongs to.
 
 Real logs stay far inside these bounds (hard braking is about 8 m/s^2, 1 g); records beyond
 them almost always hold world coordinates instead of ego-frame offsets, km/h instead of m/s,
@@ -212,9 +216,12 @@ class RecordLimits:
     max_speed: float = MAX_SPEED  # m/s (252 km/h); bounds ego speed and the speed implied by each 0.5 s step
     max_acceleration: float = MAX_ACCELERATION  # m/s^2 (about 2 g); bounds ego and implied acceleration
     max_velocity_gap: float = 10.0  # m/s between ego_velocity and the mean velocity of the first step
+    # rad between a moving pose's heading and its direction of travel (or its reverse); a car
+    # slips sideways by a few degrees, a heading in other units or of another pose by far more
+    max_heading_offset: float = 0.6
 
     def __post_init__(self) -> None:
-        for name in ("max_speed", "max_acceleration", "max_velocity_gap"):
+        for name in ("max_speed", "max_acceleration", "max_velocity_gap", "max_heading_offset"):
             value = getattr(self, name)
             if (
                 isinstance(value, bool)
@@ -234,6 +241,7 @@ class RecordLimits:
             "max_speed": self.max_speed,
             "max_acceleration": self.max_acceleration,
             "max_velocity_gap": self.max_velocity_gap,
+            "max_heading_offset": self.max_heading_offset,
         }
 
 
@@ -534,6 +542,7 @@ def _check_motion(
             "units, same scene, ego frame)",
             "trajectory",
         )
+    _check_headings(trajectory, limits)
     if len(steps) > 1:
         accels = np.linalg.norm(np.diff(steps, axis=0), axis=1) / POSE_DT  # (K - 1,) m/s^2
         worst = int(np.argmax(accels))
@@ -543,6 +552,31 @@ def _check_motion(
                 f"the speed goes from {before:.1f} m/s ({_step_name(worst)}) to {after:.1f} m/s "
                 f"({_step_name(worst + 1)}), an acceleration of {accels[worst]:.1f} m/s^2, more than "
                 f"{limits.max_acceleration:g} m/s^2" + frame_hint,
+                "trajectory",
+            )
+
+
+HEADING_CHECK_SPEED = 2.0  # m/s around a pose before its direction of travel is judged
+
+
+def _check_headings(trajectory: np.ndarray, limits: RecordLimits) -> None:
+    """Each moving pose's heading against its direction of travel (see the module docstring)."""
+    points = np.concatenate([np.zeros((1, 2)), trajectory[:, :2]], axis=0)  # the current pose first
+    for k in range(len(trajectory)):
+        # The chord through the pose's neighbours (the last pose: the step into it).
+        after = points[min(k + 2, len(points) - 1)]
+        chord = after - points[k]
+        span = (min(k + 2, len(points) - 1) - k) * POSE_DT
+        if np.linalg.norm(chord) < HEADING_CHECK_SPEED * span:
+            continue
+        travel = math.atan2(chord[1], chord[0])
+        offset = abs(float(wrap_angle(trajectory[k, 2] - travel)))
+        offset = min(offset, math.pi - offset)  # driving backwards points the other way
+        if offset > limits.max_heading_offset:
+            raise RecordError(
+                f"pose {k} has heading {trajectory[k, 2]:.3f} rad but the ego travels along {travel:.3f} rad there, "
+                f"{offset:.2f} rad apart (at most {limits.max_heading_offset:g}); headings are radians in the ego "
+                "frame (0 along the current heading, counter-clockwise positive)",
                 "trajectory",
             )
 

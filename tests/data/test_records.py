@@ -327,3 +327,28 @@ def test_unwrapped_headings_in_every_pose_field_reach_the_row_wrapped(image_root
     expected = np.full(9, 0.1)
     expected[4] = np.pi / 2
     np.testing.assert_allclose(row["agents"]["boxes"][0, :, 2], expected, atol=1e-5)
+
+
+def test_a_heading_off_its_path_is_rejected_and_driving_backwards_is_not(image_root):
+    # A gentle right curve at 8 m/s: headings follow the path.
+    angles = [-0.06 * (k + 1) for k in range(8)]
+    x = y = 0.0
+    curve = []
+    for a in angles:
+        x, y = x + 4.0 * math.cos(a), y + 4.0 * math.sin(a)
+        curve.append([x, y, a])
+    record_to_row(good_record(trajectory=curve, ego_velocity=[8.0, 0.0]), image_root)
+    broken = [list(p) for p in curve]
+    broken[3][2] = 7.0  # wrapped to 0.717 rad between neighbours of -0.18 and -0.30
+    error = reject(good_record(trajectory=broken, ego_velocity=[8.0, 0.0]), image_root)
+    assert error.field == "trajectory"
+    assert error.reason.startswith("pose 3 has heading 0.717 rad but the ego travels along -0.2")
+    assert "at most 0.6); headings are radians in the ego frame" in error.reason
+    degrees = [[px, py, math.degrees(a)] for px, py, a in curve]
+    assert reject(good_record(trajectory=degrees, ego_velocity=[8.0, 0.0]), image_root).reason.startswith(
+        "pose "
+    )
+    backwards = [[-2.0 * (k + 1), 0.0, 0.0] for k in range(8)]  # reversing at 4 m/s, nose forward
+    record_to_row(good_record(trajectory=backwards, ego_velocity=[-4.0, 0.0]), image_root)
+    loose = RecordLimits(max_heading_offset=1.5)
+    record_to_row(good_record(trajectory=broken, ego_velocity=[8.0, 0.0]), image_root, limits=loose)

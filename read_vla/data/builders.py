@@ -43,8 +43,11 @@ from read_vla.data.records import (
     reverses,
 )
 from read_vla.data.schema import SCHEMA_VERSION, encode_row, scene_features
+from read_vla.geometry import points_in_any
 
 FORMATS = ("arrow", "parquet")
+# Share of kept records whose expert leaves its drivable_area above which the build warns.
+OFFROAD_WARNING_SHARE = 0.05
 REJECTS_FILE = "rejects.jsonl"
 BUILD_FILE = "build.json"
 PARQUET_SHARD_ROWS = 5000  # rows per Parquet shard
@@ -61,6 +64,7 @@ class BuildReport:
     reject_reasons: dict[str, int] = field(default_factory=dict)  # skipped per field ("record": whole)
     rejects_path: Path | None = None  # rejects.jsonl, when anything was skipped
     num_reversing: int = 0  # kept records whose ego drives backwards (records.reverses)
+    num_expert_offroad: int = 0  # kept records whose expert leaves its drivable_area
     warnings: list[str] = field(default_factory=list)  # e.g. a split far from its asked fraction
 
     def summary(self) -> str:
@@ -68,6 +72,8 @@ class BuildReport:
         text = f"wrote {sum(self.split_sizes.values())} scenes to {self.out} ({sizes})"
         if self.num_reversing:
             text += f"; {self.num_reversing} drive backwards (kept)"
+        if self.num_expert_offroad:
+            text += f"; {self.num_expert_offroad} experts leave their drivable_area (kept)"
         if self.num_rejected:
             reasons = ", ".join(f"{name}: {count}" for name, count in sorted(self.reject_reasons.items()))
             text += f"; rejected {self.num_rejected} record(s) ({reasons}), see {self.rejects_path}"
@@ -432,8 +438,23 @@ def _record_task(task: tuple) -> dict:
         "row": encode_row(row),
         "split": split if explicit_split else None,
         "reverses": reverses(row["ego_velocity"], row["trajectory"]),
+        "expert_offroad": expert_leaves_drivable_area(row),
         "text": text,
     }
+
+
+def expert_leaves_drivable_area(row: dict) -> bool:
+    """Whether a pose of the expert (its rear axle) lies outside every ``drivable_area`` polygon.
+
+    False when the row has no polygons. A real expert stays on its road; many that do not
+    mean polygons and poses in different frames (or units), which would make the drivable-area
+    score and the non-drivable constraint wrong without an error.
+    """
+    polygons = [np.asarray(p, dtype=np.float64) for p in row.get("drivable_area") or []]
+    if not polygons:
+        return False
+    points = np.asarray(row["trajectory"], dtype=np.float64)[:, :2]
+    return not bool(points_in_any(points, polygons).all())
 
 
 def _read_lines(path: Path) -> Iterator[tuple[int, str]]:
@@ -529,7 +550,7 @@ def build_from_records(
         accumulator = StatisticsAccumulator()
         first_line: dict[str, int] = {}
         rejects: list[dict] = []
-        num_reversing = 0
+        num_reversing = num_offroad = 0
         results = _imap(_record_task, tasks, num_proc, chunksize=16)
         with _progress(total, f"records {records.name}", progress) as bar, closing(results):
             for item in results:
@@ -560,6 +581,7 @@ def build_from_records(
                 split = item["split"] or split_of.get(_row_key(row), "train")
                 writers.write(split, row)
                 num_reversing += bool(item["reverses"])
+                num_offroad += bool(item["expert_offroad"])
                 if split == "train":
                     accumulator.add(row)
         if not accumulator:
@@ -574,6 +596,13 @@ def build_from_records(
         notes = _split_warnings(
             sizes, {"validation": val_fraction, "test": test_fraction}, len(split_of), len(rejects)
         )
+        kept = sum(sizes.values())
+        if num_offroad and num_offroad >= OFFROAD_WARNING_SHARE * kept:
+            notes.append(
+                f"{num_offroad} of {kept} experts ({num_offroad / kept:.0%}) leave their drivable_area: are the "
+                "polygons in the ego frame of the current pose, in metres, like the poses? The drivable-area "
+                "score and the non-drivable constraint read them as given"
+            )
         _write_metadata(
             result,
             statistics,
@@ -589,6 +618,7 @@ def build_from_records(
                 "num_logs": len(split_of),
                 "num_rejected": len(rejects),
                 "num_reversing": num_reversing,
+                "num_expert_offroad": num_offroad,
                 "limits": limits.to_dict(),
                 "warnings": notes,
                 "format": format,
@@ -606,5 +636,6 @@ def build_from_records(
         reject_reasons=dict(reasons),
         rejects_path=rejects_path,
         num_reversing=num_reversing,
+        num_expert_offroad=num_offroad,
         warnings=notes,
     )

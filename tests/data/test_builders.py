@@ -217,6 +217,26 @@ def test_reversing_records_are_kept_and_counted(workspace):
     assert "1 drive backwards (kept)" in report.summary()
 
 
+def test_experts_leaving_their_drivable_area_are_counted_and_warned_about(workspace):
+    road = [[-20.0, -4.0], [100.0, -4.0], [100.0, 4.0], [-20.0, 4.0]]
+    elsewhere = [[-20.0, 10.0], [100.0, 10.0], [100.0, 18.0], [-20.0, 18.0]]  # another frame's road
+    records = records_for(6, drivable_area=[road])
+    records[0]["drivable_area"] = [elsewhere]
+    write_records(workspace / "r.jsonl", records)
+    report = build_from_records(
+        workspace / "r.jsonl", workspace / "images", workspace / "one", progress=False
+    )
+    assert report.num_expert_offroad == 1 and "1 experts leave their drivable_area (kept)" in report.summary()
+    assert any(note.startswith("1 of 6 experts (17%) leave their drivable_area") for note in report.warnings)
+    build = json.loads((workspace / "one" / "build.json").read_text())
+    assert build["num_expert_offroad"] == 1
+    write_records(workspace / "r2.jsonl", records_for(6, drivable_area=[road]))
+    report = build_from_records(
+        workspace / "r2.jsonl", workspace / "images", workspace / "none", progress=False
+    )
+    assert report.num_expert_offroad == 0 and not any("drivable_area" in note for note in report.warnings)
+
+
 def test_num_proc_gives_the_same_dataset(workspace):
     write_records(workspace / "r.jsonl", records_for(9))
     one = build_from_records(workspace / "r.jsonl", workspace / "images", workspace / "a", progress=False)

@@ -48,4 +48,12 @@ def main(argv: list[str] | None = None) -> int:
     except CLIError as error:
         print(f"read-vla {args.command}: error: {error}", file=sys.stderr)
         return 2
+    except PermissionError as error:
+        where = error.filename or "a file"
+        print(f"read-vla {args.command}: error: cannot write {where}: permission denied", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        # Every subcommand writes its outputs whole at the end (temporary files, then a rename).
+        print(f"read-vla {args.command}: interrupted; nothing was written", file=sys.stderr)
+        return 130
     return 0

@@ -38,6 +38,7 @@ from .common import (
     refine_config,
     threshold_text,
 )
+from .outputs import check_output_folder
 
 DEFAULT_BASELINES = "constant_velocity,constant_acceleration,expert"
 
@@ -103,13 +104,6 @@ def _baseline_names(text: str) -> list[str]:
     if len(set(names)) != len(names):
         raise CLIError(f"--baselines lists a planner twice: {text!r}")
     return names
-
-
-def _check_out_folder(out: Path, overwrite: bool) -> None:
-    if out.exists() and not overwrite:
-        raise CLIError(f"--out {out} exists; pass --overwrite to replace it")
-    if out.exists() and not out.is_dir():
-        raise CLIError(f"--out {out} is a file; give a folder")
 
 
 # ---------------------------------------------------------------------------- fields
@@ -266,7 +260,7 @@ def run(args) -> None:
     from read_vla.files import temporary_dir
 
     out = Path(args.out)
-    _check_out_folder(out, args.overwrite)
+    check_output_folder(out, "--out", args.overwrite)
     check_positive(args.num_proc, "--num-proc")
     check_positive(args.limit, "--limit", allow_none=True)
     check_positive(args.batch_size, "--batch-size")
@@ -336,7 +330,6 @@ def run(args) -> None:
     except ValueError as error:
         raise CLIError(str(error).splitlines()[0]) from None
 
-    out.parent.mkdir(parents=True, exist_ok=True)
     work = temporary_dir(f".{out.name}.", out.parent)
     try:
         metadata = {

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from read_vla.errors import CLIError
+from .outputs import check_output_file
 
 
 def add(sub) -> None:
@@ -10,16 +10,12 @@ def add(sub) -> None:
         "field-demo",
         help="draw the rule-based risk field of a hand-made scene, with a refined trajectory",
     )
-    p.add_argument("--out", required=True, help="PNG file to write")
+    p.add_argument("--out", required=True, help="picture to write (.png, .pdf or .svg)")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
 
 
 def run(args) -> None:
-    from pathlib import Path
-
-    out = Path(args.out)
-    if out.exists() and not args.overwrite:
-        raise CLIError(f"{out} exists; pass --overwrite to replace it")
+    out = check_output_file(args.out, "--out", args.overwrite)
     from read_vla.viz.field import field_demo
 
     field_demo(out, overwrite=args.overwrite)

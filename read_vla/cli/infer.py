@@ -7,7 +7,9 @@ import sys
 from read_vla.conventions import MAX_ACCELERATION, MAX_SPEED
 from read_vla.errors import CLIError
 
-PLOT_SUFFIXES = (".png", ".pdf", ".svg")
+from .outputs import PICTURE_SUFFIXES, check_output_file
+
+PLOT_SUFFIXES = PICTURE_SUFFIXES
 
 
 def add(sub) -> None:
@@ -93,13 +95,9 @@ def _check_infer_args(args):
         commands.append(command)
     speed = _number(args.speed, "--speed", 0.0, MAX_SPEED, "m/s")
     accel = _number(args.accel, "--accel", -MAX_ACCELERATION, MAX_ACCELERATION, "m/s^2")
-    plot = None
-    if args.plot is not None:
-        plot = Path(args.plot)
-        if plot.suffix.lower() not in PLOT_SUFFIXES:
-            raise CLIError(f"--plot {plot}: use a {', '.join(PLOT_SUFFIXES)} file name")
-        if plot.exists() and not args.overwrite:
-            raise CLIError(f"--plot {plot} exists; pass --overwrite to replace it")
+    plot = (
+        None if args.plot is None else check_output_file(args.plot, "--plot", args.overwrite, PLOT_SUFFIXES)
+    )
     return model, image, commands, speed, accel, plot
 
 

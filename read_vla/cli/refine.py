@@ -22,6 +22,7 @@ from .common import (
     refine_config,
     threshold_text,
 )
+from .outputs import check_output_file
 
 
 def add(sub) -> None:
@@ -72,6 +73,7 @@ def run(args) -> None:
         source_file = read_trajectory_file(args.trajectories)
     except TrajectoryFileError as error:
         raise CLIError(str(error)) from None
+    check_output_file(out, "--out", args.overwrite, suffixes=(out.suffix.lower(),))
     check_positive(args.num_proc, "--num-proc")
     check_positive(args.batch_size, "--batch-size")
     refine = refine_config(args.rho, args.rho_quantile)

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 from read_vla.errors import CLIError
 
+from .outputs import check_output_file
+
 
 def add(sub) -> None:
     p = sub.add_parser(
         "visualize-data",
         help="draw scenes as front image beside BEV geometry (a contact sheet), from a dataset or synthetic",
     )
-    p.add_argument("--out", required=True, help="PNG file to write")
+    p.add_argument("--out", required=True, help="picture to write (.png, .pdf or .svg)")
     p.add_argument("--data", help="dataset folder a builder wrote (default: fresh synthetic scenes)")
     p.add_argument("--split", help="split of --data to draw (default: train, else validation, else test)")
     p.add_argument("--num", type=int, default=6, help="number of scenes to draw (default 6)")
@@ -19,11 +21,8 @@ def add(sub) -> None:
 
 
 def run(args) -> None:
-    from pathlib import Path
 
-    out = Path(args.out)
-    if out.exists() and not args.overwrite:
-        raise CLIError(f"{out} exists; pass --overwrite to replace it")
+    out = check_output_file(args.out, "--out", args.overwrite)
     if not 1 <= args.num <= 50:
         raise CLIError(f"--num must lie in [1, 50], got {args.num}")
     if args.seed < 0:

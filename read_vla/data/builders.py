@@ -44,6 +44,7 @@ from read_vla.data.records import (
 )
 from read_vla.data.schema import SCHEMA_VERSION, encode_row, scene_features
 from read_vla.geometry import points_in_any
+from read_vla.workers import start_pool
 
 FORMATS = ("arrow", "parquet")
 # Share of kept records whose expert leaves its drivable_area above which the build warns.
@@ -189,7 +190,7 @@ def _imap(function: Callable, items: Iterable, num_proc: int, chunksize: int) ->
     if num_proc <= 1:
         yield from map(function, items)
         return
-    with worker_context().Pool(num_proc) as pool:
+    with start_pool(worker_context(), num_proc) as pool:
         yield from pool.imap(function, items, chunksize=chunksize)
 
 

@@ -41,6 +41,7 @@ from read_vla.data.builders import (
 from read_vla.data.dataset_statistics import StatisticsAccumulator
 from read_vla.data.records import SPLITS
 from read_vla.data.schema import SCHEMA_VERSION, encode_row, scene_features
+from read_vla.workers import start_pool
 
 from .pickles import NavsimDataError, load_log
 from .scenes import SceneFilter, select_scenes
@@ -189,7 +190,7 @@ def _log_failed(summary: dict, error: NavsimDataError, settings: dict, parts: Pa
 def _pool(num_proc: int, settings: dict):
     """Worker processes started fresh (``worker_context``): no forked map caches or locks."""
     context = worker_context("read_vla.data.navsim.rows")  # imported once, not once per worker
-    return context.Pool(num_proc, initializer=_init_worker, initargs=(settings,))
+    return start_pool(context, num_proc, _init_worker, (settings,))
 
 
 # ---------------------------------------------------------------------------- the build

@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from read_vla.workers import start_pool
+
 from . import config, metrics
 from .planner import idm_proposals
 from .scene import Observation, PDMMap, build_map, forecast_observation, logged_observation
@@ -479,7 +481,7 @@ def score_dataset(
     bar = tqdm(total=len(items), desc=f"PDM {version}", disable=not progress, unit="scene")
     results: list[dict[str, float]] = []
     if num_proc > 1 and len(chunks) > 1:
-        with multiprocessing.get_context("spawn").Pool(num_proc) as pool:
+        with start_pool(multiprocessing.get_context("spawn"), num_proc) as pool:
             for part in pool.imap(_score_chunk, chunks):
                 results.extend(part)
                 bar.update(len(part))

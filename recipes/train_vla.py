@@ -391,30 +391,53 @@ def run_input_checks(model, dataset, target_collator, accelerator, config: Train
     return results
 
 
+def _figure(value, form: str, unit: str = "", missing: str = "n/a") -> str:
+    """``value`` formatted, or ``missing`` where the rows hold nothing to measure (NaN)."""
+    if value is None or not np.isfinite(value):
+        return missing
+    return f"{value:{form}}{unit}"
+
+
 def format_input_checks(results: dict) -> str:
-    """The input checks and the split errors as a few readable lines."""
+    """The input checks and the split errors as a few readable lines (n/a where the rows hold
+    nothing to measure: no counterfactual groups, no turning scenes, no agents)."""
     sensitivity = results["sensitivity"]["model"]
     model, velocity = results["planners"]["model"], results["planners"].get("constant_velocity", {})
     lines = [
         f"image: ADE {sensitivity['ade_own_image']:.3f} m own, {sensitivity['ade_shuffled_image']:.3f} m "
         f"shuffled ({sensitivity['ade_ratio']:.2f}x); risk-state spread {sensitivity['risk_state_spread']:.3f}",
-        f"command: left/right final-pose gap {sensitivity['final_gap']:.2f} m, on "
-        f"{sensitivity['num_turning']} turning scenes {sensitivity['final_gap_turning']:.2f} m; following "
-        f"{model.get('command_following', float('nan')):.3f} (a command-blind plan: "
-        f"{velocity.get('command_following', float('nan')):.3f})",
-        f"turning scenes: ADE {model.get('ade_turning', float('nan')):.3f} m, constant velocity "
-        f"{velocity.get('ade_turning', float('nan')):.3f} m; final lateral error "
-        f"{model.get('fde_lateral_turning', float('nan')):.2f} m, constant velocity "
-        f"{velocity.get('fde_lateral_turning', float('nan')):.2f} m",
     ]
+    command = f"command: left/right final-pose gap {sensitivity['final_gap']:.2f} m"
+    if sensitivity["num_turning"]:
+        command += (
+            f", on {sensitivity['num_turning']} turning scenes {sensitivity['final_gap_turning']:.2f} m"
+        )
+    following = model.get("command_following", float("nan"))
+    if np.isfinite(following):
+        blind = _figure(velocity.get("command_following"), ".3f")
+        command += f"; following {following:.3f} (a command-blind plan: {blind})"
+    else:
+        command += "; following n/a (no counterfactual groups in these rows)"
+    lines.append(command)
+    if sensitivity["num_turning"]:
+        lines.append(
+            f"turning scenes: ADE {_figure(model.get('ade_turning'), '.3f', ' m')}, constant velocity "
+            f"{_figure(velocity.get('ade_turning'), '.3f', ' m')}; final lateral error "
+            f"{_figure(model.get('fde_lateral_turning'), '.2f', ' m')}, constant velocity "
+            f"{_figure(velocity.get('fde_lateral_turning'), '.2f', ' m')}"
+        )
+    else:
+        lines.append("turning scenes: none in these rows")
     if "field" not in results:
         return "\n".join([*lines, "field: none (beta_field = 0)"])
     field, blind = results["field"]["model"], results["field"]["scene_blind_reference"]
+    no_agents = "n/a (no agents on the road)"
     lines.append(
-        f"field AUROC non-drivable {field['auroc_non_drivable']:.3f} (scene-blind "
-        f"{blind['auroc_non_drivable']:.3f}), agents {field.get('auroc_agent', float('nan')):.3f} "
-        f"(scene-blind {blind.get('auroc_agent', float('nan')):.3f}); across-scene spread "
-        f"{field['relative_spread']:.3f}"
+        f"field AUROC non-drivable {_figure(field['auroc_non_drivable'], '.3f')} (scene-blind "
+        f"{_figure(blind['auroc_non_drivable'], '.3f')}), agents "
+        f"{_figure(field.get('auroc_agent'), '.3f', missing=no_agents)} (scene-blind "
+        f"{_figure(blind.get('auroc_agent'), '.3f', missing='n/a')}); across-scene spread "
+        f"{_figure(field['relative_spread'], '.3f')}"
     )
     return "\n".join(lines)
 

@@ -15,6 +15,7 @@ and they are not there yet.
 from __future__ import annotations
 
 import importlib.util
+import os
 from pathlib import Path
 
 from read_vla.statistics import STATISTICS_FILE
@@ -173,6 +174,28 @@ def preflight(config: TrainingConfig, resume: str | None = None) -> None:
         )
     if resume not in (None, "auto") and not Path(resume).is_dir():
         raise ConfigError(f"--resume {resume}: no such checkpoint folder (use --resume auto for the newest)")
+    check_writable(config.resolved_output_dir, "output_dir (--output-dir)")
+    if config.data.build_synthetic and not data.exists():
+        check_writable(data, "data.path")
+    if config.model.build_tiny_base and not base.exists():
+        check_writable(base, "model.base")
+
+
+def check_writable(path: Path, key: str) -> None:
+    """Refuse a folder the run could not create or write into, before any work.
+
+    Raises:
+        ConfigError: naming the key, the path and the folder that is not writable (or is a file).
+    """
+    path = Path(path).expanduser()
+    existing = path
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if existing != path and not existing.is_dir():
+        raise ConfigError(f"{key} {path}: {existing} is a file, so the folder cannot be created")
+    if existing.is_dir() and not os.access(existing, os.W_OK | os.X_OK):
+        action = "write into it" if existing == path else f"create it in {existing}"
+        raise ConfigError(f"{key} {path}: permission denied (cannot {action}); choose a folder you can write")
 
 
 def ensure_inputs(config: TrainingConfig, log=print) -> None:

@@ -80,6 +80,11 @@ def present_splits(config: TrainingConfig) -> list[str] | None:
     import json
 
     path = Path(config.data.path)
+    if path.exists() and not path.is_dir():
+        raise ConfigError(
+            f"data.path {path} is a file; give the dataset folder a data_prep builder wrote "
+            "(or, with data.build_synthetic, a new folder to build into)"
+        )
     if not path.exists():
         if not config.data.build_synthetic:
             return None

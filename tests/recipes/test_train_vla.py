@@ -363,6 +363,39 @@ def test_missing_dataset_and_statistics(recipe, no_model, inputs, tmp_path, caps
     assert f"{no_statistics} has no statistics.json beside the data" in capsys.readouterr().err
     assert recipe.main([*args, "--config", str(tmp_path / "absent.yaml")]) == 2
     assert "absent.yaml does not exist" in capsys.readouterr().err
+    a_file = tmp_path / "scenes.parquet"
+    a_file.write_bytes(b"")
+    assert recipe.main([*args, "--set", f"data.path={a_file}"]) == 2
+    assert (
+        capsys.readouterr()
+        .err.strip()
+        .endswith(
+            f"data.path {a_file} is a file; give the dataset folder a data_prep builder wrote "
+            "(or, with data.build_synthetic, a new folder to build into)"
+        )
+    )
+
+
+def test_an_output_folder_that_cannot_be_written_fails_first(
+    recipe, no_model, inputs, tmp_path, capsys, monkeypatch
+):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    real_access = os.access
+    monkeypatch.setattr(os, "access", lambda path, mode: real_access(path, mode) and Path(path) != locked)
+    assert recipe.main(common_args(inputs, locked / "run")) == 2  # root may write anywhere: as a user
+    assert (
+        capsys.readouterr()
+        .err.strip()
+        .endswith(
+            f"output_dir (--output-dir) {locked / 'run'}: permission denied (cannot create it in {locked}); "
+            "choose a folder you can write"
+        )
+    )
+    a_file = tmp_path / "file"
+    a_file.write_text("")
+    assert recipe.main(common_args(inputs, a_file / "run")) == 2
+    assert f"{a_file} is a file, so the folder cannot be created" in capsys.readouterr().err
 
 
 def test_existing_run_needs_resume(recipe, no_model, inputs, tmp_path, capsys):

@@ -76,6 +76,31 @@ def test_cli_draws_rows_of_a_built_dataset(tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
 
 
+def test_cli_exports_the_drawn_scenes_front_images_to_try_infer_on(tmp_path, capsys):
+    import json
+
+    from read_vla.data.collator import row_inputs
+
+    out, images = tmp_path / "sheet.png", tmp_path / "images"
+    args = ["visualize-data", "--out", str(out), "--num", "2", "--seed", "5", "--export-images", str(images)]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    scenes = json.loads((images / "scenes.json").read_text())
+    assert len(scenes) == 2 and sorted(p.name for p in images.iterdir()) == sorted(
+        [s["image"] for s in scenes] + ["scenes.json"]
+    )
+    first = make_scene(5)
+    expected = np.asarray(first["image"].convert("RGB"))
+    assert np.array_equal(np.asarray(Image.open(images / scenes[0]["image"])), expected)  # lossless
+    inputs = row_inputs(first)
+    assert scenes[0]["command"] == inputs.command and scenes[0]["velocity"] == list(inputs.velocity)
+    assert f"read-vla infer --model MODEL --image {images / scenes[0]['image']} --command" in printed
+    assert main([*args[:-2], "--overwrite", "--export-images", str(images)]) == 0  # replaced whole
+    assert main([*args[:2], str(tmp_path / "other.png"), *args[3:]]) == 2
+    assert f"--export-images {images} exists; pass --overwrite" in capsys.readouterr().err
+    assert not (tmp_path / "other.png").exists()
+
+
 def test_bev_legend_names_every_mark():
     from read_vla.viz.data import legend_handles
 

@@ -337,7 +337,7 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--points", type=int, default=64)
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1, as in CI)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default: 1, as in CI)")
     parser.add_argument("--no-compile", action="store_true", help="leave out the compiled sampler")
     parser.add_argument("--dense-grid", action="store_true", help="also time dense_field over the batch")
     args = parser.parse_args()

@@ -666,7 +666,7 @@ def parse_args(argv):
     parser.add_argument("--device", help="default: cuda when available, else cpu")
     parser.add_argument("--batch", type=int, default=8, help="training batch (halved until it fits)")
     parser.add_argument("--plan-batch", type=int, default=16, help="second planning batch (the first is 1)")
-    parser.add_argument("--field-batch", type=int, help="field section batch (default 64 on CUDA, 4 on CPU)")
+    parser.add_argument("--field-batch", type=int, help="field section batch (default: 64 on CUDA, 4 on CPU)")
     parser.add_argument("--repeats", type=int, default=5, help="timed rounds after one warm-up round")
     parser.add_argument(
         "--decode-tokens", type=int, default=NEW_TOKENS, help="tokens the text-decoding baseline generates"

@@ -253,7 +253,7 @@ def main() -> None:
     parser.add_argument("--shape-file", type=Path, default=DEFAULT_SHAPE_FILE, help="Qwen3-VL-2B config JSON")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per measure (median)")
     parser.add_argument("--lora-rank", type=int, default=16)
-    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default torch's)")
+    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     parser.add_argument("--no-train-step", action="store_true", help="skip the training-step memory figure")
     args = parser.parse_args()
     if args.threads:

@@ -24,12 +24,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         "--scenes", required=True, help="scene dataset folder (any data_prep builder's output)"
     )
     parser.add_argument("--out", required=True, help="output driving-QA dataset folder")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the balancing draw (default 0)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the balancing draw (default: 0)")
     parser.add_argument(
         "--max-answer-ratio",
         type=float,
         default=DEFAULT_MAX_ANSWER_RATIO,
-        help=f"largest count of an answer over its kind's rarest answer (default {DEFAULT_MAX_ANSWER_RATIO:g}; "
+        help=f"largest count of an answer over its kind's rarest answer (default: {DEFAULT_MAX_ANSWER_RATIO:g}; "
         "0: no balancing)",
     )
     parser.add_argument(

@@ -21,7 +21,7 @@ import sys
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--num-scenes", type=int, required=True, help="scenes in all splits together")
-    parser.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
+    parser.add_argument("--seed", type=int, default=0, help="base seed (default: 0)")
     parser.add_argument("--out", required=True, help="output dataset folder")
     parser.add_argument(
         "--val-fraction", type=float, default=0.1, help="share of scenes for validation (0.1)"
@@ -33,7 +33,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         default="camera",
         help="front camera (default) or top-down raster",
     )
-    parser.add_argument("--num-proc", type=int, default=1, help="worker processes (default 1)")
+    parser.add_argument("--num-proc", type=int, default=1, help="worker processes (default: 1)")
     parser.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
     parser.add_argument("--format", choices=("arrow", "parquet"), default="arrow", help="storage format")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")

@@ -815,7 +815,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         description=__doc__.splitlines()[0], formatter_class=argparse.RawTextHelpFormatter
     )
-    parser.add_argument("--suite", choices=sorted(SUITES), default="paper", help="which rows (default paper)")
+    parser.add_argument(
+        "--suite", choices=sorted(SUITES), default="paper", help="which rows (default: paper)"
+    )
     parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="training preset (default: tiny)")
     parser.add_argument("--out", required=True, help="folder for the runs and the tables")
     parser.add_argument("--seeds", type=int, default=None, help="seeds 0..N-1 (default: the suite's)")
@@ -837,7 +839,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="command that runs the recipe (default: this Python); e.g. 'accelerate launch "
         "--config_file recipes/accelerate/multi_gpu.yaml'",
     )
-    parser.add_argument("--num-proc", type=int, default=2, help="processes of the PDM scorer (default 2)")
+    parser.add_argument("--num-proc", type=int, default=2, help="processes of the PDM scorer (default: 2)")
     parser.add_argument(
         "--select-margin", type=float, default=0.1, help="score-probability margin of +field_select (0.1)"
     )
@@ -846,7 +848,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--rho",
         type=float,
         default=None,
-        help="+refine: refine above this mean risk (default read_vla.refine's, 0.1)",
+        help="+refine: refine above this mean risk (default: read_vla.refine's, 0.1)",
     )
     threshold.add_argument(
         "--rho-quantile",

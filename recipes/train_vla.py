@@ -50,8 +50,13 @@ DEFAULT_CONFIG = RECIPES / "configs" / "tiny.yaml"
 
 # ---------------------------------------------------------------------------- command line
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    from read_vla.training.config import preset_summaries
+
     parser = argparse.ArgumentParser(
-        description=__doc__.splitlines()[0], formatter_class=argparse.RawTextHelpFormatter
+        description=__doc__.splitlines()[0],
+        formatter_class=argparse.RawTextHelpFormatter,
+        epilog="presets (--config recipes/configs/NAME.yaml):\n"
+        + preset_summaries(RECIPES / "configs", exclude_prefix="qa_"),
     )
     parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="training preset (YAML); default: tiny")
     parser.add_argument("--output-dir", help="where everything is written (default: outputs/<preset>)")

@@ -36,7 +36,7 @@ def add_pdm_version(p, help_text: str) -> None:
 def add_threshold(p) -> None:
     threshold = p.add_mutually_exclusive_group()
     threshold.add_argument(
-        "--rho", type=float, default=None, help="refine plans whose mean risk exceeds this (default 0.1)"
+        "--rho", type=float, default=None, help="refine plans whose mean risk exceeds this (default: 0.1)"
     )
     threshold.add_argument(
         "--rho-quantile",

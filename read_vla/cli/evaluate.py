@@ -58,7 +58,7 @@ def add(sub) -> None:
     p.add_argument(
         "--baselines",
         default=DEFAULT_BASELINES,
-        help=f"comma-separated planners scored beside the model (default {DEFAULT_BASELINES}; '' for none)",
+        help=f"comma-separated planners scored beside the model (default: {DEFAULT_BASELINES}; '' for none)",
     )
     p.add_argument(
         "--refine",
@@ -80,13 +80,13 @@ def add(sub) -> None:
         action="store_true",
         help="do not forgive sub-scores the logged expert itself fails (NAVSIM's human-penalty filter)",
     )
-    p.add_argument("--num-proc", type=int, default=1, help="processes of the PDM scorer (default 1)")
+    p.add_argument("--num-proc", type=int, default=1, help="processes of the PDM scorer (default: 1)")
     p.add_argument("--limit", type=int, default=None, help="score only the first N scenes of the split")
-    p.add_argument("--batch-size", type=int, default=8, help="scenes per model forward pass (default 8)")
+    p.add_argument("--batch-size", type=int, default=8, help="scenes per model forward pass (default: 8)")
     p.add_argument(
-        "--num-worst", type=int, default=4, help="worst-scored scenes to draw (default 4; 0: none)"
+        "--num-worst", type=int, default=4, help="worst-scored scenes to draw (default: 4; 0: none)"
     )
-    p.add_argument("--device", default="cpu", help="torch device of the model (default cpu)")
+    p.add_argument("--device", default="cpu", help="torch device of the model (default: cpu)")
     p.add_argument("--base", default=None, help="where the base model of an adapter checkpoint lives")
     p.add_argument("--out", required=True, help="folder to write (must not exist unless --overwrite)")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")

@@ -29,7 +29,7 @@ def add(sub) -> None:
         "commands (one batch) and draw their plans over one picture",
     )
     p.add_argument("--speed", required=True, help="ego forward speed in m/s")
-    p.add_argument("--accel", default="0", help="ego forward acceleration in m/s^2 (default 0)")
+    p.add_argument("--accel", default="0", help="ego forward acceleration in m/s^2 (default: 0)")
     p.add_argument("--instruction", default=None, help="extra free-text instruction for the prompt")
     p.add_argument("--refine", action="store_true", help="refine the plan on the learned field if risky")
     p.add_argument(
@@ -47,7 +47,7 @@ def add(sub) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace --plot if it exists")
     p.add_argument("--json", action="store_true", help="print the plan as JSON instead of a table")
     p.add_argument(
-        "--device", default="cpu", help="torch device to run on: cpu, cuda or cuda:N (default cpu)"
+        "--device", default="cpu", help="torch device to run on: cpu, cuda or cuda:N (default: cpu)"
     )
     p.add_argument("--base", default=None, help="where the base model of an adapter checkpoint lives")
 

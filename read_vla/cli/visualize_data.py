@@ -15,7 +15,7 @@ def add(sub) -> None:
     p.add_argument("--out", required=True, help="picture to write (.png, .pdf or .svg)")
     p.add_argument("--data", help="dataset folder a builder wrote (default: fresh synthetic scenes)")
     p.add_argument("--split", help="split of --data to draw (default: train, else validation, else test)")
-    p.add_argument("--num", type=int, default=6, help="number of scenes to draw (default 6)")
+    p.add_argument("--num", type=int, default=6, help="number of scenes to draw (default: 6)")
     p.add_argument("--seed", type=int, default=0, help="first synthetic seed or seed picking --data rows")
     p.add_argument(
         "--export-images",

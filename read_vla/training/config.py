@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -543,3 +544,28 @@ def flatten(data: dict, prefix: str = "") -> dict[str, Any]:
         else:
             out[name] = str(value)
     return out
+
+
+def preset_summaries(folder: str | Path, prefix: str = "", exclude_prefix: str | None = None) -> str:
+    """One line per preset in ``folder`` (``--help``'s list): its name and its comment's first line.
+
+    Each preset opens with ``# name: what it is``; ``prefix`` / ``exclude_prefix`` pick the
+    stage's presets by file name (``qa_`` for stage 1).
+    """
+    lines = []
+    for path in sorted(Path(folder).glob("*.yaml")):
+        name = path.stem
+        if not name.startswith(prefix) or (exclude_prefix and name.startswith(exclude_prefix)):
+            continue
+        comment = []
+        for line in path.read_text().splitlines():
+            if not line.startswith("#"):
+                break
+            comment.append(line.lstrip("#").strip())
+        text = " ".join(comment)
+        text = text.split(":", 1)[1].strip() if text.startswith(f"{name}:") else text
+        sentence = re.split(r"(?<=[.;])\s(?=[A-Z`])", text, maxsplit=1)[0].rstrip(".;")
+        if len(sentence) > 100:
+            sentence = sentence[: sentence.rfind(" ", 0, 97)] + " ..."
+        lines.append(f"  {name:28s} {sentence}")
+    return "\n".join(lines)

@@ -489,3 +489,19 @@ def test_the_input_checks_say_n_a_where_the_rows_hold_nothing_to_measure(recipe)
     text = recipe.format_input_checks(results)
     assert "on 3 turning scenes 4.00 m; following 0.900 (a command-blind plan: n/a)" in text
     assert "turning scenes: ADE 1.200 m, constant velocity n/a; final lateral error 0.80 m" in text
+
+
+def test_help_lists_every_preset_with_its_first_sentence(recipe, capsys):
+    with pytest.raises(SystemExit):
+        recipe.parse_args(["--help"])
+    text = capsys.readouterr().out
+    listed = text.split("presets (--config recipes/configs/NAME.yaml):\n")[1].splitlines()
+    names = sorted(
+        p.stem for p in (REPO / "recipes" / "configs").glob("*.yaml") if not p.stem.startswith("qa_")
+    )
+    assert [line.split()[0] for line in listed] == names
+    assert (
+        "  tiny                         the default demo, `accelerate launch recipes/train_vla.py` with no arguments"
+        in listed
+    )
+    assert all(len(line) <= 132 for line in listed)

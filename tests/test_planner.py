@@ -224,6 +224,18 @@ def test_plot_plan_draws_the_field_slices_with_every_trajectory(planner, tmp_pat
     assert out.stat().st_size > 0
     with pytest.raises(FileExistsError, match="pass overwrite=True"):
         plot_plan(plan, tmp_path / "plan.png")
+    # Every slice panel says what its axes are: x along the bottom row, y down the first column.
+    assert panels[-1].get_xlabel() == "y left (m)" and panels[0].get_ylabel() == "x forward (m)"
+
+
+def test_several_commands_stay_apart_in_one_picture(planner):
+    plans = planner.plan_batch([random_image(6)] * 3, ["left", "straight", "right"], [7.0] * 3)
+    main = next(ax for ax in plot_plan(plans).axes if ax.get_title() == "time-averaged field")
+    chosen = [line for line in main.lines if (line.get_label() or "").endswith("(chosen)")]
+    assert [line.get_label() for line in chosen] == [f"{p.command} (chosen)" for p in plans]
+    assert len({repr(line._dash_pattern) for line in chosen}) == 3  # three dash patterns
+    labels = [text.get_text() for text in main.texts if text.get_text() in {p.command for p in plans}]
+    assert labels == [p.command for p in plans]  # each plan's command at its end point
 
 
 def _plan_on(field, command="go straight"):

@@ -35,6 +35,7 @@ CONTOUR_LEVELS = (0.25, 0.5, 0.75)  # in units of R0
 PROPOSAL_COLOUR = "#b0bec5"
 INITIAL_COLOUR = "#00e5ff"
 PLAN_COLOURS = ("#76ff03", "#ff4081", "#ffea00", "#40c4ff", "#ff9100")  # one per plan (command)
+PLAN_STYLES = ("-", (0, (5, 2)), (0, (1, 1.5)), (0, (6, 2, 1, 2)), (0, (2, 2)))  # one dash pattern per plan
 MARGIN_AHEAD = 10.0  # metres of field shown beyond the farthest pose
 MARGIN_SIDE = 6.0  # and beside the widest one
 MIN_VIEW = (24.0, 20.0)  # smallest framed view: metres along x and along y
@@ -164,7 +165,20 @@ def _draw_plans(ax, plans, slice_index: int | None, proposals: bool, legend: boo
             ax.plot(ys, xs, color=INITIAL_COLOUR, linestyle="--", linewidth=1.3, label=label)
         ys, xs = _path(plan.trajectory.numpy())
         label = (f"{plan.command} (chosen)" if len(plans) > 1 else "chosen") if legend else None
-        ax.plot(ys, xs, color=colour, linewidth=2.0, marker="o", markersize=2.5, label=label)
+        # Plans of one image for several commands often share their first metres: each its own
+        # dash pattern (drawn over the others) and, on the large panel, its command at its end.
+        style = PLAN_STYLES[index % len(PLAN_STYLES)] if len(plans) > 1 else "-"
+        ax.plot(ys, xs, color=colour, linewidth=2.0, linestyle=style, marker="o", markersize=2.5, label=label)
+        if legend and len(plans) > 1:
+            ax.annotate(
+                plan.command,
+                (ys[-1], xs[-1]),
+                xytext=(4, 4 + 9 * index),
+                textcoords="offset points",
+                fontsize=6.5,
+                color=colour,
+                bbox={"facecolor": "black", "alpha": 0.55, "edgecolor": "none", "pad": 1},
+            )
         if slice_index is not None and slice_index < plan.trajectory.shape[0]:
             pose = plan.trajectory[slice_index].numpy()
             ax.plot(pose[1], pose[0], marker="*", markersize=11, color=colour, markeredgecolor="black")
@@ -249,6 +263,10 @@ def plot_plan(
         _draw_field(ax, values[k], grid, vmax, contours=True)
         _draw_plans(ax, plans, k, proposals=False, legend=False)
         _setup(ax, view, labels=False)
+        if index // small_cols == small_rows - 1 or index + small_cols >= len(slices):  # bottom of its column
+            ax.set_xlabel(X_LABEL, fontsize=7)
+        if index % small_cols == 0:
+            ax.set_ylabel(Y_LABEL, fontsize=7)
         ax.set_title(f"t = {times[k]:.1f} s (slice {k})", fontsize=8)
     if inset and framed:
         box = main.inset_axes([0.02, 0.62, 0.3, 0.36])

@@ -33,6 +33,7 @@ import argparse
 import os
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -41,10 +42,9 @@ from read_vla.training.config import ConfigError, flatten, load_config
 from read_vla.training.qa_config import QATrainingConfig
 
 RECIPES = Path(__file__).resolve().parent
-if str(RECIPES) not in sys.path:  # the READ recipe's pieces live beside this one
-    sys.path.insert(0, str(RECIPES))
 
-# The accelerator, CPU threads, data order and checkpoints work the same in both stages.
+# The accelerator, CPU threads, data order and checkpoints work the same in both stages
+# (train_vla.py lives beside this recipe).
 from train_vla import (  # noqa: E402
     check_launch_device,
     global_batch_size,
@@ -54,6 +54,7 @@ from train_vla import (  # noqa: E402
     resume_from,
     save,
     set_cpu_threads,
+    stop_agreed,
     total_steps,
 )
 
@@ -338,54 +339,65 @@ def export_model(model, processor, accelerator, config: QATrainingConfig, folder
 
 
 # ---------------------------------------------------------------------------- main
-def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
-    try:
-        check_launch_device()
-        config = resolve_config(args)
-        preflight(config, args.resume)
-        output_dir = config.resolved_output_dir
-        checkpoints = output_dir / "checkpoints"
-        from read_vla.training.checkpoint import find_resume_checkpoint, list_checkpoints, verify_checkpoint
+# ---------------------------------------------------------------------------- the run
+@dataclass
+class QARun:
+    """Everything stage 1's training loop and final evaluation share (``setup`` builds it)."""
 
-        if args.resume not in (None, "auto") and verify_checkpoint(args.resume) is not None:
-            raise ConfigError(
-                f"--resume {args.resume}: the checkpoint is damaged ({verify_checkpoint(args.resume)})"
-            )
-        if args.resume is None and list_checkpoints(checkpoints):
-            raise ConfigError(
-                f"{output_dir} already holds checkpoints of a run; pass --resume auto to continue it "
-                "or --output-dir to start a new one"
-            )
-    except ConfigError as error:
-        print(f"train_qa: error: {error}", file=sys.stderr)
-        return 2
+    config: QATrainingConfig
+    accelerator: object
+    model: object
+    processor: object
+    optimizer: object
+    scheduler: object
+    collator: object  # questions with their answers: training batches
+    generation_collator: object  # questions alone: greedy generation
+    train_pairs: object
+    validation_pairs: object
+    test_pairs: object
+    majority: dict  # the training split's commonest answer per kind (the table's baseline)
+    steps_total: int
+    step: int = 0
+    samples: int = 0
+    written: set = field(default_factory=set)
 
-    from accelerate.utils import set_seed
-    from tqdm.auto import tqdm
+    @property
+    def output_dir(self) -> Path:
+        return self.config.resolved_output_dir
 
+    def log(self, *args) -> None:
+        self.accelerator.print(*args)
+
+
+def check_run(args: argparse.Namespace) -> QATrainingConfig:
+    """The resolved configuration, once everything that can be checked before loading is fine.
+
+    Raises:
+        ConfigError: naming the key, path or flag and what to do.
+    """
+    from read_vla.training.checkpoint import list_checkpoints, verify_checkpoint
+
+    check_launch_device()
+    config = resolve_config(args)
+    preflight(config, args.resume)
+    output_dir = config.resolved_output_dir
+    if args.resume not in (None, "auto") and verify_checkpoint(args.resume) is not None:
+        raise ConfigError(
+            f"--resume {args.resume}: the checkpoint is damaged ({verify_checkpoint(args.resume)})"
+        )
+    if args.resume is None and list_checkpoints(output_dir / "checkpoints"):
+        raise ConfigError(
+            f"{output_dir} already holds checkpoints of a run; pass --resume auto to continue it "
+            "or --output-dir to start a new one"
+        )
+    return config
+
+
+def _question_splits(config: QATrainingConfig, log):
+    """Training, validation and test questions (``QAPairs``), and the training split's commonest answers."""
     from read_vla.data.qa_builder import QAPairs, load_driving_qa
-    from read_vla.data.qa_collator import DrivingQACollator
-    from read_vla.eval.driving_qa import format_qa_table, majority_answers
-    from read_vla.eval.evaluate import write_eval_results
-    from read_vla.training.optim import make_optimizer, make_scheduler
-    from read_vla.training.runtime import MeanMeter, to_device
-    from read_vla.training.signals import StopRequest
+    from read_vla.eval.driving_qa import majority_answers
 
-    accelerator = make_accelerator(config)
-    log = accelerator.print
-    threads = set_cpu_threads(config.train.cpu_threads, accelerator)
-    if threads is not None:
-        log(f"{threads} CPU threads per process (train.cpu_threads={config.train.cpu_threads})")
-    if accelerator.is_main_process:
-        output_dir.mkdir(parents=True, exist_ok=True)
-        (output_dir / "config.yaml").write_text(config.to_yaml())
-    log(f"# resolved configuration ({args.config})\n{config.to_yaml()}")
-    with accelerator.main_process_first():
-        if accelerator.is_main_process:
-            ensure_inputs(config, log)
-
-    # ---- data
     splits = load_driving_qa(config.data.path)
     if config.data.train_split not in splits:
         where = f"{config.data.path} has no split {config.data.train_split!r} (it has {', '.join(splits)})"
@@ -401,7 +413,6 @@ def main(argv: list[str] | None = None) -> int:
         config.eval.final = fallback is not None
     kinds = config.data.kinds or None
     train_pairs = QAPairs(splits[config.data.train_split], kinds)
-    majority = majority_answers(train_pairs.kinds, train_pairs.answers)
     validation_pairs = None
     if config.eval.every_steps > 0 and config.data.eval_split in splits:
         validation_pairs = QAPairs(splits[config.data.eval_split], kinds, config.eval.num_questions)
@@ -410,8 +421,33 @@ def main(argv: list[str] | None = None) -> int:
         if config.eval.final
         else None
     )
+    majority = majority_answers(train_pairs.kinds, train_pairs.answers)
+    return train_pairs, validation_pairs, test_pairs, majority, len(splits[config.data.train_split])
 
-    # ---- model, optimizer, schedule
+
+def setup(config: QATrainingConfig, args: argparse.Namespace) -> QARun:
+    """The accelerator, the questions, the model, its optimiser and schedule, resumed when asked."""
+    from accelerate.utils import set_seed
+
+    from read_vla.data.qa_collator import DrivingQACollator
+    from read_vla.training.checkpoint import find_resume_checkpoint
+    from read_vla.training.optim import make_optimizer, make_scheduler
+
+    accelerator = make_accelerator(config)
+    log = accelerator.print
+    threads = set_cpu_threads(config.train.cpu_threads, accelerator)
+    if threads is not None:
+        log(f"{threads} CPU threads per process (train.cpu_threads={config.train.cpu_threads})")
+    output_dir = config.resolved_output_dir
+    if accelerator.is_main_process:
+        output_dir.mkdir(parents=True, exist_ok=True)
+        (output_dir / "config.yaml").write_text(config.to_yaml())
+    log(f"# resolved configuration ({args.config})\n{config.to_yaml()}")
+    with accelerator.main_process_first():
+        if accelerator.is_main_process:
+            ensure_inputs(config, log)
+    train_pairs, validation_pairs, test_pairs, majority, num_scenes = _question_splits(config, log)
+
     set_seed(config.seed)  # the model (LoRA's random A) is rebuilt identically on resume
     model, processor = load_model(config)
     log(count_trainable(model))
@@ -432,98 +468,137 @@ def main(argv: list[str] | None = None) -> int:
         )
     log(
         f"effective global batch {global_batch_size(config, accelerator)}; {steps_total} optimizer steps over "
-        f"{len(train_pairs)} training questions ({len(splits[config.data.train_split])} scenes)"
+        f"{len(train_pairs)} training questions ({num_scenes} scenes)"
     )
-
-    step, samples = 0, 0
-    written: set[Path] = set()
+    run = QARun(
+        config, accelerator, model, processor, optimizer, scheduler, collator, generation_collator,
+        train_pairs, validation_pairs, test_pairs, majority, steps_total,
+    )  # fmt: skip
     if args.resume is not None:
+        checkpoints = output_dir / "checkpoints"
         path = find_resume_checkpoint(checkpoints, log) if args.resume == "auto" else Path(args.resume)
         if path is None:
             log(f"--resume auto: no complete checkpoint in {checkpoints}; starting from scratch")
         else:
-            step, samples = resume_from(path, config, model, optimizer, scheduler, accelerator)
+            run.step, run.samples = resume_from(path, config, model, optimizer, scheduler, accelerator)
     if config.logging.trackers:
         accelerator.init_trackers(
             config.logging.project,
             config=flatten(config.to_dict()),
             init_kwargs={"wandb": {"name": config.logging.run_name or config.preset}},
         )
+    return run
 
-    # ---- training loop
-    loader = iter(make_train_loader(config, train_pairs, collator, accelerator, samples))
+
+def train(run: QARun) -> bool:
+    """Train to ``steps_total``, logging, validating and checkpointing; ``True`` when stopped early."""
+    from tqdm.auto import tqdm
+
+    from read_vla.eval.driving_qa import format_qa_table
+    from read_vla.training.runtime import MeanMeter, to_device
+    from read_vla.training.signals import StopRequest
+
+    config, accelerator, model = run.config, run.accelerator, run.model
+    loader = iter(make_train_loader(config, run.train_pairs, run.collator, accelerator, run.samples))
     meter = MeanMeter()
     run_steps, stopped = 0, False
     progress = tqdm(
-        total=steps_total, initial=step, disable=not accelerator.is_local_main_process, desc="train"
+        total=run.steps_total, initial=run.step, disable=not accelerator.is_local_main_process, desc="train"
     )
     model.train()
-    with StopRequest(log) as stop:
-        while step < steps_total:
+    with StopRequest(run.log) as stop:
+        while run.step < run.steps_total:
             started = time.perf_counter()
             micro_batches = [
                 to_device(next(loader), accelerator.device)
                 for _ in range(config.train.gradient_accumulation_steps)
             ]
             loss, grad_norm = train_step(
-                model, micro_batches, optimizer, accelerator, config.optim.max_grad_norm
+                model, micro_batches, run.optimizer, accelerator, config.optim.max_grad_norm
             )
-            scheduler.step()
-            step, run_steps = step + 1, run_steps + 1
-            samples += global_batch_size(config, accelerator)
+            run.scheduler.step()
+            run.step, run_steps = run.step + 1, run_steps + 1
+            run.samples += global_batch_size(config, accelerator)
             meter.add({"loss/lm": loss, "time/step_s": time.perf_counter() - started})
             if grad_norm is not None:
                 meter.add({"train/grad_norm": grad_norm})
             progress.update(1)
             progress.set_postfix(loss=f"{loss:.4f}")
-            if step % config.train.log_every_steps == 0 or step == steps_total:
+            if run.step % config.train.log_every_steps == 0 or run.step == run.steps_total:
                 values = meter.means(accelerator)
-                values.update({f"lr/{g['name']}": g["lr"] for g in optimizer.param_groups})
-                values["train/epoch"] = samples / len(train_pairs)
-                accelerator.log(values, step=step)
-                log(
-                    f"step {step}/{steps_total} loss={values['loss/lm']:.4f} step={values['time/step_s']:.2f}s"
+                values.update({f"lr/{g['name']}": g["lr"] for g in run.optimizer.param_groups})
+                values["train/epoch"] = run.samples / len(run.train_pairs)
+                accelerator.log(values, step=run.step)
+                run.log(
+                    f"step {run.step}/{run.steps_total} loss={values['loss/lm']:.4f} "
+                    f"step={values['time/step_s']:.2f}s"
                 )
-            if validation_pairs is not None and step % config.eval.every_steps == 0 and step < steps_total:
+            if (
+                run.validation_pairs is not None
+                and run.step % config.eval.every_steps == 0
+                and run.step < run.steps_total
+            ):
                 results = run_evaluation(
-                    model, validation_pairs, generation_collator, accelerator, config, majority
+                    model, run.validation_pairs, run.generation_collator, accelerator, config, run.majority
                 )
                 accelerator.log(
-                    {f"eval/{k}/accuracy": v["accuracy"] for k, v in results["kinds"].items()}, step=step
+                    {f"eval/{k}/accuracy": v["accuracy"] for k, v in results["kinds"].items()}, step=run.step
                 )
-                log(f"validation at step {step}:\n{format_qa_table(results)}")
-
-            stop_now = stop.requested or run_steps == config.train.exit_after_steps
-            if accelerator.num_processes > 1:  # every process must agree, or the barriers below hang
-                flag = torch.tensor(float(stop_now), device=accelerator.device)
-                stop_now = bool(accelerator.reduce(flag, reduction="sum").item() > 0)
+                run.log(f"validation at step {run.step}:\n{format_qa_table(results)}")
+            stop_now = stop_agreed(run, stop.requested or run_steps == config.train.exit_after_steps)
             every = config.checkpoint.every_steps
-            if stop_now or step == steps_total or (every and step % every == 0):
-                save(config, model, optimizer, scheduler, accelerator, step, samples, steps_total, written)
-            if stop_now and step < steps_total:
+            if stop_now or run.step == run.steps_total or (every and run.step % every == 0):
+                save(
+                    config, model, run.optimizer, run.scheduler, accelerator,
+                    run.step, run.samples, run.steps_total, run.written,
+                )  # fmt: skip
+            if stop_now and run.step < run.steps_total:
                 stopped = True
                 break
     progress.close()
+    return stopped
 
-    if stopped:
-        log(f"stopped at step {step}/{steps_total}; continue with --resume auto --output-dir {output_dir}")
+
+def finish(run: QARun) -> None:
+    """Export the model and score it on the test questions; write ``eval_results.json``."""
+    from read_vla.eval.driving_qa import format_qa_table
+    from read_vla.eval.evaluate import write_eval_results
+
+    config, accelerator = run.config, run.accelerator
+    final = run.model
+    if config.checkpoint.export_final:
+        final = export_model(run.model, run.processor, accelerator, config, run.output_dir / "model")
+    if run.test_pairs is None:
+        return
+    results = run_evaluation(
+        final, run.test_pairs, run.generation_collator, accelerator, config, run.majority
+    )
+    if accelerator.is_main_process:
+        path = write_eval_results(
+            results, run.output_dir / "eval_results.json", split=config.data.test_split, step=run.step
+        )
+        run.log(
+            f"{config.data.test_split} split ({results['num_questions']} questions), written to {path}:\n"
+            f"{format_qa_table(results)}"
+        )
+    accelerator.log({f"test/{k}/accuracy": v["accuracy"] for k, v in results["kinds"].items()}, step=run.step)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        config = check_run(args)
+    except ConfigError as error:
+        print(f"train_qa: error: {error}", file=sys.stderr)
+        return 2
+    run = setup(config, args)
+    if train(run):
+        run.log(
+            f"stopped at step {run.step}/{run.steps_total}; continue with --resume auto --output-dir {run.output_dir}"
+        )
     else:
-        final = model
-        if config.checkpoint.export_final:
-            final = export_model(model, processor, accelerator, config, output_dir / "model")
-        if test_pairs is not None:
-            results = run_evaluation(final, test_pairs, generation_collator, accelerator, config, majority)
-            if accelerator.is_main_process:
-                path = write_eval_results(
-                    results, output_dir / "eval_results.json", split=config.data.test_split, step=step
-                )
-                log(
-                    f"{config.data.test_split} split ({results['num_questions']} questions), written to {path}:\n{format_qa_table(results)}"
-                )
-            accelerator.log(
-                {f"test/{k}/accuracy": v["accuracy"] for k, v in results["kinds"].items()}, step=step
-            )
-    accelerator.end_training()
+        finish(run)
+    run.accelerator.end_training()
     return 0
 
 

@@ -32,18 +32,16 @@ import math
 import os
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
+from train_inputs import ensure_inputs, preflight, read_vla_config  # beside this recipe
 
 from read_vla.training.config import ConfigError, TrainingConfig, flatten, load_config
 
 RECIPES = Path(__file__).resolve().parent
-if str(RECIPES) not in sys.path:  # train_inputs.py lives beside the recipe (also when loaded by path)
-    sys.path.insert(0, str(RECIPES))
-
-from train_inputs import ensure_inputs, preflight, read_vla_config  # noqa: E402
 
 DEFAULT_CONFIG = RECIPES / "configs" / "tiny.yaml"
 
@@ -590,44 +588,69 @@ def _is_main_process() -> bool:
     return os.environ.get("RANK", "0") == "0" and os.environ.get("LOCAL_RANK", "0") == "0"
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
-    try:
-        check_launch_device()
-        config = resolve_config(args)
-        fit_evaluation_to_splits(config, log=print if _is_main_process() else lambda _: None)
-        preflight(config, args.resume)
-        if args.resume not in (None, "auto"):
-            from read_vla.training.checkpoint import verify_checkpoint
+# ---------------------------------------------------------------------------- the run
+@dataclass
+class Run:
+    """Everything the training loop and the final evaluation share (``setup`` builds it)."""
 
-            problem = verify_checkpoint(args.resume)
-            if problem is not None:
-                raise ConfigError(
-                    f"--resume {args.resume}: the checkpoint is damaged ({problem}); pass --resume auto to "
-                    "continue from the newest complete checkpoint, or another checkpoint folder"
-                )
-        output_dir = config.resolved_output_dir
-        checkpoints = output_dir / "checkpoints"
-        from read_vla.training.checkpoint import find_resume_checkpoint, list_checkpoints
+    config: TrainingConfig
+    accelerator: object
+    model: object
+    optimizer: object
+    scheduler: object
+    collator: object  # with targets, right-padded: training batches
+    eval_collator: object  # without targets, left-padded: planning
+    train_set: object
+    validation_set: object
+    test_set: object
+    statistics: object
+    steps_total: int
+    step: int = 0
+    samples: int = 0
+    written: set = field(
+        default_factory=set
+    )  # checkpoints of this run: the only ones the rotation may delete
 
-        if args.resume is None and list_checkpoints(checkpoints):
+    @property
+    def output_dir(self) -> Path:
+        return self.config.resolved_output_dir
+
+    def log(self, *args) -> None:
+        self.accelerator.print(*args)
+
+
+def check_run(args: argparse.Namespace) -> TrainingConfig:
+    """The resolved configuration, once everything that can be checked before loading is fine.
+
+    Raises:
+        ConfigError: naming the key, path or flag and what to do.
+    """
+    check_launch_device()
+    config = resolve_config(args)
+    fit_evaluation_to_splits(config, log=print if _is_main_process() else lambda _: None)
+    preflight(config, args.resume)
+    if args.resume not in (None, "auto"):
+        from read_vla.training.checkpoint import verify_checkpoint
+
+        problem = verify_checkpoint(args.resume)
+        if problem is not None:
             raise ConfigError(
-                f"{output_dir} already holds checkpoints of a run; pass --resume auto to continue it "
-                "or --output-dir to start a new one"
+                f"--resume {args.resume}: the checkpoint is damaged ({problem}); pass --resume auto to "
+                "continue from the newest complete checkpoint, or another checkpoint folder"
             )
-    except ConfigError as error:
-        print(f"train_vla: error: {error}", file=sys.stderr)
-        return 2
+    from read_vla.training.checkpoint import list_checkpoints
 
-    from accelerate.utils import set_seed
-    from tqdm.auto import tqdm
+    output_dir = config.resolved_output_dir
+    if args.resume is None and list_checkpoints(output_dir / "checkpoints"):
+        raise ConfigError(
+            f"{output_dir} already holds checkpoints of a run; pass --resume auto to continue it "
+            "or --output-dir to start a new one"
+        )
+    return config
 
-    from read_vla.eval import format_table, write_eval_results
-    from read_vla.training.optim import make_optimizer, make_scheduler
-    from read_vla.training.runtime import MeanMeter, Stopwatch, to_device
-    from read_vla.training.signals import StopRequest
 
-    accelerator = make_accelerator(config)
+def _set_up_runtime(config: TrainingConfig, accelerator) -> None:
+    """CPU threads, the compiled field sampler, and a warning for a CPU launch that started one process."""
     log = accelerator.print
     threads = set_cpu_threads(config.train.cpu_threads, accelerator)
     if threads is not None:
@@ -650,6 +673,19 @@ def main(argv: list[str] | None = None) -> int:
             "--num_processes N` runs one process. For N gloo processes on this machine run: "
             "ACCELERATE_USE_CPU=1 accelerate launch --multi_gpu --num_processes N recipes/train_vla.py ..."
         )
+
+
+def setup(config: TrainingConfig, args: argparse.Namespace) -> Run:
+    """The accelerator, the inputs, the model, its optimiser and schedule, resumed when asked."""
+    from accelerate.utils import set_seed
+
+    from read_vla.training.checkpoint import find_resume_checkpoint
+    from read_vla.training.optim import make_optimizer, make_scheduler
+
+    accelerator = make_accelerator(config)
+    log = accelerator.print
+    _set_up_runtime(config, accelerator)
+    output_dir = config.resolved_output_dir
     if accelerator.is_main_process:
         output_dir.mkdir(parents=True, exist_ok=True)
         (output_dir / "config.yaml").write_text(config.to_yaml())
@@ -659,7 +695,6 @@ def main(argv: list[str] | None = None) -> int:
             ensure_inputs(config, log)
     train_set, validation_set, test_set, statistics = load_data(config)
 
-    # ---- model, optimizer, schedule
     set_seed(config.seed)  # the model is rebuilt identically on resume, before its state is loaded
     model = build_model(config, statistics)
     collator = make_collator(config, model, with_targets=True, padding_side="right")
@@ -685,10 +720,12 @@ def main(argv: list[str] | None = None) -> int:
         f"per device x {accelerator.num_processes} processes x {config.train.gradient_accumulation_steps} "
         f"accumulation; {steps_total} optimizer steps over {len(train_set)} training scenes"
     )
-
-    step, samples = 0, 0
-    written: set[Path] = set()  # checkpoints of this run: the only ones the rotation may delete
+    run = Run(
+        config, accelerator, model, optimizer, scheduler, collator, eval_collator,
+        train_set, validation_set, test_set, statistics, steps_total,
+    )  # fmt: skip
     if args.resume is not None:
+        checkpoints = output_dir / "checkpoints"
         path = find_resume_checkpoint(checkpoints, log) if args.resume == "auto" else Path(args.resume)
         if accelerator.is_main_process:
             from read_vla.training.checkpoint import set_aside_damaged
@@ -698,36 +735,80 @@ def main(argv: list[str] | None = None) -> int:
         if path is None:
             log(f"--resume auto: no complete checkpoint in {checkpoints}; starting from scratch")
         else:
-            step, samples = resume_from(path, config, model, optimizer, scheduler, accelerator)
-
+            run.step, run.samples = resume_from(path, config, model, optimizer, scheduler, accelerator)
     if config.logging.trackers:
-        run_name = config.logging.run_name or config.preset
         accelerator.init_trackers(
             config.logging.project,
             config=flatten(config.to_dict()),
-            init_kwargs={"wandb": {"name": run_name}},
+            init_kwargs={"wandb": {"name": config.logging.run_name or config.preset}},
         )
+    return run
 
-    # ---- training loop
-    loader = iter(make_train_loader(config, train_set, collator, accelerator, samples))
+
+def _log_step(run: Run, meter) -> None:
+    """The logged means since the last line: to the trackers and as one line."""
+    accelerator, batch = run.accelerator, global_batch_size(run.config, run.accelerator)
+    values = meter.means(accelerator)
+    values.update({f"lr/{g['name']}": g["lr"] for g in run.optimizer.param_groups})
+    values["train/epoch"] = run.samples / len(run.train_set)
+    values["train/samples_per_s"] = batch / values["time/step_s"]
+    accelerator.log(values, step=run.step)
+    parts = " ".join(f"{k.split('/')[-1]}={v:.4f}" for k, v in values.items() if k.startswith("loss/"))
+    run.log(
+        f"step {run.step}/{run.steps_total} {parts} step={values['time/step_s']:.2f}s "
+        f"data_wait={values['time/data_wait_s']:.2f}s"
+    )
+
+
+def _validate(run: Run) -> None:
+    from read_vla.eval import format_table
+
+    config = run.config
+    results = run_evaluation(
+        run.model, run.validation_set, config.eval.num_scenes, run.eval_collator, run.accelerator, config
+    )
+    run.accelerator.log(
+        {f"eval/{p}/{m}": v for p, e in results["planners"].items() for m, v in e.items()}, step=run.step
+    )
+    run.log(f"validation at step {run.step}:\n{format_table(results, table_columns(config))}")
+
+
+def stop_agreed(run: Run, requested: bool) -> bool:
+    """Whether to stop now: asked for (SIGTERM, Ctrl-C, train.exit_after_steps) on any process."""
+    accelerator = run.accelerator
+    if accelerator.num_processes > 1:  # every process must agree, or the barriers that follow hang
+        flag = torch.tensor(float(requested), device=accelerator.device)
+        return bool(accelerator.reduce(flag, reduction="sum").item() > 0)
+    return requested
+
+
+def train(run: Run) -> bool:
+    """Train to ``steps_total``, logging, validating and checkpointing; ``True`` when stopped early."""
+    from tqdm.auto import tqdm
+
+    from read_vla.training.runtime import MeanMeter, Stopwatch, to_device
+    from read_vla.training.signals import StopRequest
+
+    config, accelerator = run.config, run.accelerator
+    loader = iter(make_train_loader(config, run.train_set, run.collator, accelerator, run.samples))
     meter, watch = MeanMeter(), Stopwatch()
     accumulation = config.train.gradient_accumulation_steps
     run_steps, stopped = 0, False
     progress = tqdm(
-        total=steps_total, initial=step, disable=not accelerator.is_local_main_process, desc="train"
+        total=run.steps_total, initial=run.step, disable=not accelerator.is_local_main_process, desc="train"
     )
-    model.train()
-    with StopRequest(log) as stop:
-        while step < steps_total:
+    run.model.train()
+    with StopRequest(run.log) as stop:
+        while run.step < run.steps_total:
             started = time.perf_counter()
             with watch("data_wait"):
                 micro_batches = [to_device(next(loader), accelerator.device) for _ in range(accumulation)]
             losses, grad_norm = train_step(
-                model, micro_batches, optimizer, accelerator, config.optim.max_grad_norm
+                run.model, micro_batches, run.optimizer, accelerator, config.optim.max_grad_norm
             )
-            scheduler.step()
-            step, run_steps = step + 1, run_steps + 1
-            samples += global_batch_size(config, accelerator)
+            run.scheduler.step()
+            run.step, run_steps = run.step + 1, run_steps + 1
+            run.samples += global_batch_size(config, accelerator)
             meter.add({f"loss/{k}": v for k, v in losses.items()})
             if grad_norm is not None:
                 meter.add({"train/grad_norm": grad_norm})
@@ -739,73 +820,76 @@ def main(argv: list[str] | None = None) -> int:
             )
             progress.update(1)
             progress.set_postfix(loss=f"{losses['loss']:.4f}")
-
-            if step % config.train.log_every_steps == 0 or step == steps_total:
-                values = meter.means(accelerator)
-                values.update({f"lr/{g['name']}": g["lr"] for g in optimizer.param_groups})
-                values["train/epoch"] = samples / len(train_set)
-                values["train/samples_per_s"] = global_batch_size(config, accelerator) / values["time/step_s"]
-                accelerator.log(values, step=step)
-                parts = " ".join(
-                    f"{k.split('/')[-1]}={v:.4f}" for k, v in values.items() if k.startswith("loss/")
-                )
-                log(
-                    f"step {step}/{steps_total} {parts} step={values['time/step_s']:.2f}s data_wait={values['time/data_wait_s']:.2f}s"
-                )
-            if validation_set is not None and step % config.eval.every_steps == 0 and step < steps_total:
-                results = run_evaluation(
-                    model, validation_set, config.eval.num_scenes, eval_collator, accelerator, config
-                )
-                accelerator.log(
-                    {f"eval/{p}/{m}": v for p, e in results["planners"].items() for m, v in e.items()},
-                    step=step,
-                )
-                log(f"validation at step {step}:\n{format_table(results, table_columns(config))}")
-
-            stop_now = stop.requested or run_steps == config.train.exit_after_steps
-            if accelerator.num_processes > 1:  # every process must agree, or the barriers below hang
-                flag = torch.tensor(float(stop_now), device=accelerator.device)
-                stop_now = bool(accelerator.reduce(flag, reduction="sum").item() > 0)
+            if run.step % config.train.log_every_steps == 0 or run.step == run.steps_total:
+                _log_step(run, meter)
+            if (
+                run.validation_set is not None
+                and run.step % config.eval.every_steps == 0
+                and run.step < run.steps_total
+            ):
+                _validate(run)
+            stop_now = stop_agreed(run, stop.requested or run_steps == config.train.exit_after_steps)
             every = config.checkpoint.every_steps
-            if stop_now or step == steps_total or (every and step % every == 0):
-                save(config, model, optimizer, scheduler, accelerator, step, samples, steps_total, written)
-            if stop_now and step < steps_total:
+            if stop_now or run.step == run.steps_total or (every and run.step % every == 0):
+                save(
+                    config, run.model, run.optimizer, run.scheduler, accelerator,
+                    run.step, run.samples, run.steps_total, run.written,
+                )  # fmt: skip
+            if stop_now and run.step < run.steps_total:
                 stopped = True
                 break
     progress.close()
+    return stopped
 
-    if stopped:
-        log(f"stopped at step {step}/{steps_total}; continue with --resume auto --output-dir {output_dir}")
-    else:
+
+def finish(run: Run) -> None:
+    """Export the planner, score it on the test split (with the input checks) and write the results."""
+    from read_vla.eval import format_table, write_eval_results
+
+    config, accelerator, model, output_dir = run.config, run.accelerator, run.model, run.output_dir
+    if config.checkpoint.export_final:
+        export_model(model, accelerator, output_dir / "model", lambda: build_model(config, run.statistics))
+    if run.test_set is None:
+        return
+    results = run_evaluation(
+        model, run.test_set, config.eval.test_scenes, run.eval_collator, accelerator, config
+    )
+    if config.eval.input_checks:
+        target_collator = make_collator(
+            config, accelerator.unwrap_model(model), with_targets=True, padding_side="left"
+        )
+        results.update(run_input_checks(model, run.test_set, target_collator, accelerator, config))
+        run.log(format_input_checks(results))
+    if accelerator.is_main_process:
+        path = write_eval_results(
+            results, output_dir / "eval_results.json", split=config.data.test_split, step=run.step
+        )
+        run.log(
+            f"test split ({results['num_scenes']} scenes), written to {path}:\n"
+            f"{format_table(results, table_columns(config))}"
+        )
         if config.checkpoint.export_final:
-            export_model(model, accelerator, output_dir / "model", lambda: build_model(config, statistics))
-        if test_set is not None:
-            results = run_evaluation(
-                model, test_set, config.eval.test_scenes, eval_collator, accelerator, config
-            )
-            if config.eval.input_checks:
-                target_collator = make_collator(
-                    config,
-                    accelerator.unwrap_model(model),
-                    with_targets=True,
-                    padding_side="left",
-                )
-                results.update(run_input_checks(model, test_set, target_collator, accelerator, config))
-                log(format_input_checks(results))
-            if accelerator.is_main_process:
-                path = write_eval_results(
-                    results, output_dir / "eval_results.json", split=config.data.test_split, step=step
-                )
-                log(
-                    f"test split ({results['num_scenes']} scenes), written to {path}:\n"
-                    f"{format_table(results, table_columns(config))}"
-                )
-                if config.checkpoint.export_final:
-                    refresh_model_card(accelerator.unwrap_model(model), output_dir / "model")
-            accelerator.log(
-                {f"test/{p}/{m}": v for p, e in results["planners"].items() for m, v in e.items()}, step=step
-            )
-    accelerator.end_training()
+            refresh_model_card(accelerator.unwrap_model(model), output_dir / "model")
+    accelerator.log(
+        {f"test/{p}/{m}": v for p, e in results["planners"].items() for m, v in e.items()}, step=run.step
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        config = check_run(args)
+    except ConfigError as error:
+        print(f"train_vla: error: {error}", file=sys.stderr)
+        return 2
+    run = setup(config, args)
+    if train(run):
+        run.log(
+            f"stopped at step {run.step}/{run.steps_total}; continue with --resume auto --output-dir {run.output_dir}"
+        )
+    else:
+        finish(run)
+    run.accelerator.end_training()
     return 0
 
 

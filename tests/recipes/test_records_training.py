@@ -87,6 +87,7 @@ def load_recipe():
 
     spec = importlib.util.spec_from_file_location("train_vla", REPO / "recipes" / "train_vla.py")
     recipe = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = recipe  # as an import would: dataclasses look their module up
     spec.loader.exec_module(recipe)
     return recipe
 

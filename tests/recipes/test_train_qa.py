@@ -134,6 +134,7 @@ def test_accuracy_per_kind_balanced_and_against_the_majority_answer():
 def recipe():
     spec = importlib.util.spec_from_file_location("train_qa_recipe", RECIPE)
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # as an import would: dataclasses look their module up
     spec.loader.exec_module(module)
     return module
 

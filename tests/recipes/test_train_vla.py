@@ -307,6 +307,7 @@ def test_sigterm_saves_a_checkpoint_and_exits_cleanly(inputs, tmp_path):
 def recipe():
     spec = importlib.util.spec_from_file_location("train_vla_recipe", RECIPE)
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # as an import would: dataclasses look their module up
     spec.loader.exec_module(module)
     return module
 

@@ -46,12 +46,15 @@ RECIPES = Path(__file__).resolve().parent
 # The accelerator, CPU threads, data order and checkpoints work the same in both stages
 # (train_vla.py lives beside this recipe).
 from train_vla import (  # noqa: E402
+    RunHelpers,
     check_launch_device,
+    check_resume,
     global_batch_size,
     is_sharded,
     make_accelerator,
     make_train_loader,
     resume_from,
+    run_stages,
     save,
     set_cpu_threads,
     stop_agreed,
@@ -341,7 +344,7 @@ def export_model(model, processor, accelerator, config: QATrainingConfig, folder
 # ---------------------------------------------------------------------------- main
 # ---------------------------------------------------------------------------- the run
 @dataclass
-class QARun:
+class QARun(RunHelpers):
     """Everything stage 1's training loop and final evaluation share (``setup`` builds it)."""
 
     config: QATrainingConfig
@@ -361,13 +364,6 @@ class QARun:
     samples: int = 0
     written: set = field(default_factory=set)
 
-    @property
-    def output_dir(self) -> Path:
-        return self.config.resolved_output_dir
-
-    def log(self, *args) -> None:
-        self.accelerator.print(*args)
-
 
 def check_run(args: argparse.Namespace) -> QATrainingConfig:
     """The resolved configuration, once everything that can be checked before loading is fine.
@@ -375,21 +371,10 @@ def check_run(args: argparse.Namespace) -> QATrainingConfig:
     Raises:
         ConfigError: naming the key, path or flag and what to do.
     """
-    from read_vla.training.checkpoint import list_checkpoints, verify_checkpoint
-
     check_launch_device()
     config = resolve_config(args)
     preflight(config, args.resume)
-    output_dir = config.resolved_output_dir
-    if args.resume not in (None, "auto") and verify_checkpoint(args.resume) is not None:
-        raise ConfigError(
-            f"--resume {args.resume}: the checkpoint is damaged ({verify_checkpoint(args.resume)})"
-        )
-    if args.resume is None and list_checkpoints(output_dir / "checkpoints"):
-        raise ConfigError(
-            f"{output_dir} already holds checkpoints of a run; pass --resume auto to continue it "
-            "or --output-dir to start a new one"
-        )
+    check_resume(config, args.resume)
     return config
 
 
@@ -585,21 +570,7 @@ def finish(run: QARun) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
-    try:
-        config = check_run(args)
-    except ConfigError as error:
-        print(f"train_qa: error: {error}", file=sys.stderr)
-        return 2
-    run = setup(config, args)
-    if train(run):
-        run.log(
-            f"stopped at step {run.step}/{run.steps_total}; continue with --resume auto --output-dir {run.output_dir}"
-        )
-    else:
-        finish(run)
-    run.accelerator.end_training()
-    return 0
+    return run_stages("train_qa", parse_args(argv), check_run, setup, train, finish)
 
 
 if __name__ == "__main__":

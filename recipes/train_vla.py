@@ -589,8 +589,61 @@ def _is_main_process() -> bool:
 
 
 # ---------------------------------------------------------------------------- the run
+class RunHelpers:
+    """What every stage's run state offers: its output folder and a main-process ``log``."""
+
+    @property
+    def output_dir(self) -> Path:
+        return self.config.resolved_output_dir
+
+    def log(self, *args) -> None:
+        self.accelerator.print(*args)
+
+
+def check_resume(config, resume: str | None) -> None:
+    """A ``--resume`` checkpoint must be whole, and a new run needs a folder without checkpoints.
+
+    Raises:
+        ConfigError: saying which, and what to pass instead.
+    """
+    from read_vla.training.checkpoint import list_checkpoints, verify_checkpoint
+
+    if resume not in (None, "auto"):
+        problem = verify_checkpoint(resume)
+        if problem is not None:
+            raise ConfigError(
+                f"--resume {resume}: the checkpoint is damaged ({problem}); pass --resume auto to "
+                "continue from the newest complete checkpoint, or another checkpoint folder"
+            )
+    output_dir = config.resolved_output_dir
+    if resume is None and list_checkpoints(output_dir / "checkpoints"):
+        raise ConfigError(
+            f"{output_dir} already holds checkpoints of a run; pass --resume auto to continue it "
+            "or --output-dir to start a new one"
+        )
+
+
+def run_stages(name: str, args, check_run, setup, train, finish) -> int:
+    """A recipe's run: checks (one line and status 2 on a ``ConfigError``), set-up, training, and
+    the export and evaluation, or after an early stop the line that says how to continue."""
+    try:
+        config = check_run(args)
+    except ConfigError as error:
+        print(f"{name}: error: {error}", file=sys.stderr)
+        return 2
+    run = setup(config, args)
+    if train(run):
+        run.log(
+            f"stopped at step {run.step}/{run.steps_total}; continue with --resume auto --output-dir {run.output_dir}"
+        )
+    else:
+        finish(run)
+    run.accelerator.end_training()
+    return 0
+
+
 @dataclass
-class Run:
+class Run(RunHelpers):
     """Everything the training loop and the final evaluation share (``setup`` builds it)."""
 
     config: TrainingConfig
@@ -611,13 +664,6 @@ class Run:
         default_factory=set
     )  # checkpoints of this run: the only ones the rotation may delete
 
-    @property
-    def output_dir(self) -> Path:
-        return self.config.resolved_output_dir
-
-    def log(self, *args) -> None:
-        self.accelerator.print(*args)
-
 
 def check_run(args: argparse.Namespace) -> TrainingConfig:
     """The resolved configuration, once everything that can be checked before loading is fine.
@@ -629,23 +675,7 @@ def check_run(args: argparse.Namespace) -> TrainingConfig:
     config = resolve_config(args)
     fit_evaluation_to_splits(config, log=print if _is_main_process() else lambda _: None)
     preflight(config, args.resume)
-    if args.resume not in (None, "auto"):
-        from read_vla.training.checkpoint import verify_checkpoint
-
-        problem = verify_checkpoint(args.resume)
-        if problem is not None:
-            raise ConfigError(
-                f"--resume {args.resume}: the checkpoint is damaged ({problem}); pass --resume auto to "
-                "continue from the newest complete checkpoint, or another checkpoint folder"
-            )
-    from read_vla.training.checkpoint import list_checkpoints
-
-    output_dir = config.resolved_output_dir
-    if args.resume is None and list_checkpoints(output_dir / "checkpoints"):
-        raise ConfigError(
-            f"{output_dir} already holds checkpoints of a run; pass --resume auto to continue it "
-            "or --output-dir to start a new one"
-        )
+    check_resume(config, args.resume)
     return config
 
 
@@ -876,21 +906,7 @@ def finish(run: Run) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
-    try:
-        config = check_run(args)
-    except ConfigError as error:
-        print(f"train_vla: error: {error}", file=sys.stderr)
-        return 2
-    run = setup(config, args)
-    if train(run):
-        run.log(
-            f"stopped at step {run.step}/{run.steps_total}; continue with --resume auto --output-dir {run.output_dir}"
-        )
-    else:
-        finish(run)
-    run.accelerator.end_training()
-    return 0
+    return run_stages("train_vla", parse_args(argv), check_run, setup, train, finish)
 
 
 if __name__ == "__main__":

@@ -42,16 +42,23 @@ def test_a_script_without_a_main_guard_builds_once(tmp_path):
 
 def test_ctrl_c_interrupts_the_main_process_and_not_each_worker(tmp_path):
     script = """
-    import multiprocessing, time
+    import multiprocessing, signal, time
     from read_vla.workers import start_pool
     if __name__ == "__main__":
+        # As in a terminal, whatever this test runs under (a background job starts with SIGINT
+        # ignored, and spawned workers would inherit that).
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         with start_pool(multiprocessing.get_context("spawn"), 2) as pool:
             print("started", flush=True)
-            pool.map(time.sleep, [30, 30])
+            try:
+                pool.map(time.sleep, [30, 30])
+            except KeyboardInterrupt:
+                time.sleep(2.0)  # time for the workers to report theirs, had they got one
+                raise
     """
     process = _run(script, tmp_path, start_new_session=True)
     assert process.stdout.readline().strip() == "started"
-    time.sleep(1.0)
+    time.sleep(4.0)  # the workers are up and asleep
     os.killpg(process.pid, signal.SIGINT)  # what a terminal's Ctrl-C sends: the whole group
     _, err = process.communicate(timeout=60)
     assert process.returncode != 0

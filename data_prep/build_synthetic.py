@@ -17,6 +17,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from read_vla.conventions import TEST_FRACTION, VAL_FRACTION
+
 
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -24,9 +26,17 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0, help="base seed (default: 0)")
     parser.add_argument("--out", required=True, help="output dataset folder")
     parser.add_argument(
-        "--val-fraction", type=float, default=0.1, help="share of scenes for validation (0.1)"
+        "--val-fraction",
+        type=float,
+        default=VAL_FRACTION,
+        help=f"share of scenes for validation (default: {VAL_FRACTION})",
     )
-    parser.add_argument("--test-fraction", type=float, default=0.1, help="share of scenes for test (0.1)")
+    parser.add_argument(
+        "--test-fraction",
+        type=float,
+        default=TEST_FRACTION,
+        help=f"share of scenes for test (default: {TEST_FRACTION})",
+    )
     parser.add_argument(
         "--camera",
         choices=("camera", "bev"),

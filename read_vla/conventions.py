@@ -6,6 +6,11 @@ This module imports nothing of the project so that ``data`` and ``model`` can bo
 
 from __future__ import annotations
 
+# Shares of a synthetic build's scenes held out for validation and for test (NAVSIM and own
+# records bring their own splits).
+VAL_FRACTION = 0.1
+TEST_FRACTION = 0.1
+
 NUM_POSES = 8  # K: future poses per trajectory
 POSE_DT = 0.5  # seconds between poses; pose k is at POSE_DT * (k + 1)
 

@@ -16,13 +16,12 @@ writes byte-identical weights and tokenizer files.
 from __future__ import annotations
 
 import json
-import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
 
-from read_vla.files import honour_umask, temporary_dir
+from read_vla.files import atomic_dir
 
 # The special tokens of Qwen2/Qwen3 chat models that Qwen3-VL's processor and chat template use.
 QWEN_SPECIAL_TOKENS = (
@@ -331,18 +330,10 @@ def make_tiny_base(
         do_sample=False,
     )
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temporary_dir(f".{path.name}.", path.parent)
-    try:
+    with atomic_dir(path) as tmp:
         model.save_pretrained(str(tmp), safe_serialization=True)
         processor.save_pretrained(str(tmp))
         (tmp / "read_vla_tiny.json").write_text(
             json.dumps({"seed": seed, "shape": asdict(shape)}, indent=2, sort_keys=True) + "\n"
         )
-        honour_umask(tmp)  # safetensors writes 0600 files
-        if path.exists():
-            shutil.rmtree(path)
-        tmp.rename(path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return path

@@ -50,6 +50,8 @@ from pathlib import Path
 
 import numpy as np
 
+from read_vla.files import atomic_file, write_text_atomic
+
 RECIPE = Path(__file__).resolve().parent / "train_vla.py"
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "tiny.yaml"
 FIELD_TERMS = ("ndr", "agent", "reg", "gt", "res")
@@ -601,9 +603,7 @@ def _read_json(path: Path):
 
 
 def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    write_text_atomic(path, text)
 
 
 def _write_json(path: Path, data) -> None:
@@ -803,10 +803,9 @@ def plot_ablation(report: dict, out: Path) -> Path:
     axes[0].invert_yaxis()  # shared: the suite's order from the top
     fig.suptitle(f"Ablation ({report['suite']}, {len(report['seeds'])} seed(s), 95% intervals)")
     fig.tight_layout()
-    tmp = out.with_name(f".{out.stem}.tmp.png")
-    fig.savefig(tmp, dpi=120)
+    with atomic_file(out) as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
     plt.close(fig)
-    os.replace(tmp, out)
     return out
 
 

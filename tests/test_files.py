@@ -36,3 +36,41 @@ def test_outputs_get_the_modes_the_umask_asks_for(umask, tmp_path):
     save_file({"a": torch.zeros(1)}, str(folder / "w.safetensors"))  # safetensors alone writes 0600
     honour_umask(folder)
     assert mode(folder / "w.safetensors") == 0o666 & ~umask
+
+
+def test_atomic_file_replaces_only_when_the_block_succeeds(tmp_path):
+    from read_vla.files import atomic_file, write_text_atomic
+
+    path = write_text_atomic(tmp_path / "out.json", "old\n")
+    with pytest.raises(RuntimeError, match="half way"):
+        with atomic_file(path) as tmp:
+            tmp.write_text("half")
+            raise RuntimeError("half way")
+    assert path.read_text() == "old\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.json"]  # no staging file left
+    with atomic_file(path, fsync=True) as tmp:
+        assert tmp.parent == path.parent and not tmp.exists()
+        tmp.write_text("new\n")
+    assert path.read_text() == "new\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.json"]
+
+
+def test_atomic_dir_swaps_the_whole_folder_or_nothing(umask, tmp_path):
+    from read_vla.files import atomic_dir
+
+    target = tmp_path / "model"
+    with atomic_dir(target) as tmp:
+        (tmp / "a.txt").write_text("1")
+        save_file({"w": torch.zeros(2)}, str(tmp / "w.safetensors"))  # safetensors writes 0600
+    assert sorted(p.name for p in target.iterdir()) == ["a.txt", "w.safetensors"]
+    assert mode(target / "w.safetensors") == 0o666 & ~umask
+    assert mode(target) == 0o777 & ~umask
+    with pytest.raises(KeyboardInterrupt):
+        with atomic_dir(target) as tmp:
+            (tmp / "b.txt").write_text("2")
+            raise KeyboardInterrupt
+    assert sorted(p.name for p in target.iterdir()) == ["a.txt", "w.safetensors"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model"]
+    with atomic_dir(target) as tmp:
+        (tmp / "c.txt").write_text("3")
+    assert sorted(p.name for p in target.iterdir()) == ["c.txt"]

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from read_vla.conventions import TEST_FRACTION, VAL_FRACTION
 from read_vla.data.dataset_statistics import STATISTICS_FILE, DatasetStatistics, StatisticsAccumulator
 from read_vla.data.records import (
     SPLITS,
@@ -256,8 +257,8 @@ def build_synthetic(
     num_scenes: int,
     *,
     seed: int = 0,
-    val_fraction: float = 0.1,
-    test_fraction: float = 0.1,
+    val_fraction: float = VAL_FRACTION,
+    test_fraction: float = TEST_FRACTION,
     config=None,
     num_proc: int = 1,
     overwrite: bool = False,

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +25,8 @@ from typing import Protocol
 
 import numpy as np
 import torch
+
+from read_vla.files import write_text_atomic
 
 from .baselines import BASELINES
 from .metrics import (
@@ -273,10 +274,7 @@ def write_eval_results(results: Mapping, path: str | Path, **metadata) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     data = {**metadata, **results}
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(_finite_or_null(data), indent=2) + "\n")
-    os.replace(tmp, path)
-    return path
+    return write_text_atomic(path, json.dumps(_finite_or_null(data), indent=2) + "\n")
 
 
 def _finite_or_null(value):

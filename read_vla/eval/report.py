@@ -19,14 +19,13 @@ from __future__ import annotations
 
 import csv
 import math
-import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from read_vla.files import temporary_path
+from read_vla.files import atomic_file
 
 from .evaluate import EvalScene, OpenLoopScorer, write_eval_results
 from .field_quality import auroc
@@ -189,22 +188,17 @@ class ScoreReport:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         columns = self.csv_columns()
-        tmp = temporary_path(f".{path.name}.", path.parent)
-        try:
-            with open(tmp, "w", newline="") as file:
-                writer = csv.writer(file)
-                writer.writerow(columns)
-                for planner, values in self.per_scene.items():
-                    for n, token in enumerate(self.tokens):
-                        row = [planner, token]
-                        for column in columns[2:]:
-                            value = values.get(column)
-                            cell = float("nan") if value is None else float(value[n])
-                            row.append("" if math.isnan(cell) else f"{cell:.6g}")
-                        writer.writerow(row)
-            os.replace(tmp, path)
-        finally:
-            tmp.unlink(missing_ok=True)
+        with atomic_file(path) as tmp, open(tmp, "w", newline="") as file:
+            writer = csv.writer(file)
+            writer.writerow(columns)
+            for planner, values in self.per_scene.items():
+                for n, token in enumerate(self.tokens):
+                    row = [planner, token]
+                    for column in columns[2:]:
+                        value = values.get(column)
+                        cell = float("nan") if value is None else float(value[n])
+                        row.append("" if math.isnan(cell) else f"{cell:.6g}")
+                    writer.writerow(row)
         return path
 
     # ------------------------------------------------------------------ table

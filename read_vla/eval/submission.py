@@ -17,7 +17,6 @@ The agent that plans for NAVSIM's own evaluator is ``read_vla.integrations.navsi
 from __future__ import annotations
 
 import io
-import os
 import pickle
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -26,7 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from read_vla.conventions import NUM_POSES, POSE_DT
-from read_vla.files import temporary_path
+from read_vla.files import atomic_file
+from read_vla.restricted_pickle import RefusedGlobal, numpy_core, restricted_loads
 
 TRAJECTORY_CLASS = ("navsim.common.dataclasses", "Trajectory")
 SAMPLING_CLASS = ("nuplan.planning.simulation.trajectory.trajectory_sampling", "TrajectorySampling")
@@ -111,41 +111,6 @@ class Submission:
 
 
 # ---------------------------------------------------------------------------- reading
-def _numpy_reconstruct():
-    core = getattr(np, "_core", None)
-    multiarray = core.multiarray if core is not None else np.core.multiarray
-    return multiarray._reconstruct, multiarray.scalar
-
-
-def _safe_dtype(*args):
-    dtype = np.dtype(*args)
-    if dtype.hasobject:
-        raise pickle.UnpicklingError("numpy arrays of Python objects are not accepted")
-    return dtype
-
-
-class _RestrictedUnpickler(pickle.Unpickler):
-    """Admits numpy arrays of numbers, NAVSIM's Trajectory and nuPlan's TrajectorySampling only."""
-
-    def find_class(self, module: str, name: str):
-        reconstruct, scalar = _numpy_reconstruct()
-        allowed = {
-            TRAJECTORY_CLASS: TrajectoryRecord,
-            SAMPLING_CLASS: SamplingRecord,
-            ("numpy", "ndarray"): np.ndarray,
-            ("numpy", "dtype"): _safe_dtype,
-        }
-        for core in ("numpy.core.multiarray", "numpy._core.multiarray"):
-            allowed[(core, "_reconstruct")] = reconstruct
-            allowed[(core, "scalar")] = scalar
-        if (module, name) in allowed:
-            return allowed[(module, name)]
-        raise pickle.UnpicklingError(
-            f"it references {module}.{name}; only NAVSIM trajectories, their sampling and numpy arrays "
-            "are read from submissions (nothing in the file is executed)"
-        )
-
-
 def _records(value, where: str) -> TrajectoryRecord:
     if isinstance(value, TrajectoryRecord):
         return value
@@ -163,7 +128,14 @@ def read_submission(path) -> Submission:
     """
     path = Path(path)
     try:
-        data = _RestrictedUnpickler(io.BytesIO(path.read_bytes())).load()
+        data = restricted_loads(
+            path.read_bytes(), extra={TRAJECTORY_CLASS: TrajectoryRecord, SAMPLING_CLASS: SamplingRecord}
+        )
+    except RefusedGlobal as error:
+        raise SubmissionError(
+            f"{path}: not a NAVSIM submission pickle (it references {error.name}; only NAVSIM trajectories, "
+            "their sampling and numpy arrays are read from submissions, nothing in the file is executed)"
+        ) from None
     except FileNotFoundError:
         raise SubmissionError(f"{path}: file not found") from None
     except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, IndexError) as error:
@@ -216,7 +188,8 @@ class _SubmissionPickler(pickle._Pickler):
     """
 
     def save_global(self, obj, name=None):
-        reconstruct, scalar = _numpy_reconstruct()
+        multiarray = numpy_core("multiarray")
+        reconstruct, scalar = multiarray._reconstruct, multiarray.scalar
         names = {
             TrajectoryRecord: TRAJECTORY_CLASS,
             SamplingRecord: SAMPLING_CLASS,
@@ -293,11 +266,6 @@ def write_submission(
     buffer = io.BytesIO()
     _SubmissionPickler(buffer, protocol=4).dump(data)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temporary_path(f".{path.name}.", path.parent)
-    try:
-        with open(tmp, "wb") as file:
-            file.write(buffer.getvalue())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with atomic_file(path) as tmp:
+        tmp.write_bytes(buffer.getvalue())
     return path

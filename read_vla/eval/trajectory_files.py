@@ -14,7 +14,6 @@ original went.
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from read_vla.conventions import NUM_POSES
-from read_vla.files import temporary_path
+from read_vla.files import write_text_atomic
 
 from .submission import SUBMISSION_SUFFIXES, SubmissionError, read_submission, write_submission
 
@@ -138,12 +137,4 @@ def write_trajectory_file(
             raise ValueError(f"token {token!r}: poses contain NaN or Inf")
         data[str(token)] = array.tolist()
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temporary_path(f".{path.name}.", path.parent)
-    try:
-        with open(tmp, "w") as file:
-            json.dump(data, file)
-            file.write("\n")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+    return write_text_atomic(path, json.dumps(data) + "\n")

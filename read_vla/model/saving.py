@@ -19,7 +19,6 @@ stands alone.
 from __future__ import annotations
 
 import copy
-import shutil
 import warnings
 from contextlib import contextmanager
 from pathlib import Path
@@ -27,7 +26,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
-from read_vla.files import honour_umask, temporary_dir
+from read_vla.files import atomic_dir
 from read_vla.statistics import STATISTICS_FILE, read_statistics, write_statistics
 
 from . import backbone as backbone_lib
@@ -61,8 +60,7 @@ def save(model, save_directory, *, overwrite: bool, merged: bool, card: str | No
     if target.exists() and not overwrite:
         raise FileExistsError(f"{target} exists; pass overwrite=True to replace it")
     target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temporary_dir(f".{target.name}.", target.parent)
-    try:
+    with atomic_dir(target) as tmp:
         model.config.save_pretrained(str(tmp))
         save_file(_heads_state(model), str(tmp / HEADS_FILE), metadata={"format": "pt"})
         write_statistics(tmp / STATISTICS_FILE, model.statistics, model.statistics_extra)
@@ -84,13 +82,6 @@ def save(model, save_directory, *, overwrite: bool, merged: bool, card: str | No
             full.save_pretrained(str(tmp / BACKBONE_DIR), safe_serialization=True)
         if card is not None:
             (tmp / CARD_FILE).write_text(card)
-        honour_umask(tmp)  # safetensors writes 0600 files
-        if target.exists():
-            shutil.rmtree(target)
-        tmp.rename(target)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def _first_line(error: BaseException) -> str:

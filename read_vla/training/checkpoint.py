@@ -37,7 +37,7 @@ from typing import Protocol
 import torch
 from safetensors.torch import load_file, save_file
 
-from read_vla.files import honour_umask
+from read_vla.files import honour_umask, write_text_atomic
 
 from .serialization import load_structure, save_structure
 
@@ -119,18 +119,18 @@ def _sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
+def _json_text(data) -> str:
+    return json.dumps(data, indent=2, sort_keys=True) + "\n"
+
+
 def _write_json(path: Path, data) -> None:
-    path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    path.write_text(_json_text(data))
 
 
 def _write_manifest(folder: Path, step: int) -> None:
     files = sorted(p for p in folder.rglob("*") if p.is_file() and p.name != MANIFEST)
     entries = {str(p.relative_to(folder)): {"bytes": p.stat().st_size, "sha256": _sha256(p)} for p in files}
-    tmp = folder / f".{MANIFEST}.tmp"
-    _write_json(tmp, {"step": step, "files": entries})
-    with open(tmp, "rb") as handle:
-        os.fsync(handle.fileno())
-    os.replace(tmp, folder / MANIFEST)
+    write_text_atomic(folder / MANIFEST, _json_text({"step": step, "files": entries}), fsync=True)
 
 
 @dataclass

@@ -27,6 +27,7 @@ from typing import Any
 
 import yaml
 
+from read_vla.conventions import TEST_FRACTION, VAL_FRACTION
 from read_vla.errors import ConfigError
 
 
@@ -39,8 +40,8 @@ class DataConfig:
     build_synthetic: bool = False  # when `path` is missing, build it with the synthetic world (debug, tiny)
     num_scenes: int = 1000  # synthetic build only: scenes over all splits
     synthetic_seed: int = 0  # synthetic build only: base seed of the world
-    val_fraction: float = 0.1  # synthetic build only: share of scenes in the validation split
-    test_fraction: float = 0.1  # synthetic build only: share of scenes in the test split
+    val_fraction: float = VAL_FRACTION  # synthetic build only: share of scenes in the validation split
+    test_fraction: float = TEST_FRACTION  # synthetic build only: share of scenes in the test split
     build_num_proc: int = 1  # synthetic build only: worker processes generating scenes
     synthetic: dict = field(default_factory=dict)  # synthetic build only: SyntheticConfig fields to change
     train_split: str = "train"  # split the model trains on

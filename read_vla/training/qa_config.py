@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from read_vla.conventions import TEST_FRACTION, VAL_FRACTION
+
 from .config import TrainingConfig, _require
 
 QA_TRAINING_MODES = ("lora", "full")
@@ -26,8 +28,8 @@ class QADataConfig:
     build_synthetic: bool = False  # when `scenes` is missing too, build a synthetic one there
     num_scenes: int = 1000  # synthetic build only: scenes over all splits
     synthetic_seed: int = 0  # synthetic build only: base seed of the world
-    val_fraction: float = 0.1  # synthetic build only: share of scenes in the validation split
-    test_fraction: float = 0.1  # synthetic build only: share of scenes in the test split
+    val_fraction: float = VAL_FRACTION  # synthetic build only: share of scenes in the validation split
+    test_fraction: float = TEST_FRACTION  # synthetic build only: share of scenes in the test split
     build_num_proc: int = 1  # synthetic build only: worker processes generating scenes
     synthetic: dict = field(default_factory=dict)  # synthetic build only: SyntheticConfig fields to change
     qa_seed: int = 0  # QA build only: seed of the answer balancing

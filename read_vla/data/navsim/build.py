@@ -41,6 +41,7 @@ from read_vla.data.builders import (
 from read_vla.data.dataset_statistics import StatisticsAccumulator
 from read_vla.data.records import SPLITS
 from read_vla.data.schema import SCHEMA_VERSION, encode_row, scene_features
+from read_vla.files import write_text_atomic
 from read_vla.workers import start_pool
 
 from .pickles import NavsimDataError, load_log
@@ -93,9 +94,7 @@ def _init_worker(settings: dict) -> None:
 
 
 def _write_json(path: Path, data) -> None:
-    temporary = path.with_name(path.name + ".tmp")
-    temporary.write_text(json.dumps(data, indent=1) + "\n")
-    os.replace(temporary, path)
+    write_text_atomic(path, json.dumps(data, indent=1) + "\n")
 
 
 def _build_log(log_path: str) -> dict:

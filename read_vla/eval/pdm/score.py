@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from read_vla.files import atomic_file
 from read_vla.workers import start_pool
 
 from . import config, metrics
@@ -397,12 +398,10 @@ class ScoreTable:
         if path.exists() and not overwrite:
             raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp")
-        with tmp.open("w", newline="") as handle:
+        with atomic_file(path) as tmp, tmp.open("w", newline="") as handle:
             writer = csv.DictWriter(handle, fieldnames=["token", *self.columns])
             writer.writeheader()
             writer.writerows(self.rows())
-        os.replace(tmp, path)
         return path
 
 

@@ -10,7 +10,6 @@ renamed into place, and an existing ``out`` is only replaced when ``overwrite=Tr
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -22,7 +21,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Polygon
 
 from read_vla.field.grid import FieldGrid
-from read_vla.files import temporary_path
+from read_vla.files import atomic_file
 
 X_LABEL = "y left (m)"  # the axis runs right to left: +y is to the left of the page
 Y_LABEL = "x forward (m)"
@@ -43,13 +42,8 @@ def save_figure(fig: Figure, out, overwrite: bool = False) -> Path:
         raise FileExistsError(f"{out} exists; pass overwrite=True to replace it")
     out.parent.mkdir(parents=True, exist_ok=True)
     fmt = out.suffix.lstrip(".").lower() or "png"
-    tmp = temporary_path(f".{out.name}.", out.parent)  # savefig creates it: the umask sets its mode
-    try:
+    with atomic_file(out) as tmp:  # savefig creates it: the umask sets its mode
         fig.savefig(tmp, format=fmt, dpi=fig.dpi, bbox_inches="tight")
-        os.replace(tmp, out)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
     return out
 
 

@@ -225,3 +225,17 @@ def test_a_model_without_a_field_is_scored_without_risks(scene_data, fieldless_p
     err = capsys.readouterr().err
     assert f"--field-model: {fieldless_planner} was trained with beta_field = 0 and has no risk field" in err
     assert not (tmp_path / "refined.json").exists()
+
+
+def test_worst_scene_labels_say_before_only_beside_a_refined_copy():
+    from read_vla.cli.evaluate import review_trajectories
+
+    plan, moved, expert = np.zeros((8, 3)), np.full((8, 3), 0.5), np.ones((8, 3))
+    assert list(review_trajectories("model", plan, plan, expert)) == ["model", "expert"]
+    assert list(review_trajectories("model", plan, moved, expert)) == [
+        "model (before)",
+        "model refined (after)",
+        "expert",
+    ]
+    assert list(review_trajectories("expert", expert, expert, expert)) == ["expert"]
+    assert list(review_trajectories("constant_velocity", plan, plan)) == ["constant_velocity"]

@@ -114,3 +114,44 @@ def test_bev_legend_names_every_mark():
         "expert trajectory",
     ):
         assert any(label.startswith(mark) for label in labels), mark
+
+
+def test_bev_legend_swatches_are_the_colours_drawn(rows):
+    """Where non-drivable cells lie outside the drivable area, the page shows the swatch's colour."""
+    from matplotlib.colors import to_rgb
+
+    from read_vla.field.grid import FieldGrid
+    from read_vla.viz.data import NON_DRIVABLE_OVERLAY, OUTSIDE_COLOUR, _draw_bev, legend_handles
+    from read_vla.viz.field import _new_figure
+
+    row = dict(rows[0], lanes=[], route=np.zeros((0, 2)), intersections=[])
+    row["agents"] = {"boxes": [], "valid": [], "type": []}
+    grid = FieldGrid()
+    fig = _new_figure(4.0, 4.0)
+    ax = fig.add_subplot(1, 1, 1)
+    _draw_bev(ax, row, grid)
+    fig.canvas.draw()
+    page = np.asarray(fig.canvas.buffer_rgba())[..., :3] / 255.0
+    mask = np.asarray(row["non_drivable"], dtype=bool)
+    assert mask.any() and not mask.all()
+    # a non-drivable cell inside the grid's border whose neighbours are all non-drivable (no
+    # outline nearby), as far to the side of the expert's path as there is one
+    inner = mask.copy()
+    for di, dj in ((-2, 0), (2, 0), (0, -2), (0, 2)):
+        inner &= np.roll(mask, (di, dj), axis=(0, 1))
+    inner[:3], inner[-3:], inner[:, :3], inner[:, -3:] = False, False, False, False
+    i, j = np.nonzero(inner)
+    assert len(i)
+    ys = grid.y_centers().numpy()[j]
+    k = int(np.argmax(np.abs(ys)))
+    x, y = grid.x_centers().numpy()[i[k]], ys[k]
+    px, py = ax.transData.transform(_bev(np.array([[x, y]]))[0])
+    drawn = page[page.shape[0] - int(round(py)), int(round(px))]
+    swatches = {
+        handle.get_label(): handle.get_facecolor()[:3]
+        for handle in legend_handles()
+        if hasattr(handle, "get_facecolor")
+    }
+    np.testing.assert_allclose(drawn, swatches["non-drivable cells (field target)"], atol=2 / 255)
+    assert not np.allclose(drawn, to_rgb(OUTSIDE_COLOUR), atol=10 / 255)  # and it differs from the ground
+    assert NON_DRIVABLE_OVERLAY[3] < 1.0  # translucent: the map stays visible under the cells

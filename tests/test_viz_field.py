@@ -141,3 +141,32 @@ def test_importing_the_package_does_not_import_matplotlib():
     code = "import sys, read_vla.viz; print('matplotlib' in sys.modules)"
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert result.stdout.strip() == "False"
+
+
+def test_non_drivable_mark_looks_the_same_over_any_field_value_and_its_swatch_is_that_mark():
+    """A hatch (not a translucent veil, which takes the field's colour) in the swatch's colour."""
+    from matplotlib.colors import to_rgba
+
+    from read_vla.viz.field import NON_DRIVABLE_COLOUR, NON_DRIVABLE_HATCH
+
+    grid = FieldGrid(x_max=20.0, y_min=-8.0, y_max=8.0, num_slices=2)
+    values = torch.zeros(2, grid.height, grid.width)
+    values[:, :, : grid.width // 4] = 1.0  # a hot band and a cold band, both non-drivable
+    mask = torch.zeros(grid.height, grid.width, dtype=torch.bool)
+    mask[:, : grid.width // 4] = True
+    mask[:, -grid.width // 4 :] = True
+    trajectory = torch.stack([torch.tensor([5.0, 10.0]), torch.zeros(2), torch.zeros(2)], -1)
+    sigma = torch.ones(1, 2, grid.height, grid.width)
+    fig = plot_refinement(
+        GaussianRiskField(grid, values[None], sigma, sigma), trajectory, trajectory, non_drivable=mask
+    )
+    panel = fig.axes[0]
+    (hatched,) = [c for c in panel.collections if any(getattr(c, "hatches", None) or [])]
+    assert hatched.hatches == [NON_DRIVABLE_HATCH]
+    np.testing.assert_allclose(hatched.get_edgecolor()[0], to_rgba(NON_DRIVABLE_COLOUR))
+    assert not np.asarray(hatched.get_facecolor()).any()  # unfilled: the field shows through
+    (swatch,) = [
+        h for h in fig.axes[-1].get_legend().legend_handles if h.get_label().startswith("non-drivable")
+    ]
+    assert swatch.get_hatch() == NON_DRIVABLE_HATCH
+    np.testing.assert_allclose(swatch.get_edgecolor(), to_rgba(NON_DRIVABLE_COLOUR))

@@ -138,6 +138,23 @@ def _score_text(report, planner: str, index: int) -> str:
     return " ".join(parts)
 
 
+def review_trajectories(primary: str, before, after, expert=None) -> dict:
+    """The labelled trajectories of one worst-scene picture.
+
+    ``primary``'s plan is called "(before)" only beside a refined copy that differs from it;
+    the expert is drawn once (not again when it is the primary).
+    """
+    import numpy as np
+
+    if np.allclose(after, before):
+        trajectories = {primary: before}
+    else:
+        trajectories = {f"{primary} (before)": before, f"{primary} refined (after)": after}
+    if expert is not None and primary != "expert":
+        trajectories["expert"] = expert
+    return trajectories
+
+
 def _draw_worst(report, dataset, source, primary: str, refine, count: int, folder: Path) -> list[Path]:
     """BEV pictures of the ``count`` worst-scored scenes of ``primary``."""
     import numpy as np
@@ -173,11 +190,9 @@ def _draw_worst(report, dataset, source, primary: str, refine, count: int, folde
         velocities = np.asarray(agents["velocity"], dtype=np.float32).reshape(-1, 2)
         raster = np.asarray(row["non_drivable"], dtype=bool)
         grid = chunk.field.grid
-        trajectories = {f"{primary} (before)": before[place]}
-        if not np.allclose(after[place], before[place]):
-            trajectories[f"{primary} refined (after)"] = after[place]
-        if expert is not None:
-            trajectories["expert"] = expert[place]
+        trajectories = review_trajectories(
+            primary, before[place], after[place], None if expert is None else expert[place]
+        )
         token = report.tokens[n]
         field_name = "learned field" if source.name == "model" else "rule-based field"
         title = f"{token} ({field_name}): {primary} {_score_text(report, primary, n)}"

@@ -13,6 +13,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import to_rgb, to_rgba
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Polygon
@@ -29,6 +30,9 @@ TYPE_COLOURS = {
     "bicycle": "#8e24aa",
 }
 STATIC_COLOUR = "#fb8c00"
+DRIVABLE_COLOUR = "#eeeeee"
+OUTSIDE_COLOUR = "#d7ccc8"
+NON_DRIVABLE_OVERLAY = (0.35, 0.2, 0.1, 0.28)  # translucent brown over the map, one value per cell
 X_RANGE = (-20.0, 85.0)  # metres shown along x (forward)
 Y_RANGE = (-40.0, 40.0)  # and along y (left)
 
@@ -63,10 +67,18 @@ def _direction_marks(centerline: np.ndarray, spacing: float = 25.0, size: float 
     return np.stack([x, y, size * dx / norm, size * dy / norm], axis=1)[inside]
 
 
+def over(rgba, background) -> tuple[float, float, float]:
+    """The opaque colour of ``rgba`` drawn over ``background`` (alpha compositing)."""
+    *colour, alpha = to_rgba(rgba)
+    return tuple(alpha * c + (1.0 - alpha) * b for c, b in zip(colour, to_rgb(background)))
+
+
 def _draw_bev(ax, row: Mapping, grid: FieldGrid) -> None:
-    ax.set_facecolor("#d7ccc8")
+    ax.set_facecolor(OUTSIDE_COLOUR)
     for polygon in row["drivable_area"]:
-        ax.add_patch(Polygon(_bev(polygon), closed=True, facecolor="#eeeeee", edgecolor="#9e9e9e", lw=0.6))
+        ax.add_patch(
+            Polygon(_bev(polygon), closed=True, facecolor=DRIVABLE_COLOUR, edgecolor="#9e9e9e", lw=0.6)
+        )
     for polygon in row["intersections"]:
         ax.add_patch(
             Polygon(_bev(polygon), closed=True, facecolor="none", edgecolor="#616161", lw=0.8, ls="--")
@@ -74,7 +86,7 @@ def _draw_bev(ax, row: Mapping, grid: FieldGrid) -> None:
     # The raster, drawn over the polygons: hatched cells are the non-drivable targets.
     non_drivable = np.asarray(row["non_drivable"], dtype=bool)
     overlay = np.zeros(non_drivable.shape + (4,))
-    overlay[non_drivable] = (0.35, 0.2, 0.1, 0.28)
+    overlay[non_drivable] = NON_DRIVABLE_OVERLAY
     extent = (-grid.y_max, -grid.y_min, grid.x_min, grid.x_max)
     # Rows run along +x (up the page), columns along +y (to the left): flip both for imshow.
     ax.imshow(overlay[::-1, ::-1], extent=extent, origin="upper", interpolation="nearest", zorder=1)
@@ -174,9 +186,14 @@ def _draw_bev(ax, row: Mapping, grid: FieldGrid) -> None:
 def legend_handles() -> list:
     """One handle per kind of mark the BEV panel draws, in drawing order."""
     return [
-        Patch(facecolor="#eeeeee", edgecolor="#9e9e9e", label="drivable area"),
-        Patch(facecolor="#d7ccc8", edgecolor="none", label="outside the drivable area"),
-        Patch(facecolor=(0.35, 0.2, 0.1, 0.28), edgecolor="none", label="non-drivable cells (field target)"),
+        Patch(facecolor=DRIVABLE_COLOUR, edgecolor="#9e9e9e", label="drivable area"),
+        Patch(facecolor=OUTSIDE_COLOUR, edgecolor="none", label="outside the drivable area"),
+        # The overlay as it looks where it lies (outside the drivable area), not over the legend's white.
+        Patch(
+            facecolor=over(NON_DRIVABLE_OVERLAY, OUTSIDE_COLOUR),
+            edgecolor="none",
+            label="non-drivable cells (field target)",
+        ),
         Patch(facecolor="none", edgecolor="#795548", linestyle=":", label="field grid (80 x 64 m)"),
         Patch(facecolor="none", edgecolor="#616161", linestyle="--", label="intersection"),
         Line2D([], [], color="#43a047", lw=0.9, label="lane on the route"),

@@ -13,6 +13,7 @@ import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+import matplotlib
 import numpy as np
 import torch
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -145,16 +146,35 @@ def _draw_values(ax, values: np.ndarray, grid: FieldGrid, vmax: float):
     )
 
 
+# Non-drivable cells are hatched and outlined in one colour: the field stays visible
+# underneath, and the mark looks the same over any field value (a translucent veil would
+# take the colour of the field below it, so no legend swatch could match it). Blue-grey
+# stands out over both ends of the colour map.
+NON_DRIVABLE_COLOUR = "#78909c"
+NON_DRIVABLE_HATCH = "////"
+
+
 def _draw_mask(ax, mask: np.ndarray, grid: FieldGrid) -> None:
-    # A translucent grey veil keeps the field visible underneath; the outline marks the edge.
-    veil = np.zeros(mask.shape + (4,), dtype=np.float32)
-    veil[mask] = (0.75, 0.78, 0.8, 0.45)
-    ax.imshow(
-        veil, origin="lower", extent=(grid.y_min, grid.y_max, grid.x_min, grid.x_max), interpolation="nearest"
+    # Cell centres plus the grid's own edges (the border cells' values repeated), so the
+    # marks reach the grid's border instead of stopping half a cell short.
+    ys = np.concatenate([[grid.y_min], _numpy(grid.y_centers()), [grid.y_max]])
+    xs = np.concatenate([[grid.x_min], _numpy(grid.x_centers()), [grid.x_max]])
+    values = np.pad(mask.astype(np.float32), 1, mode="edge")
+    if values.any():
+        hatched = ax.contourf(ys, xs, values, levels=[0.5, 1.5], colors="none", hatches=[NON_DRIVABLE_HATCH])
+        hatched.set_edgecolor(NON_DRIVABLE_COLOUR)  # the hatch's colour
+        hatched.set_linewidth(0.0)
+    ax.contour(ys, xs, values, levels=[0.5], colors=NON_DRIVABLE_COLOUR, linewidths=0.8)
+
+
+def non_drivable_handle(label: str = "non-drivable (hatched)") -> Patch:
+    """The legend swatch of ``_draw_mask``'s mark: its hatch and colour over the field's zero colour."""
+    return Patch(
+        facecolor=matplotlib.colormaps[CMAP](0.0),
+        edgecolor=NON_DRIVABLE_COLOUR,
+        hatch=NON_DRIVABLE_HATCH,
+        label=label,
     )
-    ys = _numpy(grid.y_centers())
-    xs = _numpy(grid.x_centers())
-    ax.contour(ys, xs, mask.astype(np.float32), levels=[0.5], colors="#eceff1", linewidths=0.8)
 
 
 def _box_corners(box: np.ndarray) -> np.ndarray:
@@ -232,6 +252,11 @@ def _draw_panels(
         ax.set_title(f"t = {times[k]:.1f} s (slice {k})", fontsize=9)
         if panel > 0:
             ax.set_ylabel("")
+    if legend and non_drivable is not None and len(axes):
+        handles, _ = axes[0].get_legend_handles_labels()
+        axes[0].legend(
+            handles=[*handles, non_drivable_handle()], loc="upper right", fontsize=7, framealpha=0.6
+        )
     if image is not None:
         fig.colorbar(image, ax=list(axes), shrink=0.8, label="risk R(x, y, t)")
 
@@ -285,7 +310,7 @@ def plot_field(
             panel from the ego origin, with pose ``k`` starred on the panel of slice ``k``.
         agents: optional ``(T, N, 5)`` boxes drawn per slice; ``agent_valid (T, N)`` selects them.
         agent_velocities: optional ``(N, 2)`` m/s, drawn as 1 s arrows.
-        non_drivable: optional ``(H, W)`` bool, veiled in grey and outlined.
+        non_drivable: optional ``(H, W)`` bool, hatched and outlined (named in the legend).
         view: ``(x_min, x_max, y_min, y_max)`` in metres to show, default the whole grid.
         vmax: top of the colour scale, default ``max(1, max value)``.
         title: figure title.
@@ -420,7 +445,7 @@ def plot_refinement(
     if agents is not None:
         handles.append(Patch(facecolor="none", edgecolor="black", label="agent box (arrow: 1 s of motion)"))
     if mask is not None:
-        handles.append(Patch(facecolor=(0.75, 0.78, 0.8, 0.8), edgecolor="none", label="non-drivable"))
+        handles.append(non_drivable_handle())
     ax.legend(handles=handles, fontsize=8, loc="upper left")
     ax.tick_params(labelsize=7)
     if title:

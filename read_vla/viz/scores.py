@@ -18,7 +18,14 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 from matplotlib.patches import Polygon
 
-from read_vla.viz.field import _box_corners, _new_figure, _trajectory_items, plot_field, save_figure
+from read_vla.viz.field import (
+    _box_corners,
+    _new_figure,
+    _trajectory_items,
+    non_drivable_handle,
+    plot_field,
+    save_figure,
+)
 
 PALETTE = ("#1565c0", "#ef6c00", "#2e7d32", "#6a1b9a", "#c62828", "#00838f", "#9e9d24", "#4e342e")
 PROPOSAL_COLOUR = "#b0bec5"
@@ -38,6 +45,28 @@ def _colours(planners: Sequence[str]) -> dict[str, str]:
     return {name: PALETTE[bases.index(name.split("+refine")[0]) % len(PALETTE)] for name in planners}
 
 
+def subscore_range(values, *, margin: float = 0.25, least: float = 0.02) -> tuple[float, float]:
+    """The axis range of one sub-score's panel: the values' span, padded, inside [0, 1].
+
+    The span is widened to at least ``least`` and padded by ``margin`` of itself on each
+    side, so that differences of a few hundredths between planners are visible; it is then
+    shifted (not shrunk) to stay inside [0, 1]. NaN values are ignored; with none left the
+    range is [0, 1].
+    """
+    values = np.asarray(values, dtype=np.float64)
+    values = values[np.isfinite(values)]
+    if not len(values):
+        return 0.0, 1.0
+    low, high = float(values.min()), float(values.max())
+    span = max(high - low, least)
+    pad = margin * span
+    middle = (low + high) / 2
+    low, high = middle - span / 2 - pad, middle + span / 2 + pad
+    width = min(high - low, 1.0)
+    low = min(max(low, 0.0), 1.0 - width)
+    return low, low + width
+
+
 def plot_subscores(
     means: Mapping[str, Mapping[str, float]],
     columns: Sequence[str],
@@ -47,13 +76,18 @@ def plot_subscores(
     out=None,
     overwrite: bool = False,
 ):
-    """Grouped bars: for each column (sub-score or total), one bar per planner.
+    """Small multiples: one panel per column (sub-score or total), one dot per planner.
+
+    Each panel's axis spans that column's values (``subscore_range``), not [0, 1], so the
+    differences that matter stay visible; every dot carries its value. Dots (not bars) are
+    drawn because the axis does not start at 0. A planner's refined copy (``name+refine``)
+    shares its colour, drawn hollow.
 
     Args:
-        means: planner -> column -> mean value in [0, 1] (NaN or missing: no bar).
+        means: planner -> column -> mean value in [0, 1] (NaN or missing: no dot).
         columns: the columns to draw, in order.
-        labels: column -> axis label (e.g. NAVSIM's abbreviations); default the column names.
-        title: axes title.
+        labels: column -> panel title (e.g. NAVSIM's abbreviations); default the column names.
+        title: figure title.
         out: file to write (PNG, PDF or SVG); without it the figure is returned.
         overwrite: replace an existing ``out``.
     """
@@ -61,34 +95,49 @@ def plot_subscores(
     if not planners or not columns:
         raise ValueError("plot_subscores needs at least one planner and one column")
     labels = dict(labels or {})
-    fig = _new_figure(max(6.0, 0.9 * len(columns) * max(1.0, len(planners) / 3) + 2.0), 4.0)
-    ax = fig.add_subplot(1, 1, 1)
-    width = 0.8 / len(planners)
-    x = np.arange(len(columns))
+    ncols = min(4, len(columns))
+    nrows = -(-len(columns) // ncols)
+    panel_height = 0.28 * len(planners) + 0.9
+    fig = _new_figure(2.9 * ncols + 1.2, panel_height * nrows + (0.5 if title else 0.2))
     colours = _colours(planners)
-    for p, planner in enumerate(planners):
-        values = np.array([float(means[planner].get(c, np.nan)) for c in columns])
-        refined = "+refine" in planner
-        bars = ax.bar(
-            x - 0.4 + width * (p + 0.5),
-            np.nan_to_num(values, nan=0.0),
-            width,
-            label=planner,
-            color=colours[planner],
-            hatch="//" if refined else None,
-            edgecolor="white" if refined else None,
-            alpha=0.9,
-        )
-        for bar, value in zip(bars, values):
-            if np.isnan(value):
-                bar.set_visible(False)
-    ax.set_xticks(x, [labels.get(c, c) for c in columns], fontsize=9)
-    ax.set_ylim(0.0, 1.05)
-    ax.set_ylabel("mean over scenes", fontsize=9)
-    ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize=7, ncols=min(4, len(planners)), loc="upper center", bbox_to_anchor=(0.5, -0.1))
+    rows = np.arange(len(planners))[::-1]  # the first planner on top
+    for c, column in enumerate(columns):
+        ax = fig.add_subplot(nrows, ncols, c + 1)
+        values = np.array([float(means[planner].get(column, np.nan)) for planner in planners])
+        low, high = subscore_range(values)
+        for row, planner, value in zip(rows, planners, values):
+            if not np.isfinite(value):
+                ax.text(low + 0.02 * (high - low), row, "n/a", va="center", fontsize=7, color="#757575")
+                continue
+            refined = "+refine" in planner
+            ax.plot(
+                [value],
+                [row],
+                marker="o",
+                markersize=7,
+                linestyle="none",
+                color=colours[planner],
+                markerfacecolor="white" if refined else colours[planner],
+                markeredgewidth=1.6,
+            )
+            ax.annotate(
+                f"{value:.3f}",
+                (value, row),
+                xytext=(6, 0),
+                textcoords="offset points",
+                va="center",
+                fontsize=7,
+            )
+        ax.set_xlim(low, high + 0.18 * (high - low))  # room for the value labels
+        ax.set_xticks([t for t in ax.get_xticks() if low - 1e-9 <= t <= high + 1e-9])  # none beyond 1
+        ax.set_ylim(-0.7, len(planners) - 0.3)
+        ax.set_yticks(rows, planners if c % ncols == 0 else [""] * len(planners), fontsize=7)
+        ax.set_title(labels.get(column, column), fontsize=9)
+        ax.tick_params(axis="x", labelsize=7)
+        ax.grid(axis="x", alpha=0.3)
     if title:
-        ax.set_title(title, fontsize=10)
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
     return _finish(fig, out, overwrite)
 
 
@@ -238,5 +287,8 @@ def plot_scene_review(
                     zorder=2,
                 )
         if panels:
-            panels[0].legend(loc="upper right", fontsize=6, framealpha=0.6)
+            handles, _ = panels[0].get_legend_handles_labels()
+            if non_drivable is not None:
+                handles.append(non_drivable_handle())
+            panels[0].legend(handles=handles, loc="upper right", fontsize=6, framealpha=0.6)
     return _finish(fig, out, overwrite)

@@ -84,13 +84,19 @@ def test_version_and_a_missing_gpu(files, capsys):
     "arguments, message",
     [
         (["--command", "sideways", "--speed", "3"], "--command: unknown command 'sideways'"),
-        (["--command", "left", "--speed", "-3"], "--speed must lie in [0, 70] m/s, got -3"),
-        (["--command", "left", "--speed", "300"], "--speed must lie in [0, 70] m/s, got 300"),
+        (
+            ["--command", "left", "--speed", "-3"],
+            "--speed: forward speed -3 m/s is below -0.5 m/s; the planner plans forward driving (velocity is (vx, vy) in the ego frame, x forward)",
+        ),
+        (
+            ["--command", "left", "--speed", "300"],
+            "--speed: speed 300 m/s exceeds 70 m/s (252 km/h); velocities are in m/s",
+        ),
         (["--command", "left", "--speed", "nan"], "--speed must be a finite number in m/s, got 'nan'"),
         (["--command", "left", "--speed", "fast"], "--speed must be a number in m/s, got 'fast'"),
         (
             ["--command", "left", "--speed", "3", "--accel", "40"],
-            "--accel must lie in [-20, 20] m/s^2, got 40",
+            "--accel: acceleration 40 m/s^2 exceeds 20 m/s^2 (about 2 g); accelerations are in m/s^2",
         ),
         (
             ["--command", "left", "--speed", "3", "--plot", "plan.jpg"],
@@ -118,3 +124,23 @@ def test_missing_files_fail_with_one_line(files, capsys, tmp_path):
     assert "not a readable image" in capsys.readouterr().err
     assert main(["infer", "--model", str(tmp_path), "--image", str(files / "front.png"), *common]) == 2
     assert "not a planner checkpoint (no config.json)" in capsys.readouterr().err
+
+
+def test_the_cli_and_the_api_share_one_set_of_ego_limits(files, capsys, monkeypatch):
+    """A limit planted in ``read_vla.conventions`` moves ``read-vla infer`` and ``Planner.plan`` alike."""
+    from read_vla import conventions
+    from read_vla.planner import Planner
+
+    planner = Planner.from_pretrained(files / "planner")
+    image = random_image(0)
+    planner.plan(image, "left", velocity=(12.0, 0.0), acceleration=(3.0, 0.0))  # inside today's limits
+    monkeypatch.setattr(conventions, "MAX_SPEED", 10.0)
+    monkeypatch.setattr(conventions, "MAX_ACCELERATION", 2.0)
+    with pytest.raises(ValueError, match=r"^the scene: speed 12 m/s exceeds 10 m/s"):
+        planner.plan(image, "left", velocity=(12.0, 0.0))
+    assert _infer(files, "--command", "left", "--speed", "12") == 2
+    assert "--speed: speed 12 m/s exceeds 10 m/s" in capsys.readouterr().err
+    with pytest.raises(ValueError, match=r"^the scene: acceleration 3 m/s\^2 exceeds 2 m/s\^2"):
+        planner.plan(image, "left", velocity=(5.0, 0.0), acceleration=(3.0, 0.0))
+    assert _infer(files, "--command", "left", "--speed", "5", "--accel", "3") == 2
+    assert "--accel: acceleration 3 m/s^2 exceeds 2 m/s^2" in capsys.readouterr().err

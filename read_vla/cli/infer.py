@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import sys
 
-from read_vla.conventions import MAX_ACCELERATION, MAX_SPEED
 from read_vla.errors import CLIError
 
 from .outputs import PICTURE_SUFFIXES, check_output_file
@@ -52,7 +51,7 @@ def add(sub) -> None:
     p.add_argument("--base", default=None, help="where the base model of an adapter checkpoint lives")
 
 
-def _number(text: str, name: str, low: float, high: float, unit: str) -> float:
+def _number(text: str, name: str, unit: str) -> float:
     import math
 
     try:
@@ -61,9 +60,24 @@ def _number(text: str, name: str, low: float, high: float, unit: str) -> float:
         raise CLIError(f"{name} must be a number in {unit}, got {text!r}") from None
     if not math.isfinite(value):
         raise CLIError(f"{name} must be a finite number in {unit}, got {text!r}")
-    if not low <= value <= high:
-        raise CLIError(f"{name} must lie in [{low:g}, {high:g}] {unit}, got {value:g}")
     return value
+
+
+def _ego_state(speed_text: str, accel_text: str) -> tuple[float, float]:
+    """``--speed`` and ``--accel``, checked by ``Planner.plan``'s own check (one set of limits)."""
+    from read_vla.conventions import check_ego_state
+
+    speed = _number(speed_text, "--speed", "m/s")
+    accel = _number(accel_text, "--accel", "m/s^2")
+    for where, velocity, acceleration in (
+        ("--speed", (speed, 0.0), (0.0, 0.0)),
+        ("--accel", (0.0, 0.0), (accel, 0.0)),
+    ):
+        try:
+            check_ego_state(velocity, acceleration, where)
+        except ValueError as error:
+            raise CLIError(str(error)) from None
+    return speed, accel
 
 
 def _check_infer_args(args):
@@ -93,8 +107,7 @@ def _check_infer_args(args):
         if command in commands:
             raise CLIError(f"--command {given!r}: {command!r} is given twice")
         commands.append(command)
-    speed = _number(args.speed, "--speed", 0.0, MAX_SPEED, "m/s")
-    accel = _number(args.accel, "--accel", -MAX_ACCELERATION, MAX_ACCELERATION, "m/s^2")
+    speed, accel = _ego_state(args.speed, args.accel)
     plot = (
         None if args.plot is None else check_output_file(args.plot, "--plot", args.overwrite, PLOT_SUFFIXES)
     )

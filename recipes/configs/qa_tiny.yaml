@@ -31,9 +31,7 @@ schedule:
   name: cosine
   warmup_ratio: 0.05
 train:
-  # 300 steps answered every kind with its commonest answer; 1500 read the side space (0.93
-  # against 0.46) and the junction's distance (0.68 against 0.30) from the image (README).
-  max_steps: 1500
+  max_steps: 1500           # 300 steps answer every kind with its commonest answer (docs/presets.md)
   epochs: null
   per_device_batch_size: 16
   gradient_accumulation_steps: 1

@@ -15,12 +15,7 @@ data:
     image: bev
 model:
   config:
-    # Each risk cell reads the language model's image states through a learned view of its own,
-    # and the head reads the decoder's coarse map (400 steps, 265 test rows): non-drivable AUROC
-    # 0.853 -> 0.940, agents 0.606 -> 0.654, shuffled image 1.00x -> 1.23x, PDMS 0.790 -> 0.833.
-    # The demo preset reads its camera the same way; the settings these figures were measured
-    # with (agent weight 1, one shared view projection, 400 steps, the exact field sampler) are
-    # pinned against the demo's.
+    # The settings the top-down figures of docs/presets.md were measured with, pinned against the demo's.
     decoder_image_view: true
     head_reads_cells: true
     decoder_cell_projection: false

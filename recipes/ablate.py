@@ -36,8 +36,6 @@ variant/seed is skipped; an interrupted one resumes from its newest checkpoint.
 from __future__ import annotations
 
 import argparse
-import csv
-import json
 import math
 import os
 import shlex
@@ -48,53 +46,25 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
-from read_vla.files import atomic_file, write_text_atomic
+from read_vla.errors import ReadVLAError
+from read_vla.eval.ablation import (
+    PAPER_COLUMNS,
+    baseline_rows,
+    format_markdown,
+    read_json,
+    run_metrics,
+    summarize_variant,
+)
+from read_vla.files import write_text_atomic
+from read_vla.viz.ablation import plot_ablation
 
 RECIPE = Path(__file__).resolve().parent / "train_vla.py"
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "tiny.yaml"
 FIELD_TERMS = ("ndr", "agent", "reg", "gt", "res")
 PAPER_REG = 0.5  # the paper's lambda_r, the value the preset's own sparsity weight stands for
 
-# Metric name -> (where it comes from, label in the tables). "evaluate": read-vla evaluate's
-# row of the planner; "scores": from its per-scene rows in scores.csv; "recipe": the
-# recipe's eval_results.json (input checks).
-METRICS = {
-    "pdms": ("evaluate", "PDMS"),
-    "no_at_fault_collisions": ("evaluate", "NC"),
-    "drivable_area_compliance": ("evaluate", "DAC"),
-    "ego_progress": ("evaluate", "EP"),
-    "time_to_collision_within_bound": ("evaluate", "TTC"),
-    "comfort": ("evaluate", "C"),
-    "ade": ("evaluate", "ADE"),
-    "fde": ("evaluate", "FDE"),
-    "collision_rate": ("evaluate", "coll."),
-    "offroad_rate": ("evaluate", "off-road"),
-    "image_ade_ratio": ("recipe", "img ratio"),
-    "command_following": ("recipe", "cmd"),
-    "auroc_non_drivable": ("recipe", "AUROC ndr"),
-    "auroc_agent": ("recipe", "AUROC agent"),
-    "risk_failure_auroc": ("scores", "risk AUROC fail"),
-}
-# Per-scene columns of scores.csv for the paired differences.
-PER_SCENE = {
-    "pdms": "pdms",
-    "no_at_fault_collisions": "no_at_fault_collisions",
-    "drivable_area_compliance": "drivable_area_compliance",
-    "ego_progress": "ego_progress",
-    "time_to_collision_within_bound": "time_to_collision_within_bound",
-    "comfort": "comfort",
-    "ade": "ade",
-    "fde": "fde",
-    "collision_rate": "collision",
-    "offroad_rate": "offroad",
-}
-PAPER_COLUMNS = ("pdms", "no_at_fault_collisions", "drivable_area_compliance", "ego_progress")
-PAPER_COLUMNS += ("time_to_collision_within_bound",)
 
-
-class AblationError(Exception):
+class AblationError(ReadVLAError):
     """A problem with the command line, a run or the output folder; printed as one line."""
 
 
@@ -240,21 +210,6 @@ SUITES = {
 }
 # Every run: no periodic validation, no PDM in the recipe (read-vla evaluate scores it).
 RUN_SETTINGS = ("eval.every_steps=0", "eval.pdm=false")
-
-
-# ---------------------------------------------------------------------------- statistics
-def mean_interval(values) -> tuple[float, float]:
-    """Mean and the half-width of its 95% Student-t interval (NaN half-width for one value)."""
-    from scipy import stats
-
-    values = np.asarray([v for v in values if v is not None and not math.isnan(v)], dtype=np.float64)
-    if values.size == 0:
-        return float("nan"), float("nan")
-    mean = float(values.mean())
-    if values.size < 2:
-        return mean, float("nan")
-    half = float(stats.t.ppf(0.975, values.size - 1) * values.std(ddof=1) / math.sqrt(values.size))
-    return mean, half
 
 
 # ---------------------------------------------------------------------------- one run
@@ -452,7 +407,7 @@ class Ablation:
             train_seconds = 0.0 if run.trained() else self.train(run, n, len(todo))
             print(f"[{n}/{len(todo)}] {run.variant} seed {run.seed}: scoring", flush=True)
             eval_seconds = self.evaluate(run)
-            previous = _read_json(run.record) or {}
+            previous = read_json(run.record) or {}
             record = {
                 "variant": run.variant,
                 "seed": run.seed,
@@ -473,7 +428,7 @@ class Ablation:
                 if not run.finished():
                     missing.append(f"{variant.name} seed {seed}")
                     continue
-                metrics, per_scene = _run_metrics(run, variant.planner)
+                metrics, per_scene = run_metrics(run.folder, variant.planner)
                 seeds[seed] = {"metrics": metrics, "per_scene": per_scene}
             rows[variant.name] = seeds
             if variant.name == "read":
@@ -490,7 +445,7 @@ class Ablation:
         }
         compute = 0.0
         for run in self.training_runs():
-            record = _read_json(run.record) or {}
+            record = read_json(run.record) or {}
             compute += record.get("train_seconds", 0.0) + record.get("evaluate_seconds", 0.0)
         report["compute_seconds"] = compute
         report["steps"] = self.config.train.max_steps
@@ -498,28 +453,11 @@ class Ablation:
             self.config.train.per_device_batch_size * self.config.train.gradient_accumulation_steps
         )
         for variant in self.variants:
-            seeds = rows[variant.name]
-            entry = {
-                "description": variant.description,
-                "paper": variant.paper,
-                "runs": {str(s): v["metrics"] for s, v in seeds.items()},
-                "mean": {},
-                "ci95": {},
-                "paired": {},
-            }
-            for metric in METRICS:
-                values = [v["metrics"].get(metric) for v in seeds.values()]
-                if len(self.seeds) > 1:
-                    mean, half = mean_interval(values)
-                else:
-                    scene_values = [x for v in seeds.values() for x in v["per_scene"].get(metric, [])]
-                    mean = mean_interval(values)[0]
-                    half = mean_interval(scene_values)[1] if scene_values else float("nan")
-                entry["mean"][metric], entry["ci95"][metric] = mean, half
-            if variant.name != "read" and reference:
-                entry["paired"] = _paired(seeds, reference, len(self.seeds) > 1)
+            entry = {"description": variant.description, "paper": variant.paper}
+            reference_seeds = reference if variant.name != "read" else None
+            entry.update(summarize_variant(rows[variant.name], len(self.seeds), reference_seeds))
             report["variants"][variant.name] = entry
-        baselines = _baselines(self.run_for(VARIANTS["read"], self.seeds[0])) if reference else {}
+        baselines = baseline_rows(self.run_for(VARIANTS["read"], self.seeds[0]).folder) if reference else {}
         report["baselines"] = baselines
         report["world"] = self.world()
         return report
@@ -571,7 +509,7 @@ def _requested_threshold(args: argparse.Namespace) -> tuple[float | None, float 
 
 def _used_threshold(run: Run) -> tuple[float | None, float | None] | None:
     """``(rho, rho_quantile)`` that ``run``'s evaluation refined with (None: it did not refine)."""
-    evaluation = _read_json(run.evaluation / "eval_results.json") or {}
+    evaluation = read_json(run.evaluation / "eval_results.json") or {}
     if "refinement_field" not in evaluation:
         return None
     rho, quantile = evaluation.get("rho"), evaluation.get("rho_quantile")
@@ -595,13 +533,6 @@ def _safe(name: str) -> str:
     return "".join(c if c.isalnum() or c in "-_.=" else "_" for c in name).replace("+", "plus_")
 
 
-def _read_json(path: Path):
-    try:
-        return json.loads(Path(path).read_text())
-    except (OSError, ValueError):
-        return None
-
-
 def _write_text(path: Path, text: str) -> None:
     write_text_atomic(path, text)
 
@@ -610,203 +541,6 @@ def _write_json(path: Path, data) -> None:
     from read_vla.eval import write_eval_results  # atomic, NaN as null
 
     write_eval_results(data, path)
-
-
-def _run_metrics(run: Run, planner: str) -> tuple[dict, dict]:
-    """A run's metrics for one planner row, and its per-scene values (token order)."""
-    evaluation = _read_json(run.evaluation / "eval_results.json") or {}
-    entry = evaluation.get("planners", {}).get(planner)
-    if entry is None:
-        raise AblationError(
-            f"{run.evaluation}/eval_results.json has no planner {planner!r}; rerun the suite with --resume "
-            "after deleting that folder (it was scored without the row this variant needs)"
-        )
-    recipe = _read_json(run.folder / "eval_results.json") or {}
-    metrics = {}
-    for metric, (source, _) in METRICS.items():
-        if source == "evaluate":
-            metrics[metric] = entry.get(metric)
-    sensitivity = recipe.get("sensitivity", {}).get("model", {})
-    quality = recipe.get("field", {}).get("model", {})
-    metrics["image_ade_ratio"] = sensitivity.get("ade_ratio")
-    metrics["command_following"] = recipe.get("planners", {}).get("model", {}).get("command_following")
-    metrics["auroc_non_drivable"] = quality.get("auroc_non_drivable")
-    metrics["auroc_agent"] = quality.get("auroc_agent")
-    per_scene: dict[str, list[float]] = {m: [] for m in PER_SCENE}
-    tokens, risk = [], []
-
-    def number(cell) -> float:
-        return float(cell) if cell not in ("", None) else float("nan")
-
-    with open(run.evaluation / "scores.csv", newline="") as file:
-        for row in csv.DictReader(file):
-            if row["planner"] != planner:
-                continue
-            tokens.append(row["token"])
-            risk.append(number(row.get("mean_risk")))
-            for metric, column in PER_SCENE.items():
-                per_scene[metric].append(number(row.get(column)))
-    per_scene["token"] = tokens
-    # How well the field's risk along each plan ranks the plans that fail (None: no field).
-    metrics["risk_failure_auroc"] = None
-    if risk and not np.isnan(risk).all():
-        from read_vla.eval.report import risk_failure_auroc
-
-        value = risk_failure_auroc(risk, per_scene["collision_rate"], per_scene["offroad_rate"])
-        metrics["risk_failure_auroc"] = None if math.isnan(value) else value
-    return metrics, per_scene
-
-
-def _baselines(run: Run) -> dict:
-    evaluation = _read_json(run.evaluation / "eval_results.json") or {}
-    planners = evaluation.get("planners", {})
-    return {
-        name: {m: planners[name].get(m) for m, (source, _) in METRICS.items() if source == "evaluate"}
-        for name in ("constant_velocity", "constant_acceleration", "expert")
-        if name in planners
-    }
-
-
-def _paired(seeds: dict, reference: dict, over_seeds: bool) -> dict:
-    """Per metric: the mean of (variant - read) on the same seeds and scenes, and its interval."""
-    out = {}
-    common = [s for s in seeds if s in reference]
-    for metric in PER_SCENE:
-        per_seed, per_scene = [], []
-        for s in common:
-            mine, theirs = seeds[s]["per_scene"], reference[s]["per_scene"]
-            if mine["token"] != theirs["token"]:
-                raise AblationError(f"seed {s}: the variant and read were scored on different scenes")
-            diff = np.asarray(mine[metric]) - np.asarray(theirs[metric])
-            diff = diff[~np.isnan(diff)]
-            if diff.size:
-                per_seed.append(float(diff.mean()))
-                per_scene.extend(diff.tolist())
-        if not per_seed:
-            continue
-        mean, half = mean_interval(per_seed) if over_seeds else mean_interval(per_scene)
-        out[metric] = {
-            "diff": mean,
-            "ci95": half,  # over seeds (two or more), else over scenes
-            "ci95_scenes": mean_interval(per_scene)[1],  # over every (seed, scene) pair
-            "per_seed": per_seed,
-            "num_seeds": len(per_seed),
-        }
-    return out
-
-
-# ---------------------------------------------------------------------------- tables and plot
-def _cell(mean, half, digits: int = 3) -> str:
-    if mean is None or (isinstance(mean, float) and math.isnan(mean)):
-        return "n/a"
-    if half is None or (isinstance(half, float) and math.isnan(half)):
-        return f"{mean:.{digits}f}"
-    return f"{mean:.{digits}f} ± {half:.{digits}f}"
-
-
-def format_markdown(report: dict) -> str:
-    seeds = report["seeds"]
-    lines = [
-        f"# Ablation: suite {report['suite']}, {len(seeds)} seed(s) {seeds}",
-        "",
-        f"Preset `{report['config']}`, {report['steps']} steps of {report['batch']} scenes, extra settings "
-        f"`{' '.join(report['settings']) or '-'}`. Mean and 95% interval ({report['interval']}). "
-        f"Compute: {report['compute_seconds'] / 60:.1f} min of training and scoring.",
-        "",
-    ]
-    if "+refine" in report["variants"] and report.get("refine_threshold"):
-        lines += [f"`+refine` refines the plans with {report['refine_threshold']}.", ""]
-    if report["missing"]:
-        lines += [f"Not finished yet: {', '.join(report['missing'])}.", ""]
-    world = report.get("world")
-    if world:
-        lines += [
-            f"The test scenes ({world['num_scenes']}): within {world['distance']:g} m of the "
-            f"constant-velocity path, {100 * world['agent']:.0f}% have an agent, {100 * world['edge']:.0f}% "
-            f"a road edge, {100 * world['either']:.0f}% either (read_vla.eval.hazards).",
-            "",
-        ]
-    names = list(METRICS)
-    header = "| variant | " + " | ".join(METRICS[m][1] for m in names) + " |"
-    lines += ["## Ours", "", header, "| --- |" + " ---: |" * len(names)]
-    for name, entry in report["variants"].items():
-        cells = [_cell(entry["mean"].get(m), entry["ci95"].get(m)) for m in names]
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    for name, values in report.get("baselines", {}).items():
-        cells = [_cell(values.get(m), None) if m in values else "" for m in names]
-        lines.append(f"| {name} (baseline) | " + " | ".join(cells) + " |")
-    lines += [
-        "",
-        "## Paired against read (same seed, same scenes): variant - read",
-        "",
-        f"Mean difference and 95% interval ({report['interval']}); the last column lists the PDMS "
-        "difference of each seed, and the interval over every (seed, scene) pair is in ablation.json "
-        "(`ci95_scenes`).",
-        "",
-        "| variant | " + " | ".join(METRICS[m][1] for m in PER_SCENE) + " | PDMS by seed |",
-        "| --- |" + " ---: |" * len(PER_SCENE) + " --- |",
-    ]
-    for name, entry in report["variants"].items():
-        if not entry["paired"]:
-            continue
-        cells = []
-        for m in PER_SCENE:
-            pair = entry["paired"].get(m)
-            cells.append("n/a" if pair is None else _cell(pair["diff"], pair["ci95"], 4))
-        by_seed = entry["paired"].get("pdms", {}).get("per_seed", [])
-        cells.append(", ".join(f"{d:+.4f}" for d in by_seed) or "n/a")
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    lines += [
-        "",
-        "## The paper's rows (NAVSIM navtest; Tables 1, 3, 4, 5)",
-        "",
-        "| variant | paper row | " + " | ".join(METRICS[m][1] for m in PAPER_COLUMNS) + " |",
-        "| --- | --- |" + " ---: |" * len(PAPER_COLUMNS),
-    ]
-    for name, entry in report["variants"].items():
-        paper = entry["paper"]
-        if paper:
-            cells = [f"{paper[m]:.4f}" for m in PAPER_COLUMNS]
-            lines.append(f"| {name} | {paper['table']} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
-
-
-def plot_ablation(report: dict, out: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    names = [n for n, e in report["variants"].items() if e["runs"]]
-    fig, axes = plt.subplots(1, 2, figsize=(11, 0.45 * len(names) + 1.6), sharey=True)
-    for ax, metric, label in (
-        (axes[0], "pdms", "PDMS (higher is better)"),
-        (axes[1], "collision_rate", "collision rate (lower is better)"),
-    ):
-        means = [report["variants"][n]["mean"].get(metric) for n in names]
-        halves = [report["variants"][n]["ci95"].get(metric) for n in names]
-        means = [np.nan if m is None else m for m in means]
-        halves = [0.0 if h is None or math.isnan(h) else h for h in halves]
-        y = np.arange(len(names))
-        colors = ["tab:blue" if n == "read" else "tab:gray" for n in names]
-        ax.barh(y, means, xerr=halves, color=colors, capsize=3)
-        reference = report["variants"].get("read", {}).get("mean", {}).get(metric)
-        if reference is not None and not math.isnan(reference):
-            ax.axvline(reference, color="tab:blue", linestyle="--", linewidth=1)
-        ax.set_xlabel(label)
-        ax.set_yticks(y, names)
-        high = [min(1.0, m + h) for m, h in zip(means, halves) if not math.isnan(m)]
-        low = [max(0.0, m - h) for m, h in zip(means, halves) if not math.isnan(m)]
-        if high:  # both metrics live in [0, 1]; zoom on the spread of the variants
-            span = max(high) - min(low)
-            ax.set_xlim(max(0.0, min(low) - 0.15 * span - 1e-3), min(1.0, max(high) + 0.15 * span + 1e-3))
-    axes[0].invert_yaxis()  # shared: the suite's order from the top
-    fig.suptitle(f"Ablation ({report['suite']}, {len(report['seeds'])} seed(s), 95% intervals)")
-    fig.tight_layout()
-    with atomic_file(out) as tmp:
-        fig.savefig(tmp, dpi=120, format="png")
-    plt.close(fig)
-    return out
 
 
 # ---------------------------------------------------------------------------- command line
@@ -886,7 +620,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.report_only:
             ablation.execute()
         report = ablation.write_report()
-    except AblationError as error:
+    except ReadVLAError as error:  # AblationError, and the report's AblationReportError
         print(f"ablate.py: error: {error}", file=sys.stderr)
         return 2
     print(format_markdown(report))

@@ -5,7 +5,6 @@ from __future__ import annotations
 import csv
 import importlib.util
 import json
-import math
 import os
 import shutil
 import sys
@@ -228,15 +227,6 @@ def test_bad_arguments_fail_with_one_line(capsys, tmp_path):
     with pytest.raises(SystemExit):
         ablate.parse_args(["--out", str(tmp_path), "--rho-quantile", "2"])
     assert "--rho-quantile must lie in [0, 1], got 2.0" in capsys.readouterr().err
-
-
-def test_intervals_are_student_t():
-    mean, half = ablate.mean_interval([1.0, 2.0, 3.0])
-    assert mean == 2.0 and half == pytest.approx(4.302653 / math.sqrt(3), rel=1e-6)
-    assert ablate.mean_interval([0.5])[1] != ablate.mean_interval([0.5])[1]  # NaN: one value
-    assert ablate.mean_interval([float("nan"), 1.0, 3.0]) == pytest.approx(
-        (2.0, 12.706205 * math.sqrt(2) / math.sqrt(2))
-    )
 
 
 def test_the_paper_head_preset_is_the_tiny_demo_without_the_heads_shortcut():

@@ -91,23 +91,42 @@ def step_full(model, batch) -> None:
     model(**batch).loss.backward()
 
 
-def step_without_field(model, batch) -> None:
-    """Backbone + trajectory head + planning losses: the planner with no field at all."""
-    from read_vla.model import planning_losses
-
-    model.zero_grad(set_to_none=True)
-    outputs = model.vision_language_model(
+def backbone_states(model, batch) -> torch.Tensor:
+    """The language model's last hidden states ``(B, L, d)`` for the batch."""
+    return model.vision_language_model(
         input_ids=batch["input_ids"],
         attention_mask=batch["attention_mask"],
         mm_token_type_ids=batch["mm_token_type_ids"],
         pixel_values=batch["pixel_values"],
         image_grid_thw=batch["image_grid_thw"],
         use_cache=False,
-    )
-    hidden = outputs.last_hidden_state
+    ).last_hidden_state
+
+
+def decoder_inputs(model, hidden: torch.Tensor, batch) -> list:
+    """What the field decoder reads: the risk states, and the image maps with ``decoder_image_view``."""
+    inputs = [model._placeholder_states(hidden, batch["input_ids"], model.risk_token_ids, "risk")]
+    if model.config.decoder_image_view:
+        inputs.append(model._image_maps(hidden, batch["input_ids"], batch["image_grid_thw"]))
+    return inputs
+
+
+def step_without_field(model, batch) -> None:
+    """Backbone + trajectory head + planning losses: the planner with no field and no field losses.
+
+    A head that reads the decoder's coarse map (``head_reads_cells``) still gets it, as the
+    no_field control (``beta_field = 0``) computes it: the map is the head's input, not the field.
+    """
+    from read_vla.model import planning_losses
+
+    model.zero_grad(set_to_none=True)
+    hidden = backbone_states(model, batch)
     queries = model._placeholder_states(hidden, batch["input_ids"], model.traj_token_ids, "trajectory")
+    cells = None
+    if model.config.head_reads_cells:
+        cells = model.field_decoder(*decoder_inputs(model, hidden, batch), parts="coarse_map")
     proposals, scores = model.trajectory_head(
-        queries, batch["velocity"], batch["acceleration"], batch["command_index"]
+        queries, batch["velocity"], batch["acceleration"], batch["command_index"], cells
     )
     trajectory_loss, score_loss, _ = planning_losses(
         proposals, scores, batch["trajectory"].float(), model.trajectory_head.error_scale()
@@ -115,13 +134,13 @@ def step_without_field(model, batch) -> None:
     (trajectory_loss + model.config.lambda_score * score_loss).backward()
 
 
-def step_field_only(model, batch, risk_states: torch.Tensor) -> None:
-    """The field decoder and the five constraints alone, on fixed risk hidden states."""
+def step_field_only(model, batch, risk_states: torch.Tensor, image_maps=None) -> None:
+    """The field decoder and the five constraints alone, on fixed risk hidden states (and image maps)."""
     from read_vla.field import FieldTargets, field_loss
 
     model.zero_grad(set_to_none=True)
     states = risk_states.detach().requires_grad_(True)
-    field = model.field_decoder(states)
+    field = model.field_decoder(states, image_maps)
     targets = FieldTargets(
         trajectory=batch["trajectory"].float(),
         velocity=batch["velocity"].float(),
@@ -154,7 +173,8 @@ def field_costs(model, batch, repeats: int, compiled: bool = False) -> dict[str,
     ``... (block)`` rows repeat them with the block-product sampler.
     """
     with torch.no_grad():
-        risk_states = model(**{k: v for k, v in batch.items() if k != "trajectory"}).risk_hidden_states
+        inputs = decoder_inputs(model, backbone_states(model, batch), batch)
+    risk_states, image_maps = inputs[0], (inputs[1] if len(inputs) > 1 else None)
     beta = model.config.beta_field
 
     def with_beta_zero():
@@ -168,11 +188,11 @@ def field_costs(model, batch, repeats: int, compiled: bool = False) -> dict[str,
         "field on": sampler(compiled, lambda: step_full(model, batch)),
         "beta = 0": sampler(compiled, with_beta_zero),
         "no field": lambda: step_without_field(model, batch),
-        "field part": sampler(compiled, lambda: step_field_only(model, batch, risk_states)),
+        "field part": sampler(compiled, lambda: step_field_only(model, batch, risk_states, image_maps)),
     }
     if compiled:
         variants["field on (block)"] = lambda: step_full(model, batch)
-        variants["field part (block)"] = lambda: step_field_only(model, batch, risk_states)
+        variants["field part (block)"] = lambda: step_field_only(model, batch, risk_states, image_maps)
     times: dict[str, list[float]] = {name: [] for name in variants}
     for round_index in range(repeats + 1):  # round 0 warms up
         for name, function in variants.items():

@@ -472,6 +472,66 @@ def _reject_entry(error: dict, text: str) -> dict:
     return {**error, "record": record}
 
 
+def _record_split_keys(records: Path) -> tuple[int, list]:
+    """A first pass over the JSON alone (the split of a log needs every log's name): the
+    number of lines and each parsable record's split key."""
+    keys, total = [], 0
+    for line, text in _read_lines(records):
+        total += 1
+        try:
+            key = _split_key(json.loads(text), f"{records.stem}-{line}") if text.strip() else None
+        except json.JSONDecodeError:
+            key = None  # rejected in the main pass
+        if key is not None:
+            keys.append(key)
+    return total, keys
+
+
+@dataclass
+class _RecordTally:
+    rejects: list = field(default_factory=list)
+    num_reversing: int = 0
+    num_offroad: int = 0
+
+
+def _write_records(results, bar, writers, accumulator, split_of, records: Path, skip_invalid: bool):
+    """Write each validated record to its split; stop at (or, ``skip_invalid``, set aside) a bad one."""
+    tally = _RecordTally()
+    first_line: dict[str, int] = {}
+    for item in results:
+        bar.update()
+        if item.get("blank"):
+            continue
+        error = item.get("error")
+        if error is None:
+            row = item["row"]
+            if row["token"] in first_line:
+                error = RecordError(
+                    f"duplicate token {row['token']!r} (first on line {first_line[row['token']]}); "
+                    "tokens must be unique",
+                    "token",
+                    item["line"],
+                ).to_dict()
+        if error is not None:
+            if not skip_invalid:
+                raise RecordError(
+                    f"{error['reason']} (pass --skip-invalid to skip bad records)",
+                    error["field"],
+                    error["line"],
+                    file=records,
+                )
+            tally.rejects.append(_reject_entry(error, item["text"]))
+            continue
+        first_line[row["token"]] = item["line"]
+        split = item["split"] or split_of.get(_row_key(row), "train")
+        writers.write(split, row)
+        tally.num_reversing += bool(item["reverses"])
+        tally.num_offroad += bool(item["expert_offroad"])
+        if split == "train":
+            accumulator.add(row)
+    return tally
+
+
 def build_from_records(
     records,
     image_root,
@@ -532,16 +592,7 @@ def build_from_records(
         raise ValueError(f"split_method must be one of {', '.join(SPLIT_METHODS)}, got {split_method!r}")
     limits = limits or RecordLimits()
     stem = records.stem
-    keys = []  # a first pass over the JSON alone: the split of a log needs every log's name
-    total = 0
-    for line, text in _read_lines(records):
-        total += 1
-        try:
-            key = _split_key(json.loads(text), f"{stem}-{line}") if text.strip() else None
-        except json.JSONDecodeError:
-            key = None  # rejected in the main pass
-        if key is not None:
-            keys.append(key)
+    total, keys = _record_split_keys(records)
     split_of = assign_splits(keys, val_fraction, test_fraction, split_method)
     tasks = ((line, text, str(image_root), f"{stem}-{line}", limits) for line, text in _read_lines(records))
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -550,42 +601,10 @@ def build_from_records(
         result = work / "result"
         writers = _SplitWriters(work)
         accumulator = StatisticsAccumulator()
-        first_line: dict[str, int] = {}
-        rejects: list[dict] = []
-        num_reversing = num_offroad = 0
         results = _imap(_record_task, tasks, num_proc, chunksize=16)
         with _progress(total, f"records {records.name}", progress) as bar, closing(results):
-            for item in results:
-                bar.update()
-                if item.get("blank"):
-                    continue
-                error = item.get("error")
-                if error is None:
-                    row = item["row"]
-                    if row["token"] in first_line:
-                        error = RecordError(
-                            f"duplicate token {row['token']!r} (first on line {first_line[row['token']]}); "
-                            "tokens must be unique",
-                            "token",
-                            item["line"],
-                        ).to_dict()
-                if error is not None:
-                    if not skip_invalid:
-                        raise RecordError(
-                            f"{error['reason']} (pass --skip-invalid to skip bad records)",
-                            error["field"],
-                            error["line"],
-                            file=records,
-                        )
-                    rejects.append(_reject_entry(error, item["text"]))
-                    continue
-                first_line[row["token"]] = item["line"]
-                split = item["split"] or split_of.get(_row_key(row), "train")
-                writers.write(split, row)
-                num_reversing += bool(item["reverses"])
-                num_offroad += bool(item["expert_offroad"])
-                if split == "train":
-                    accumulator.add(row)
+            tally = _write_records(results, bar, writers, accumulator, split_of, records, skip_invalid)
+        rejects, num_reversing, num_offroad = tally.rejects, tally.num_reversing, tally.num_offroad
         if not accumulator:
             raise ValueError(
                 f"{records}: no valid training record "

@@ -222,6 +222,54 @@ def _prepare_work(work: Path, settings: dict, overwrite: bool) -> None:
     _write_json(file, settings)
 
 
+def _check_build_settings(output_split, val_fraction, test_fraction, num_proc, format) -> None:
+    """Refuse split fractions, worker counts and formats build_navsim cannot honour, one line each."""
+    for name, value in (("val_fraction", val_fraction), ("test_fraction", test_fraction)):
+        if not 0.0 <= value < 1.0:
+            raise ValueError(f"{name} must lie in [0, 1), got {value}")
+        if value and output_split != "train":
+            raise ValueError(f"{name} splits training logs; it needs output_split='train'")
+    if val_fraction + test_fraction >= 1.0:
+        raise ValueError(
+            f"val_fraction + test_fraction must leave logs to train on, got {val_fraction} + {test_fraction}"
+        )
+    if not isinstance(num_proc, int) or num_proc < 1:
+        raise ValueError(f"num_proc must be a positive integer, got {num_proc!r}")
+    if format not in FORMATS:
+        raise ValueError(f"format must be one of {', '.join(FORMATS)}, got {format!r}")
+
+
+def _navsim_inputs(data_root: Path, split: str, maps_root: Path, scene_filter, skip_invalid: bool):
+    """The split's log folder, sensor folder, log files and the filter's missing logs (refused
+    unless ``skip_invalid``), each missing folder with one line naming the setting to fix."""
+    logs_dir = data_root / "navsim_logs" / split
+    sensor_root = data_root / "sensor_blobs" / split
+    if not logs_dir.is_dir():
+        raise FileNotFoundError(
+            f"{logs_dir} does not exist; --data-root (OPENSCENE_DATA_ROOT) must hold navsim_logs/{split}/"
+        )
+    if not sensor_root.is_dir():
+        raise FileNotFoundError(f"{sensor_root} does not exist; download the sensor blobs of split {split!r}")
+    if not maps_root.is_dir():
+        raise FileNotFoundError(f"maps root {maps_root} does not exist; set --maps-root (NUPLAN_MAPS_ROOT)")
+    files, missing_logs = _log_files(logs_dir, scene_filter)
+    missing_rejects = [
+        NavsimDataError(
+            logs_dir / f"{name}.pkl",
+            "log pickle named by the scene filter's log_names does not exist; "
+            "download it or drop it from the filter",
+        ).to_dict()
+        for name in missing_logs
+    ]
+    if missing_rejects and not skip_invalid:
+        first = missing_rejects[0]
+        more = f" (and {len(missing_rejects) - 1} more)" if len(missing_rejects) > 1 else ""
+        raise NavsimDataError(
+            first["file"], first["reason"] + more + "; pass --skip-invalid to build without them"
+        )
+    return logs_dir, sensor_root, files, missing_logs, missing_rejects
+
+
 def build_navsim(
     data_root,
     split: str,
@@ -276,44 +324,10 @@ def build_navsim(
     output_split = output_split or default_output_split(split)
     if output_split not in SPLITS:
         raise ValueError(f"output_split must be one of {', '.join(SPLITS)}, got {output_split!r}")
-    for name, value in (("val_fraction", val_fraction), ("test_fraction", test_fraction)):
-        if not 0.0 <= value < 1.0:
-            raise ValueError(f"{name} must lie in [0, 1), got {value}")
-        if value and output_split != "train":
-            raise ValueError(f"{name} splits training logs; it needs output_split='train'")
-    if val_fraction + test_fraction >= 1.0:
-        raise ValueError(
-            f"val_fraction + test_fraction must leave logs to train on, got {val_fraction} + {test_fraction}"
-        )
-    if not isinstance(num_proc, int) or num_proc < 1:
-        raise ValueError(f"num_proc must be a positive integer, got {num_proc!r}")
-    if format not in FORMATS:
-        raise ValueError(f"format must be one of {', '.join(FORMATS)}, got {format!r}")
-    logs_dir = data_root / "navsim_logs" / split
-    sensor_root = data_root / "sensor_blobs" / split
-    if not logs_dir.is_dir():
-        raise FileNotFoundError(
-            f"{logs_dir} does not exist; --data-root (OPENSCENE_DATA_ROOT) must hold navsim_logs/{split}/"
-        )
-    if not sensor_root.is_dir():
-        raise FileNotFoundError(f"{sensor_root} does not exist; download the sensor blobs of split {split!r}")
-    if not maps_root.is_dir():
-        raise FileNotFoundError(f"maps root {maps_root} does not exist; set --maps-root (NUPLAN_MAPS_ROOT)")
-    files, missing_logs = _log_files(logs_dir, scene_filter)
-    missing_rejects = [
-        NavsimDataError(
-            logs_dir / f"{name}.pkl",
-            "log pickle named by the scene filter's log_names does not exist; "
-            "download it or drop it from the filter",
-        ).to_dict()
-        for name in missing_logs
-    ]
-    if missing_rejects and not skip_invalid:
-        first = missing_rejects[0]
-        more = f" (and {len(missing_rejects) - 1} more)" if len(missing_rejects) > 1 else ""
-        raise NavsimDataError(
-            first["file"], first["reason"] + more + "; pass --skip-invalid to build without them"
-        )
+    _check_build_settings(output_split, val_fraction, test_fraction, num_proc, format)
+    logs_dir, sensor_root, files, missing_logs, missing_rejects = _navsim_inputs(
+        data_root, split, maps_root, scene_filter, skip_invalid
+    )
     if shard is not None:
         index, count = shard
         files = files[index::count]

@@ -146,49 +146,56 @@ class ReadVLAConfig(PretrainedConfig):
     # ------------------------------------------------------------------ validation
     def check(self) -> None:
         """Validate every field; raises ``ConfigError`` naming the field and the allowed values."""
+        self._check_scalars()
+        self._check_grids()
+        self._check_ids()
 
-        def fail(name: str, message: str):
-            raise ConfigError(f"ReadVLAConfig.{name} {message}")
+    def _fail(self, name: str, message: str):
+        raise ConfigError(f"ReadVLAConfig.{name} {message}")
 
-        def positive_int(name: str):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                fail(name, f"must be a positive integer, got {value!r}")
+    def _positive_int(self, name: str) -> None:
+        value = getattr(self, name)
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            self._fail(name, f"must be a positive integer, got {value!r}")
 
-        def number(name: str, low: float = -math.inf, high: float = math.inf, low_open: bool = False):
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
-                fail(name, f"must be a finite number, got {value!r}")
-            if value < low or value > high or (low_open and value == low):
-                if math.isinf(high):
-                    fail(name, f"must be {'>' if low_open else '>='} {low}, got {value}")
-                fail(name, f"must lie in {'(' if low_open else '['}{low}, {high}], got {value}")
+    def _number(
+        self, name: str, low: float = -math.inf, high: float = math.inf, low_open: bool = False
+    ) -> None:
+        value = getattr(self, name)
+        if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+            self._fail(name, f"must be a finite number, got {value!r}")
+        if value < low or value > high or (low_open and value == low):
+            if math.isinf(high):
+                self._fail(name, f"must be {'>' if low_open else '>='} {low}, got {value}")
+            self._fail(name, f"must lie in {'(' if low_open else '['}{low}, {high}], got {value}")
 
-        def choice(name: str, allowed: tuple[str, ...]):
-            value = getattr(self, name)
-            if value not in allowed:
-                fail(name, f"must be one of {', '.join(allowed)}; got {value!r}")
+    def _choice(self, name: str, allowed: tuple[str, ...]) -> None:
+        value = getattr(self, name)
+        if value not in allowed:
+            self._fail(name, f"must be one of {', '.join(allowed)}; got {value!r}")
 
+    def _check_scalars(self) -> None:
+        """Flags, choices, counts, rates and weights, each against its own range."""
         for name in BOOLEAN_FIELDS:
             if not isinstance(getattr(self, name), bool):
-                fail(name, f"must be true or false, got {getattr(self, name)!r}")
+                self._fail(name, f"must be true or false, got {getattr(self, name)!r}")
         if not isinstance(self.base_model_name_or_path, str) or not self.base_model_name_or_path:
-            fail("base_model_name_or_path", "must be a hub id or a local directory")
-        choice("backbone_dtype", BACKBONE_DTYPES)
-        choice("backbone_attn_implementation", ATTN_IMPLEMENTATIONS)
-        choice("llm_training", LLM_TRAINING_MODES)
+            self._fail("base_model_name_or_path", "must be a hub id or a local directory")
+        self._choice("backbone_dtype", BACKBONE_DTYPES)
+        self._choice("backbone_attn_implementation", ATTN_IMPLEMENTATIONS)
+        self._choice("llm_training", LLM_TRAINING_MODES)
         for name in ("num_risk_tokens", "num_queries", "num_poses", "head_hidden_size", "head_num_layers"):
-            positive_int(name)
-        positive_int("lora_rank")
-        number("sigma_min", 0.0, low_open=True)
-        number("sigma_max", self.sigma_min)
-        number("decoder_initial_weight", 0.0, 1.0, low_open=True)
+            self._positive_int(name)
+        self._positive_int("lora_rank")
+        self._number("sigma_min", 0.0, low_open=True)
+        self._number("sigma_max", self.sigma_min)
+        self._number("decoder_initial_weight", 0.0, 1.0, low_open=True)
         if self.decoder_initial_weight >= 1.0:
-            fail("decoder_initial_weight", f"must lie in (0, 1), got {self.decoder_initial_weight}")
-        number("lora_alpha", 0.0, low_open=True)
-        number("lora_dropout", 0.0, 1.0)
+            self._fail("decoder_initial_weight", f"must lie in (0, 1), got {self.decoder_initial_weight}")
+        self._number("lora_alpha", 0.0, low_open=True)
+        self._number("lora_dropout", 0.0, 1.0)
         if self.lora_dropout >= 1.0:
-            fail("lora_dropout", f"must lie in [0, 1), got {self.lora_dropout}")
+            self._fail("lora_dropout", f"must lie in [0, 1), got {self.lora_dropout}")
         for name in (
             "lambda_score",
             "beta_field",
@@ -200,26 +207,28 @@ class ReadVLAConfig(PretrainedConfig):
             "field_weight_dense",
             "field_risk_target",
         ):
-            number(name, 0.0)
-        number("field_turn_scale", 0.0, low_open=True)
+            self._number(name, 0.0)
+        self._number("field_turn_scale", 0.0, low_open=True)
         if (
             isinstance(self.field_border_cells, bool)
             or not isinstance(self.field_border_cells, int)
             or self.field_border_cells < 0
         ):
-            fail("field_border_cells", f"must be an integer >= 0, got {self.field_border_cells!r}")
+            self._fail("field_border_cells", f"must be an integer >= 0, got {self.field_border_cells!r}")
         if not isinstance(self.init_seed, int) or self.init_seed < 0:
-            fail("init_seed", f"must be a non-negative integer, got {self.init_seed!r}")
+            self._fail("init_seed", f"must be a non-negative integer, got {self.init_seed!r}")
 
+    def _check_grids(self) -> None:
+        """The coarse risk grid, the field grid and the decoder that joins them agree."""
         # Placeholders: the risk tokens tile the coarse grid row by row.
         grid_shape = tuple(self.risk_grid)
         if len(grid_shape) != 2 or any(not isinstance(n, int) or n < 1 for n in grid_shape):
-            fail(
+            self._fail(
                 "risk_grid",
                 f"must be two positive integers (rows along x, columns along y), got {grid_shape}",
             )
         if grid_shape[0] * grid_shape[1] != self.num_risk_tokens:
-            fail(
+            self._fail(
                 "num_risk_tokens",
                 f"must equal risk_grid rows * columns = {grid_shape[0]} * {grid_shape[1]} = "
                 f"{grid_shape[0] * grid_shape[1]}, got {self.num_risk_tokens}",
@@ -229,23 +238,25 @@ class ReadVLAConfig(PretrainedConfig):
         try:
             grid = self.grid
         except (TypeError, ValueError) as error:
-            fail("field_grid", f"is not a valid FieldGrid ({error})")
+            self._fail("field_grid", f"is not a valid FieldGrid ({error})")
         if grid.num_slices != self.num_poses:
-            fail("field_grid", f"must have num_slices == num_poses = {self.num_poses}, got {grid.num_slices}")
+            self._fail(
+                "field_grid", f"must have num_slices == num_poses = {self.num_poses}, got {grid.num_slices}"
+            )
         # Configs saved before the pose times became the grid's carry a pose_dt equal to its slice_dt.
         legacy_dt = getattr(self, "pose_dt", None)
         if legacy_dt is not None and legacy_dt != grid.slice_dt:
-            fail(
+            self._fail(
                 "pose_dt",
                 f"is no longer a field: pose k is at field_grid's slice_dt * (k + 1) = {grid.slice_dt} * (k + 1) "
                 f"s; set field_grid={{'slice_dt': {legacy_dt}}} instead of pose_dt={legacy_dt}",
             )
         channels = tuple(self.decoder_channels)
         if not channels or any(not isinstance(c, int) or c < 1 for c in channels):
-            fail("decoder_channels", f"must be a non-empty list of positive integers, got {channels}")
+            self._fail("decoder_channels", f"must be a non-empty list of positive integers, got {channels}")
         factor = 2 ** (len(channels) - 1)
         if (grid_shape[0] * factor, grid_shape[1] * factor) != (grid.height, grid.width):
-            fail(
+            self._fail(
                 "decoder_channels",
                 f"has {len(channels)} entries, so the decoder upsamples the {grid_shape[0]} x {grid_shape[1]} "
                 f"risk grid by {factor} to {grid_shape[0] * factor} x {grid_shape[1] * factor}, but the field "
@@ -253,31 +264,35 @@ class ReadVLAConfig(PretrainedConfig):
                 "(risk_grid * 2^(len - 1) must equal the field grid)",
             )
 
+    def _check_ids(self) -> None:
+        """LoRA targets, placeholder token ids and the backbone's own settings."""
         targets = tuple(self.lora_target_modules)
         if not targets or any(not isinstance(t, str) or not t.isidentifier() for t in targets):
-            fail("lora_target_modules", f"must be a non-empty list of module names, got {targets}")
+            self._fail("lora_target_modules", f"must be a non-empty list of module names, got {targets}")
 
         for name, count in (("risk_token_ids", self.num_risk_tokens), ("traj_token_ids", self.num_queries)):
             ids = getattr(self, name)
             if ids is None:
                 continue
             if len(ids) != count or any(not isinstance(i, int) or i < 0 for i in ids):
-                fail(name, f"must list {count} non-negative token ids, got {ids}")
+                self._fail(name, f"must list {count} non-negative token ids, got {ids}")
         if self.risk_token_ids is not None and self.traj_token_ids is not None:
             if (
                 len(set(self.risk_token_ids) | set(self.traj_token_ids))
                 != self.num_risk_tokens + self.num_queries
             ):
-                fail("traj_token_ids", "must not share ids with risk_token_ids, and ids must be distinct")
+                self._fail(
+                    "traj_token_ids", "must not share ids with risk_token_ids, and ids must be distinct"
+                )
         for name in ("backbone_hidden_size", "backbone_vocab_size"):
             if getattr(self, name) is not None:
-                positive_int(name)
+                self._positive_int(name)
         if self.backbone_config is not None:
             if (
                 not isinstance(self.backbone_config, dict)
                 or self.backbone_config.get("model_type") != "qwen3_vl"
             ):
-                fail(
+                self._fail(
                     "backbone_config", "must be a Qwen3-VL config as a dict (model_type 'qwen3_vl'), or None"
                 )
 

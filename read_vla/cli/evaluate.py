@@ -266,14 +266,8 @@ def _commit_folder(work: Path, out: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
-def run(args) -> None:
-    import numpy as np
-
-    from read_vla.eval import scenes_from_dataset
-    from read_vla.eval.report import PlannerRun, score_planners
-    from read_vla.eval.trajectory_files import write_trajectory_file
-    from read_vla.files import temporary_dir
-
+def _check_evaluate_args(args):
+    """``(out, baseline names, model folder or None, RefineConfig or None)``, each flag checked."""
     out = Path(args.out)
     check_output_folder(out, "--out", args.overwrite)
     check_positive(args.num_proc, "--num-proc")
@@ -290,6 +284,37 @@ def run(args) -> None:
     if model is None and not names:
         raise CLIError("nothing to score: give --model or at least one planner in --baselines")
     refine = refine_config(args.rho, args.rho_quantile) if (args.refine or args.num_worst) else None
+    return out, names, model, refine
+
+
+def _print_summary(report, args, num_scenes: int, refine, out: Path) -> None:
+    import numpy as np
+
+    print(
+        f"{report.score.upper()} ({args.version}) on {num_scenes} scenes of split {args.split!r} of {args.data}"
+    )
+    print(report.table())
+    results = report.results()
+    for base, pair in results.get("refinement", {}).items():
+        score = report.score
+        print(
+            f"refined {base}: {score.upper()} {pair[f'{score}_before']:.3f} -> {pair[f'{score}_after']:.3f} "
+            f"({pair['refined_scenes']} of {num_scenes} trajectories with {threshold_text(refine)})"
+        )
+    if "expert" in report.per_scene:
+        expert = float(np.nanmean(report.per_scene["expert"][report.score]))
+        print(f"expert {report.score.upper()} {expert:.3f} (sanity row: the logged drive)")
+    print(f"wrote {out}/eval_results.json, scores.csv and plots/")
+
+
+def run(args) -> None:
+
+    from read_vla.eval import scenes_from_dataset
+    from read_vla.eval.report import PlannerRun, score_planners
+    from read_vla.eval.trajectory_files import write_trajectory_file
+    from read_vla.files import temporary_dir
+
+    out, names, model, refine = _check_evaluate_args(args)
     progress = not args.quiet
 
     dataset, args.split = load_split(args.data, args.split)
@@ -372,18 +397,4 @@ def run(args) -> None:
     finally:
         if work.exists():
             shutil.rmtree(work, ignore_errors=True)
-    print(
-        f"{report.score.upper()} ({args.version}) on {len(scenes)} scenes of split {args.split!r} of {args.data}"
-    )
-    print(report.table())
-    results = report.results()
-    for base, pair in results.get("refinement", {}).items():
-        score = report.score
-        print(
-            f"refined {base}: {score.upper()} {pair[f'{score}_before']:.3f} -> {pair[f'{score}_after']:.3f} "
-            f"({pair['refined_scenes']} of {len(scenes)} trajectories with {threshold_text(refine)})"
-        )
-    if "expert" in report.per_scene:
-        expert = float(np.nanmean(report.per_scene["expert"][report.score]))
-        print(f"expert {report.score.upper()} {expert:.3f} (sanity row: the logged drive)")
-    print(f"wrote {out}/eval_results.json, scores.csv and plots/")
+    _print_summary(report, args, len(scenes), refine, out)

@@ -106,6 +106,32 @@ def _arm_range(road_map: RoadMap, road: Road, margin: float) -> tuple[float, flo
 
 
 # ---------------------------------------------------------------------------- sampling
+def _signal(rng, config, road_map, v0: float, ego_front: float, stops: list, crosswalks: list):
+    """The junction's light for the ego's lane (None: no junction) and its crosswalks.
+
+    A red light the ego can still stop for adds a stop line to ``stops``; the junction's
+    zebra crossings are appended to ``crosswalks``.
+    """
+    junction = road_map.junction
+    if junction is None:
+        return None
+    red_light = bool(rng.random() < config.red_light_prob)
+    if red_light and v0 > stop_speed(road_map.stop_s - 0.5 - ego_front, COMFORT_STOP):
+        red_light = False  # too close to stop: the light turned red behind it
+    if red_light:
+        stops.append(road_map.stop_s - 0.5)
+    if junction.crosswalks:
+        for name, arm in junction.arms.items():
+            at = arm.reference.length - 2.0 if name == "W" else 2.0
+            xy, heading = arm.reference.at(np.array([at]))
+            normal = np.array([-math.sin(heading[0]), math.cos(heading[0])])
+            center = xy[0] + 0.5 * (arm.left_edge + arm.right_edge) * normal
+            crosswalks.append(
+                Crosswalk(center, float(heading[0]) + math.pi / 2, arm.left_edge - arm.right_edge)
+            )
+    return red_light
+
+
 def sample_world(rng: np.random.Generator, config: SyntheticConfig) -> World:
     """Sample the layout, the traffic and the expert's drive for one scene."""
     road_map = sample_road_map(rng, config)
@@ -138,22 +164,7 @@ def sample_world(rng: np.random.Generator, config: SyntheticConfig) -> World:
     junction = road_map.junction
 
     # ------------------------------------------------------------ the signal
-    red_light = None
-    if junction is not None:
-        red_light = bool(rng.random() < config.red_light_prob)
-        if red_light and v0 > stop_speed(road_map.stop_s - 0.5 - ego_front, COMFORT_STOP):
-            red_light = False  # too close to stop: the light turned red behind it
-        if red_light:
-            stops.append(road_map.stop_s - 0.5)
-        if junction.crosswalks:
-            for name, arm in junction.arms.items():
-                at = arm.reference.length - 2.0 if name == "W" else 2.0
-                xy, heading = arm.reference.at(np.array([at]))
-                normal = np.array([-math.sin(heading[0]), math.cos(heading[0])])
-                center = xy[0] + 0.5 * (arm.left_edge + arm.right_edge) * normal
-                crosswalks.append(
-                    Crosswalk(center, float(heading[0]) + math.pi / 2, arm.left_edge - arm.right_edge)
-                )
+    red_light = _signal(rng, config, road_map, v0, ego_front, stops, crosswalks)
 
     # ------------------------------------------------------------ the situation
     situation = rng.random()

@@ -532,6 +532,40 @@ def _write_records(results, bar, writers, accumulator, split_of, records: Path, 
     return tally
 
 
+def _check_record_build(
+    records: Path,
+    image_root: Path,
+    out: Path,
+    overwrite,
+    num_proc,
+    format,
+    split_method,
+    val_fraction,
+    test_fraction,
+) -> None:
+    """Refuse a records build that cannot start, before any record is read."""
+    _check_common(num_proc, format)
+    split_sizes(1_000_000, val_fraction, test_fraction)  # validates the fractions
+    if not records.is_file():
+        raise FileNotFoundError(f"records file {records} does not exist")
+    if not image_root.is_dir():
+        raise FileNotFoundError(f"image root {image_root} is not a directory")
+    _check_out(out, overwrite)
+    if split_method not in SPLIT_METHODS:
+        raise ValueError(f"split_method must be one of {', '.join(SPLIT_METHODS)}, got {split_method!r}")
+
+
+def _offroad_warning(num_offroad: int, kept: int) -> list[str]:
+    """A warning when at least ``OFFROAD_WARNING_SHARE`` of the kept experts leave their drivable area."""
+    if not num_offroad or num_offroad < OFFROAD_WARNING_SHARE * kept:
+        return []
+    return [
+        f"{num_offroad} of {kept} experts ({num_offroad / kept:.0%}) leave their drivable_area: are the "
+        "polygons in the ego frame of the current pose, in metres, like the poses? The drivable-area "
+        "score and the non-drivable constraint read them as given"
+    ]
+
+
 def build_from_records(
     records,
     image_root,
@@ -581,15 +615,9 @@ def build_from_records(
         ValueError: when no valid training record is left.
     """
     records, image_root, out = Path(records), Path(image_root), Path(out)
-    _check_common(num_proc, format)
-    split_sizes(1_000_000, val_fraction, test_fraction)  # validates the fractions
-    if not records.is_file():
-        raise FileNotFoundError(f"records file {records} does not exist")
-    if not image_root.is_dir():
-        raise FileNotFoundError(f"image root {image_root} is not a directory")
-    _check_out(out, overwrite)
-    if split_method not in SPLIT_METHODS:
-        raise ValueError(f"split_method must be one of {', '.join(SPLIT_METHODS)}, got {split_method!r}")
+    _check_record_build(
+        records, image_root, out, overwrite, num_proc, format, split_method, val_fraction, test_fraction
+    )
     limits = limits or RecordLimits()
     stem = records.stem
     total, keys = _record_split_keys(records)
@@ -617,13 +645,7 @@ def build_from_records(
         notes = _split_warnings(
             sizes, {"validation": val_fraction, "test": test_fraction}, len(split_of), len(rejects)
         )
-        kept = sum(sizes.values())
-        if num_offroad and num_offroad >= OFFROAD_WARNING_SHARE * kept:
-            notes.append(
-                f"{num_offroad} of {kept} experts ({num_offroad / kept:.0%}) leave their drivable_area: are the "
-                "polygons in the ego frame of the current pose, in metres, like the poses? The drivable-area "
-                "score and the non-drivable constraint read them as given"
-            )
+        notes += _offroad_warning(num_offroad, sum(sizes.values()))
         _write_metadata(
             result,
             statistics,

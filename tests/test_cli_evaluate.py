@@ -11,6 +11,7 @@ import pytest
 from read_vla.cli import main
 from read_vla.eval.trajectory_files import read_trajectory_file
 from read_vla.files import current_umask
+from tests.pictures import assert_picture
 
 
 def _evaluate(data, out, *extra):
@@ -60,8 +61,8 @@ def test_baselines_with_rule_based_refinement(scene_data, tmp_path, capsys):
     mask = current_umask()  # outputs get the modes the umask asks for, not private temp-file modes
     assert (out / "scores.csv").stat().st_mode & 0o777 == 0o666 & ~mask
     assert (plots / "subscores.png").stat().st_mode & 0o777 == 0o666 & ~mask
-    assert (plots / "subscores.png").stat().st_size > 0
-    assert (plots / "terminal_risk_survival.png").stat().st_size > 0
+    assert_picture(plots / "subscores.png")
+    assert_picture(plots / "terminal_risk_survival.png")
     assert len(list((plots / "worst").glob("01_*.png"))) == 1
     # Every planner's poses are written in the format read-vla refine reads: refining the
     # written constant-velocity plans again gives the evaluation's refined ones.

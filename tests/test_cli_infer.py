@@ -10,6 +10,7 @@ from read_vla.cli import main
 from read_vla.model import ReadVLAForPlanning
 from read_vla.testing import make_tiny_base
 from tests.model.conftest import random_image, tiny_config
+from tests.pictures import assert_picture
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +46,8 @@ def test_infer_json_and_plot(files, capsys, tmp_path):
     plan = json.loads(captured.out)
     assert plan["command"] == "go straight" and plan["instruction"] == "Stop at the light."
     assert len(plan["trajectory"]) == 8 and len(plan["proposals"]) == 6 and isinstance(plan["refined"], bool)
-    assert plot.stat().st_size > 0 and f"wrote {plot}" in captured.err
+    assert_picture(plot)
+    assert f"wrote {plot}" in captured.err
     # The plot is never overwritten unless asked.
     assert _infer(files, *args, "--plot", str(plot)) == 2
     assert "exists; pass --overwrite" in capsys.readouterr().err
@@ -58,7 +60,7 @@ def test_infer_plans_several_commands_over_one_picture(files, capsys, tmp_path):
     assert _infer(files, *args, "--json", "--plot", str(plot)) == 0
     plans = json.loads(capsys.readouterr().out)["plans"]
     assert [p["command"] for p in plans] == ["turn left", "go straight", "turn right"]
-    assert plot.stat().st_size > 0
+    assert_picture(plot)
     assert _infer(files, *args) == 0
     tables = capsys.readouterr().out.strip().split("\n\n")
     assert [t.split(" at ")[0] for t in tables] == ["turn left", "go straight", "turn right"]

@@ -16,6 +16,7 @@ from read_vla.refine import RefineConfig
 from read_vla.testing import make_tiny_base
 from read_vla.viz.plan import plot_plan
 from tests.model.conftest import random_image, small_config
+from tests.pictures import assert_picture
 
 
 @pytest.fixture(scope="module")
@@ -221,7 +222,7 @@ def test_plot_plan_draws_the_field_slices_with_every_trajectory(planner, tmp_pat
     whole = plot_plan(plan, view="grid")
     assert sorted(whole.axes[0].get_ylim()) == [plan.field.grid.x_min, plan.field.grid.x_max]
     out = plot_plan(plan, tmp_path / "plan.png")
-    assert out.stat().st_size > 0
+    assert_picture(out)
     with pytest.raises(FileExistsError, match="pass overwrite=True"):
         plot_plan(plan, tmp_path / "plan.png")
     # Every slice panel says what its axes are: x along the bottom row, y down the first column.

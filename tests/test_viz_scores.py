@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from read_vla.viz.scores import plot_risk_survival, plot_subscores, survival
+from tests.pictures import assert_picture
 
 
 def test_survival_counts_values_strictly_above():
@@ -25,7 +26,7 @@ def test_plots_write_and_refuse_to_overwrite(tmp_path):
         "model+refine": {"pdms": 0.82, "ego_progress": np.nan},
     }
     path = plot_subscores(means, ["ego_progress", "pdms"], {"pdms": "PDMS"}, out=tmp_path / "bars.png")
-    assert path.stat().st_size > 0
+    assert_picture(path, min_height=150)  # one row of panels, two planners
     with pytest.raises(FileExistsError):
         plot_subscores(means, ["pdms"], out=path)
     risks = {"model": np.array([0.0, 0.01, 0.4]), "expert": np.array([0.0, 0.0, 0.02])}

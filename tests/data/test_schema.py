@@ -169,10 +169,17 @@ def test_validation_names_the_field(edit, message):
     assert message in str(error.value)
 
 
-def test_empty_geometry_is_valid():
+def test_empty_geometry_is_valid_and_round_trips_empty(tmp_path):
     row = _row(0)
     row.update(route=np.zeros((0, 2)), drivable_area=[], lanes=[], has_history=False)
     validate_row(row)
+    dataset = datasets.Dataset.from_list([encode_row(row)], features=scene_features())
+    dataset.save_to_disk(str(tmp_path / "ds"))
+    back = decode_row(datasets.load_from_disk(str(tmp_path / "ds")).with_format("numpy")[0])
+    assert back["route"].shape == (0, 2) and back["drivable_area"] == [] and back["lanes"] == []
+    assert not back["has_history"]
+    assert len(back["agents"]["type"]) == 0
+    np.testing.assert_array_equal(back["trajectory"], row["trajectory"])
 
 
 def test_check_compatible_reports_what_differs():

@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.pictures import assert_picture
+
 REPO = Path(__file__).resolve().parents[2]
 DEBUG = REPO / "recipes" / "configs" / "debug.yaml"
 TINY = REPO / "recipes" / "configs" / "tiny.yaml"
@@ -113,7 +115,7 @@ def test_quick_suite_trains_scores_and_reports_every_row(quick):
     text = (out / "ablation.md").read_text()
     assert "of the constant-velocity path" in text
     assert "| read |" in text and "| no_field | Table 1" in text and "Paired against read" in text
-    assert (out / "ablation.png").stat().st_size > 0
+    assert_picture(out / "ablation.png")
 
 
 @pytest.mark.slow

@@ -18,6 +18,7 @@ import pytest
 from PIL import Image
 
 from read_vla.training.config import load_config
+from tests.pictures import assert_picture
 from tests.recipes.test_train_vla import DEBUG, ONE_THREAD, REPO, launch
 
 SCRIPT = REPO / "data_prep" / "build_from_records.py"
@@ -78,7 +79,8 @@ def test_default_records_build_trains_and_plans(tmp_path):
         ["infer", "--model", str(out / "model"), "--image", str(tmp_path / "images" / "log0-0.png"),
          "--command", "left", "--command", "right", "--speed", "5", "--plot", str(plot)]
     )  # fmt: skip
-    assert code == 0 and plot.stat().st_size > 0
+    assert code == 0
+    assert_picture(plot)
     assert oct(plot.stat().st_mode & 0o777) != oct(0o600)  # the umask, not a temporary file's mode
 
 

@@ -33,14 +33,21 @@ def scene_data(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
-def tiny_planner(tmp_path_factory):
-    """A saved planner checkpoint on a tiny random Qwen3-VL (the CLI tests' model)."""
-    from read_vla.model import ReadVLAForPlanning
+def tiny_base(tmp_path_factory):
+    """Directory of a tiny random Qwen3-VL checkpoint, built once and shared by every test."""
     from read_vla.testing import make_tiny_base
+
+    return make_tiny_base(tmp_path_factory.mktemp("base") / "tiny-qwen3-vl")
+
+
+@pytest.fixture(scope="session")
+def tiny_planner(tmp_path_factory, tiny_base):
+    """A saved planner checkpoint on the shared tiny base (the CLI tests' model)."""
+    from read_vla.model import ReadVLAForPlanning
     from tests.model.conftest import tiny_config
 
     root = tmp_path_factory.mktemp("planner")
-    model = ReadVLAForPlanning.from_base(make_tiny_base(root / "base"), tiny_config())
+    model = ReadVLAForPlanning.from_base(tiny_base, tiny_config())
     model.save_pretrained(root / "planner")
     return root / "planner"
 

@@ -178,14 +178,13 @@ def test_field_select_scores_the_lowest_risk_eligible_proposal(scene_data, tiny_
 
 
 @pytest.fixture(scope="module")
-def fieldless_planner(tmp_path_factory):
+def fieldless_planner(tmp_path_factory, tiny_base):
     """A planner trained with beta_field = 0: it plans, but has no risk field."""
     from read_vla.model import ReadVLAForPlanning
-    from read_vla.testing import make_tiny_base
     from tests.model.conftest import tiny_config
 
     root = tmp_path_factory.mktemp("fieldless")
-    model = ReadVLAForPlanning.from_base(make_tiny_base(root / "base"), tiny_config(beta_field=0.0))
+    model = ReadVLAForPlanning.from_base(tiny_base, tiny_config(beta_field=0.0))
     model.save_pretrained(root / "planner")
     return root / "planner"
 

@@ -8,15 +8,14 @@ import pytest
 
 from read_vla.cli import main
 from read_vla.model import ReadVLAForPlanning
-from read_vla.testing import make_tiny_base
 from tests.model.conftest import random_image, tiny_config
 from tests.pictures import assert_picture
 
 
 @pytest.fixture(scope="module")
-def files(tmp_path_factory):
+def files(tmp_path_factory, tiny_base):
     root = tmp_path_factory.mktemp("infer")
-    model = ReadVLAForPlanning.from_base(make_tiny_base(root / "base"), tiny_config())
+    model = ReadVLAForPlanning.from_base(tiny_base, tiny_config())
     model.save_pretrained(root / "planner")
     random_image(0).save(root / "front.png")
     return root

@@ -13,17 +13,15 @@ from read_vla.field import GaussianRiskField
 from read_vla.model import ReadVLAForPlanning
 from read_vla.planner import Plan, Planner, settle_trajectory
 from read_vla.refine import RefineConfig
-from read_vla.testing import make_tiny_base
 from read_vla.viz.plan import plot_plan
 from tests.model.conftest import random_image, small_config
 from tests.pictures import assert_picture
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
+def checkpoint(tmp_path_factory, tiny_base):
     root = tmp_path_factory.mktemp("planner")
-    base = make_tiny_base(root / "base")
-    model = ReadVLAForPlanning.from_base(base, small_config())
+    model = ReadVLAForPlanning.from_base(tiny_base, small_config())
     model.save_pretrained(root / "planner")
     return root / "planner"
 

@@ -3,22 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 import torch
 from PIL import Image
 
 from read_vla.data.collator import ReadVLACollator
 from read_vla.model import ReadVLAConfig
-from read_vla.testing import make_tiny_base
 
 # A small field grid (20 x 16 m) keeps the field losses cheap in tests that step many times.
 SMALL_GRID = {"x_min": 0.0, "x_max": 20.0, "y_min": -8.0, "y_max": 8.0}
-
-
-@pytest.fixture(scope="session")
-def tiny_base(tmp_path_factory):
-    """Directory of a tiny random Qwen3-VL checkpoint (shared by every model test)."""
-    return make_tiny_base(tmp_path_factory.mktemp("base") / "tiny-qwen3-vl")
 
 
 def tiny_config(**overrides) -> ReadVLAConfig:

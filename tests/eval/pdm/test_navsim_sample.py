@@ -1,6 +1,6 @@
 """The logged human trajectory on the NAVSIM-format sample, against the official scorer's values.
 
-``/work/shared/navsim_sample/expected.json`` holds what navsim's own ``pdm_score`` (v2.2 line,
+``tests/data/navsim/sample/expected.json`` holds what navsim's own ``pdm_score`` (v2.2 line,
 non-reactive agents, run_pdm_score_one_stage's EC and final score) gave on frames 5, 11 and 18.
 The sample is built with our NAVSIM builder; binary sub-scores must agree exactly, EP and
 the score within 0.03 (they agree to 4e-7).
@@ -17,7 +17,7 @@ import pytest
 from read_vla.eval import score_dataset
 from read_vla.eval.pdm.score import PreparedScene, _decoded
 
-SAMPLE = Path("/work/shared/navsim_sample")
+SAMPLE = Path(__file__).resolve().parents[2] / "data" / "navsim" / "sample"  # in the repository
 BINARY = (
     "no_at_fault_collisions",
     "drivable_area_compliance",

@@ -27,7 +27,6 @@ SIGTERM or Ctrl-C finishes the current step, saves a checkpoint and exits with s
 from __future__ import annotations
 
 import argparse
-import inspect
 import math
 import os
 import sys
@@ -35,7 +34,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import torch
 from train_inputs import ensure_inputs, preflight, read_vla_config  # beside this recipe
 
@@ -274,37 +272,27 @@ def train_step(
 
 
 # ---------------------------------------------------------------------------- evaluation
-@torch.no_grad()
-def predict(model, dataset, indices: list[int], collator, accelerator, batch_size: int) -> np.ndarray:
-    """``(len(indices), K, 3)`` planned trajectories of the given rows of ``dataset``."""
-    from read_vla.training.runtime import to_device
-
-    keep = set(inspect.signature(accelerator.unwrap_model(model).forward).parameters)
-    plans = []
-    was_training = model.training
-    model.eval()
-    for begin in range(0, len(indices), batch_size):
-        rows = [dataset[i] for i in indices[begin : begin + batch_size]]
-        batch = to_device({k: v for k, v in collator(rows).items() if k in keep}, accelerator.device)
-        plans.append(model(**batch).trajectory.float().cpu().numpy())
-    model.train(was_training)
-    K = accelerator.unwrap_model(model).config.num_poses
-    return np.concatenate(plans) if plans else np.zeros((0, K, 3))
-
-
 def run_evaluation(model, dataset, limit, collator, accelerator, config: TrainingConfig) -> dict:
     """Score the model and the baselines on the first ``limit`` scenes of ``dataset``."""
     from read_vla.eval import OpenLoopScorer, evaluate, scenes_from_dataset
     from read_vla.eval.command_following import CommandScorer
+    from read_vla.eval.input_checks import forward_rows
     from read_vla.training.runtime import gather_rows, shard_rows
 
     total = len(dataset) if limit is None else min(limit, len(dataset))
     mine = shard_rows(total, accelerator.num_processes, accelerator.process_index)
     # DDP's wrapper would sync buffers on every call; the plain module computes the same plans.
     planner = model if is_sharded(accelerator) else accelerator.unwrap_model(model)
-    plans = gather_rows(
-        accelerator, predict(planner, dataset, mine, collator, accelerator, config.eval.batch_size), total
+    rows = [dataset[i] for i in mine]
+    plans = forward_rows(
+        planner,
+        rows,
+        collator,
+        accelerator.device,
+        config.eval.batch_size,
+        planner=accelerator.unwrap_model(model),
     )
+    plans = gather_rows(accelerator, plans, total)
     scenes = scenes_from_dataset(dataset, total)
     scorers = [OpenLoopScorer(), CommandScorer()]
     if config.eval.pdm:
@@ -322,132 +310,25 @@ def table_columns(config: TrainingConfig) -> tuple[str, ...]:
     return ("pdms" if config.eval.pdm_version == "v1" else "epdms", *open_loop)
 
 
-@torch.no_grad()
-def forward_rows(model, rows: list[dict], collator, accelerator, batch_size: int, with_field: bool = False):
-    """Plans ``(N, K, 3)`` of ``rows`` and, ``with_field``, the field's grid samples
-    ``(N, T, H, W)`` (None for a model without a field, ``beta_field = 0``), the risk states
-    ``(N, Nr, d)`` and the collator's masks."""
-    from read_vla.training.runtime import to_device
-
-    planner = accelerator.unwrap_model(model)
-    targets = {"non_drivable", "agent_occupancy", "trajectory", "rule_based_target"}
-    keep = set(inspect.signature(planner.forward).parameters) - targets
-    sample_field = with_field and planner.config.uses_field
-    plans, values, states, non_drivable, agents = [], [], [], [], []
-    was_training = model.training
-    model.eval()
-    for begin in range(0, len(rows), batch_size):
-        batch = collator(rows[begin : begin + batch_size])
-        output = model(**to_device({k: v for k, v in batch.items() if k in keep}, accelerator.device))
-        plans.append(output.trajectory.float().cpu().numpy())
-        if sample_field:
-            values.append(planner.risk_field(output).sample_grid().float().cpu().numpy())
-        if with_field:
-            states.append(output.risk_hidden_states.float().cpu().numpy())
-            non_drivable.append(batch["non_drivable"].numpy())
-            agents.append(batch["agent_occupancy"].numpy())
-    model.train(was_training)
-    if not with_field:
-        return np.concatenate(plans)
-    values = np.concatenate(values) if sample_field else None
-    return (np.concatenate(plans), values, *(np.concatenate(x) for x in (states, non_drivable, agents)))
-
-
 def run_input_checks(model, dataset, target_collator, accelerator, config: TrainingConfig) -> dict:
-    """Does the model read its inputs? Image and command sensitivity, and the field's quality.
+    """``read_vla.eval.input_checks`` on the first test rows (``eval.input_check_scenes``).
 
     Every process computes the same numbers (a sharded model needs them all in each forward).
     """
-    from read_vla.eval.field_quality import field_quality, scene_blind_reference
-    from read_vla.eval.sensitivity import command_flip, image_sensitivity, state_spread
+    from read_vla.eval.input_checks import input_checks
 
     limit = config.eval.input_check_scenes or config.eval.test_scenes
     total = len(dataset) if limit is None else min(limit, len(dataset))
-    rows = [dataset[i] for i in range(total)]
-    experts = np.stack([np.asarray(row["trajectory"], dtype=np.float64) for row in rows])
-    groups = [row.get("group_id") or "" for row in rows]
-    size = config.eval.batch_size
-    own, values, states, non_drivable, agents = forward_rows(
-        model, rows, target_collator, accelerator, size, with_field=True
+    return input_checks(
+        model,
+        [dataset[i] for i in range(total)],
+        target_collator,
+        accelerator.device,
+        batch_size=config.eval.batch_size,
+        border=config.eval.field_border,
+        seed=config.seed,
+        planner=accelerator.unwrap_model(model),
     )
-
-    def plan_with_images(scene_indices, image_indices):
-        if list(scene_indices) == list(image_indices):
-            return own[list(scene_indices)]
-        swapped = [dict(rows[i], image=rows[j]["image"]) for i, j in zip(scene_indices, image_indices)]
-        return forward_rows(model, swapped, target_collator, accelerator, size)
-
-    def plan_with_commands(scene_indices, commands):
-        changed = [dict(rows[i], command=c) for i, c in zip(scene_indices, commands)]
-        return forward_rows(model, changed, target_collator, accelerator, size)
-
-    border = config.eval.field_border
-    results = {
-        "sensitivity": {
-            "model": {
-                **image_sensitivity(plan_with_images, experts, groups, seed=config.seed),
-                **command_flip(plan_with_commands, experts),
-                "risk_state_spread": state_spread(states),
-            }
-        },
-    }
-    if values is not None:  # beta_field = 0: the model has no field to judge
-        results["field"] = {
-            "model": field_quality(values, non_drivable, agents, border),
-            "scene_blind_reference": scene_blind_reference(non_drivable, agents, border),
-        }
-    return results
-
-
-def _figure(value, form: str, unit: str = "", missing: str = "n/a") -> str:
-    """``value`` formatted, or ``missing`` where the rows hold nothing to measure (NaN)."""
-    if value is None or not np.isfinite(value):
-        return missing
-    return f"{value:{form}}{unit}"
-
-
-def format_input_checks(results: dict) -> str:
-    """The input checks and the split errors as a few readable lines (n/a where the rows hold
-    nothing to measure: no counterfactual groups, no turning scenes, no agents)."""
-    sensitivity = results["sensitivity"]["model"]
-    model, velocity = results["planners"]["model"], results["planners"].get("constant_velocity", {})
-    lines = [
-        f"image: ADE {sensitivity['ade_own_image']:.3f} m own, {sensitivity['ade_shuffled_image']:.3f} m "
-        f"shuffled ({sensitivity['ade_ratio']:.2f}x); risk-state spread {sensitivity['risk_state_spread']:.3f}",
-    ]
-    command = f"command: left/right final-pose gap {sensitivity['final_gap']:.2f} m"
-    if sensitivity["num_turning"]:
-        command += (
-            f", on {sensitivity['num_turning']} turning scenes {sensitivity['final_gap_turning']:.2f} m"
-        )
-    following = model.get("command_following", float("nan"))
-    if np.isfinite(following):
-        blind = _figure(velocity.get("command_following"), ".3f")
-        command += f"; following {following:.3f} (a command-blind plan: {blind})"
-    else:
-        command += "; following n/a (no counterfactual groups in these rows)"
-    lines.append(command)
-    if sensitivity["num_turning"]:
-        lines.append(
-            f"turning scenes: ADE {_figure(model.get('ade_turning'), '.3f', ' m')}, constant velocity "
-            f"{_figure(velocity.get('ade_turning'), '.3f', ' m')}; final lateral error "
-            f"{_figure(model.get('fde_lateral_turning'), '.2f', ' m')}, constant velocity "
-            f"{_figure(velocity.get('fde_lateral_turning'), '.2f', ' m')}"
-        )
-    else:
-        lines.append("turning scenes: none in these rows")
-    if "field" not in results:
-        return "\n".join([*lines, "field: none (beta_field = 0)"])
-    field, blind = results["field"]["model"], results["field"]["scene_blind_reference"]
-    no_agents = "n/a (no agents on the road)"
-    lines.append(
-        f"field AUROC non-drivable {_figure(field['auroc_non_drivable'], '.3f')} (scene-blind "
-        f"{_figure(blind['auroc_non_drivable'], '.3f')}), agents "
-        f"{_figure(field.get('auroc_agent'), '.3f', missing=no_agents)} (scene-blind "
-        f"{_figure(blind.get('auroc_agent'), '.3f', missing='n/a')}); across-scene spread "
-        f"{_figure(field['relative_spread'], '.3f')}"
-    )
-    return "\n".join(lines)
 
 
 # ---------------------------------------------------------------------------- checkpoints
@@ -889,6 +770,8 @@ def finish(run: Run) -> None:
             config, accelerator.unwrap_model(model), with_targets=True, padding_side="left"
         )
         results.update(run_input_checks(model, run.test_set, target_collator, accelerator, config))
+        from read_vla.eval.input_checks import format_input_checks
+
         run.log(format_input_checks(results))
     if accelerator.is_main_process:
         path = write_eval_results(

@@ -11,6 +11,13 @@ from __future__ import annotations
 VAL_FRACTION = 0.1
 TEST_FRACTION = 0.1
 
+# The ego vehicle: NAVSIM's Chrysler Pacifica, its pose at the rear axle (nuplan-devkit
+# nuplan/common/actor_state/vehicle_parameters.py, ``get_pacifica_parameters``).
+EGO_LENGTH = 5.176  # m, bumper to bumper
+EGO_WIDTH = 2.297  # m, without mirrors
+EGO_WHEEL_BASE = 3.089  # m
+EGO_REAR_TO_CENTER = 1.461  # m, rear axle forward to the box centre
+
 NUM_POSES = 8  # K: future poses per trajectory
 POSE_DT = 0.5  # seconds between poses; pose k is at POSE_DT * (k + 1)
 

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import torch
 
 from read_vla import geometry
+from read_vla.conventions import EGO_LENGTH, EGO_REAR_TO_CENTER, EGO_WIDTH
 from read_vla.field.grid import FieldGrid
 
 
@@ -30,9 +31,9 @@ from read_vla.field.grid import FieldGrid
 class EgoShape:
     """Footprint of the ego vehicle relative to its rear axle (NAVSIM's Pacifica by default)."""
 
-    length: float = 5.176  # metres, bumper to bumper
-    width: float = 2.297  # metres, without mirrors
-    rear_axle_to_center: float = 1.461  # metres from the rear axle forward to the box centre
+    length: float = EGO_LENGTH  # metres, bumper to bumper
+    width: float = EGO_WIDTH  # metres, without mirrors
+    rear_axle_to_center: float = EGO_REAR_TO_CENTER  # metres from the rear axle forward to the box centre
 
     def __post_init__(self) -> None:
         if self.length <= 0 or self.width <= 0:

@@ -18,12 +18,11 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Polygon
 
+from read_vla.conventions import EGO_LENGTH, EGO_REAR_TO_CENTER, EGO_WIDTH
 from read_vla.data.schema import decode_row, red_lights_at
 from read_vla.field.grid import FieldGrid
 from read_vla.viz.field import save_figure
 
-# NAVSIM's ego box (Chrysler Pacifica), pose at the rear axle.
-EGO_LENGTH, EGO_WIDTH, EGO_REAR_TO_CENTER = 5.176, 2.297, 1.461
 TYPE_COLOURS = {
     "vehicle": "#1e88e5",
     "pedestrian": "#e53935",

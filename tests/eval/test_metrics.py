@@ -169,3 +169,18 @@ def test_custom_ego_shape():
     assert corners[:, 0].max().item() == pytest.approx(1.0)
     with pytest.raises(ValueError, match="positive length"):
         EgoShape(length=0.0)
+
+
+def test_every_ego_footprint_is_navsims_pacifica_from_one_owner():
+    from read_vla import conventions
+    from read_vla.eval.metrics import NAVSIM_EGO
+    from read_vla.eval.pdm.config import PACIFICA
+
+    # nuplan-devkit vehicle_parameters.py get_pacifica_parameters
+    assert (conventions.EGO_LENGTH, conventions.EGO_WIDTH) == (5.176, 2.297)
+    assert (conventions.EGO_REAR_TO_CENTER, conventions.EGO_WHEEL_BASE) == (1.461, 3.089)
+    assert (NAVSIM_EGO.length, NAVSIM_EGO.width, NAVSIM_EGO.rear_axle_to_center) == (
+        PACIFICA.length,
+        PACIFICA.width,
+        PACIFICA.rear_axle_to_center,
+    )

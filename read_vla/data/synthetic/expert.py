@@ -14,12 +14,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from read_vla.conventions import EGO_LENGTH, EGO_REAR_TO_CENTER
+
 from .paths import Path
 
-# The ego vehicle: NAVSIM's Chrysler Pacifica, pose at the rear axle.
-EGO_LENGTH = 5.176
-EGO_WIDTH = 2.297
-EGO_REAR_TO_CENTER = 1.461
+# The ego vehicle (read_vla.conventions): NAVSIM's Chrysler Pacifica, pose at the rear axle.
 EGO_FRONT = EGO_REAR_TO_CENTER + EGO_LENGTH / 2  # 4.049 m, rear axle to front bumper
 
 SIM_DT = 0.1  # seconds per integration step

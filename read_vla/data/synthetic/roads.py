@@ -16,7 +16,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .expert import EGO_FRONT, EGO_LENGTH, EGO_REAR_TO_CENTER, EGO_WIDTH
+from read_vla.conventions import EGO_LENGTH, EGO_REAR_TO_CENTER, EGO_WIDTH
+
+from .expert import EGO_FRONT
 from .paths import ARC_STEP, Path, concat_paths, points_in_any, strip_polygon
 
 LAYOUTS = ("straight", "curve", "t_junction", "four_way")

@@ -14,11 +14,10 @@ from __future__ import annotations
 import numpy as np
 from PIL import Image, ImageDraw
 
+from read_vla.conventions import EGO_LENGTH, EGO_REAR_TO_CENTER, EGO_WIDTH
 from read_vla.data.schema import red_lights_at
 from read_vla.field import FieldGrid
 from read_vla.geometry import box_corners
-
-from .expert import EGO_LENGTH, EGO_REAR_TO_CENTER, EGO_WIDTH
 
 NON_DRIVABLE = (60, 140, 60)
 DRIVABLE = (128, 128, 128)

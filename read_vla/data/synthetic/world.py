@@ -15,13 +15,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from read_vla.conventions import EGO_LENGTH, EGO_REAR_TO_CENTER, EGO_WIDTH
+
 from .agents import Agent, sample_cyclist, sample_pedestrian, sample_static, sample_vehicle
 from .config import SyntheticConfig
 from .expert import (
     EGO_FRONT,
-    EGO_LENGTH,
-    EGO_REAR_TO_CENTER,
-    EGO_WIDTH,
     Driver,
     Obstacle,
     curve_speed_cap,

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from read_vla.conventions import EGO_LENGTH, EGO_REAR_TO_CENTER, EGO_WHEEL_BASE, EGO_WIDTH
+
 # ---------------------------------------------------------------------------- time
 # navsim/planning/script/config/common/... proposal_sampling: 40 poses at 0.1 s (4 s).
 INTERVAL = 0.1  # s between simulated states
@@ -24,10 +26,10 @@ STATE_SIZE = 11
 class Vehicle:
     """The ego: nuplan/common/actor_state/vehicle_parameters.py ``get_pacifica_parameters``."""
 
-    length: float = 5.176  # m
-    width: float = 2.297  # m
-    wheel_base: float = 3.089  # m
-    rear_axle_to_center: float = 1.461  # m, rear axle forward to the box centre
+    length: float = EGO_LENGTH  # m
+    width: float = EGO_WIDTH  # m
+    wheel_base: float = EGO_WHEEL_BASE  # m
+    rear_axle_to_center: float = EGO_REAR_TO_CENTER  # m, rear axle forward to the box centre
 
 
 PACIFICA = Vehicle()

@@ -83,8 +83,8 @@ NAVSIM_2B = "trains Qwen3-VL-2B on NAVSIM: needs the real weights, the dataset a
 # `--set` key against its config, other scripts by their own argparse parser.
 VALIDATED = {
     "pytest": "the whole test suite, which holds this test; CI runs this line through .ci/run",
-    "accelerate launch --config_file recipes/accelerate/cpu.yaml recipes/train_vla.py --config recipes/configs/tiny_bev.yaml": "400 steps of the top-down preset (about 8 min)",
-    "accelerate launch --config_file recipes/accelerate/cpu.yaml recipes/train_vla.py --resume auto": "continues outputs/tiny to the preset's 1,200 steps (9 min)",
+    "accelerate launch --config_file recipes/accelerate/cpu.yaml --num_cpu_threads_per_process 1 recipes/train_vla.py --config recipes/configs/tiny_bev.yaml": "400 steps of the top-down preset (about 8 min)",
+    "accelerate launch --config_file recipes/accelerate/cpu.yaml --num_cpu_threads_per_process 1 recipes/train_vla.py --resume auto": "continues outputs/tiny to the preset's 1,200 steps (9 min)",
     "F=$NAVSIM_DEVKIT_ROOT/navsim/planning/script/config/common/train_test_split/scene_filter": NAVSIM_DATA,
     "python data_prep/build_navsim.py --split trainval --tokens $F/navtrain.yaml --val-fraction 0.02 --num-proc 16 --out outputs/data/navsim_navtrain": NAVSIM_DATA,
     "python data_prep/build_navsim.py --split test --tokens $F/navtest.yaml --num-proc 16 --out outputs/data/navsim_navtest": NAVSIM_DATA,
@@ -98,8 +98,8 @@ VALIDATED = {
     "python recipes/ablate.py --suite paper --seeds 3 --out outputs/ablation": "every row on 3 seeds of the 1,200-step demo (hours)",
     "python recipes/ablate.py --suite paper --seeds 3 --out outputs/ablation --resume": "continues the run above (hours)",
     "python recipes/ablate.py --suite paper --out outputs/ablation --variant=-agent --seed 1": "one 1,200-step training and its scoring (10 min); tests/recipes/test_ablate.py runs the quick suite",
-    "accelerate launch --config_file recipes/accelerate/cpu.yaml recipes/train_qa.py": "qa_tiny: 1,500 steps on 1000 scenes (12 min); the qa_debug line before it runs the same recipe",
-    "accelerate launch --config_file recipes/accelerate/cpu.yaml recipes/train_vla.py --set model.base=outputs/qa_tiny/model": "the 1,200-step demo on qa_tiny's model (9 min), which the line before makes",
+    "accelerate launch --config_file recipes/accelerate/cpu.yaml --num_cpu_threads_per_process 1 recipes/train_qa.py": "qa_tiny: 1,500 steps on 1000 scenes (12 min); the qa_debug line before it runs the same recipe",
+    "accelerate launch --config_file recipes/accelerate/cpu.yaml --num_cpu_threads_per_process 1 recipes/train_vla.py --set model.base=outputs/qa_tiny/model": "the 1,200-step demo on qa_tiny's model (9 min), which the line before makes",
     "accelerate launch --config_file recipes/accelerate/single_gpu.yaml recipes/train_vla.py --config recipes/configs/qwen3vl_2b_navsim.yaml --set data.path=DATA": NAVSIM_2B,
     "accelerate launch --config_file recipes/accelerate/multi_gpu.yaml recipes/train_vla.py --config recipes/configs/qwen3vl_2b_navsim.yaml --set data.path=DATA": NAVSIM_2B,
     "accelerate launch --config_file recipes/accelerate/fsdp.yaml recipes/train_vla.py --config recipes/configs/qwen3vl_2b_navsim.yaml": GPU,

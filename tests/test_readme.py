@@ -255,7 +255,8 @@ def swapped_argv(argv: list[str]):
 
 def launch_plan(words: list[str], env: dict[str, str]):
     """What ``accelerate launch`` makes of ``words``: ``(args, warning text)``, parsed and
-    validated by accelerate's own launcher, as on a machine without a default config."""
+    validated by accelerate's own launcher, as on a fresh machine: no default config and no
+    ``OMP_NUM_THREADS`` but what the command line sets."""
     import accelerate.commands.launch as launch
 
     records = io.StringIO()
@@ -264,7 +265,9 @@ def launch_plan(words: list[str], env: dict[str, str]):
     logger.addHandler(handler)
     saved_default = launch.default_config_file
     launch.default_config_file = str(REPO / "no-such-folder" / "default_config.yaml")
-    saved_env = {key: os.environ.get(key) for key in env}
+    # A fresh shell: no OMP_NUM_THREADS (accelerate announces the thread count it picks without it).
+    saved_env = {key: os.environ.get(key) for key in {*env, "OMP_NUM_THREADS"}}
+    os.environ.pop("OMP_NUM_THREADS", None)
     os.environ.update(env)
     try:
         args = launch.launch_command_parser().parse_args(words[2:])

@@ -14,6 +14,11 @@ and prints scenes per second per process for each (from the process's CPU time, 
 machine does not distort it, and from the wall clock), the ratio of the PDM score's rate to
 the open-loop scorer's, and the mean score and sub-scores of the expert (a sanity row: the
 logged expert should score high) and of constant velocity.
+
+3. a policy's group, the reinforcement stage's reward: ``--group-size`` noisy samples of the
+   expert on each of the first ``--group-scenes`` scenes, scored by ``score_group`` (the
+   scene prepared once) against the same plans scored one by one (``score_scene``, as many
+   scenes would be) and against scoring the scene's expert alone, per version.
 """
 
 from __future__ import annotations
@@ -31,6 +36,8 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--versions", default="v1,v2", help="PDM versions to time, comma-separated")
     parser.add_argument("--num-proc", type=int, default=1, help="processes of the PDM scorer")
     parser.add_argument("--seed", type=int, default=0, help="base seed of the synthetic test split")
+    parser.add_argument("--group-size", type=int, default=16, help="samples per scene of the group timing")
+    parser.add_argument("--group-scenes", type=int, default=20, help="scenes of the group timing")
     return parser.parse_args()
 
 
@@ -94,6 +101,45 @@ def main() -> None:
                 f"| {label} ({version}) | {name} | {rate:.1f} | {wall_rate:.1f} | {rate / open_loop_rate:.4f} | "
                 f"{means['score']:.3f} | {subs} |"
             )
+
+    time_groups(rows, args)
+
+
+def time_groups(rows, args) -> None:
+    """CPU seconds per scene: a group of samples, the same plans one by one, and one plan."""
+    from read_vla.eval.pdm import score_group, score_scene
+
+    rng = np.random.default_rng(args.seed)
+    scenes = rows[: args.group_scenes]
+    groups = [
+        np.asarray(row["trajectory"], dtype=np.float64)
+        + rng.normal(0.0, [0.5, 0.5, 0.05], size=(args.group_size, 8, 3))
+        for row in scenes
+    ]
+    G = args.group_size
+    print(
+        f"\n| {G} samples of one scene ({len(scenes)} scenes) | one plan | group | {G} plans one by one "
+        "| group / one plan | one by one / group |"
+    )
+    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    for version in args.versions.split(","):
+        cpu = time.process_time()
+        for row in scenes:
+            score_scene(row["trajectory"], row, version)
+        one = (time.process_time() - cpu) / len(scenes)
+        cpu = time.process_time()
+        for row, plans in zip(scenes, groups):
+            score_group(plans, row, version)
+        group = (time.process_time() - cpu) / len(scenes)
+        cpu = time.process_time()
+        for row, plans in zip(scenes, groups):
+            for plan in plans:
+                score_scene(plan, row, version)
+        alone = (time.process_time() - cpu) / len(scenes)
+        print(
+            f"| {version} (CPU ms per scene) | {1000 * one:.1f} | {1000 * group:.1f} | {1000 * alone:.1f} | "
+            f"{group / one:.2f}x | {alone / group:.1f}x |"
+        )
 
 
 if __name__ == "__main__":

@@ -52,6 +52,7 @@ from .score import (
     evaluate_states,
     finalise,
     score_dataset,
+    score_group,
     score_keys,
     score_scene,
 )
@@ -68,6 +69,7 @@ __all__ = [
     "initial_state",
     "plan_to_reference",
     "score_dataset",
+    "score_group",
     "score_keys",
     "score_scene",
     "simulate",

@@ -145,18 +145,7 @@ def evaluate_states(
         out["lane_keeping"] = metrics.lane_keeping(geometry, pdm_map, cfg)
         out["history_comfort"] = metrics.history_comfort(states, history)
     multiplicative = np.prod([out[k] for k in MULTIPLICATIVE[version]], axis=0)
-    masked = raw * multiplicative
-    norm = masked.max()
-    if version == "v1":
-        if norm > cfg.progress_distance_threshold:
-            progress = masked / norm
-        else:
-            progress = np.where(multiplicative == 0.0, 0.0, 1.0)
-    elif norm > cfg.progress_distance_threshold:
-        progress = np.clip(raw / norm, 0.0, 1.0)
-    else:
-        progress = np.ones(len(raw))
-    out["ego_progress"] = progress
+    out["ego_progress"] = _ego_progress(raw, multiplicative, version, cfg)
     out["raw_progress"] = raw
     weights = {k: w for k, w in _weights(version, cfg).items() if k != "two_frame_extended_comfort"}
     weighted = sum(w * out[k] for k, w in weights.items()) / sum(weights.values())
@@ -164,6 +153,22 @@ def evaluate_states(
     out["weighted_metrics"] = weighted
     out["score"] = multiplicative * weighted
     return out
+
+
+def _ego_progress(
+    raw: np.ndarray, multiplicative: np.ndarray, version: str, cfg: config.ScorerConfig
+) -> np.ndarray:
+    """EP of every trajectory of a batch, normalised by the batch's best progress among those
+    that pass the multiplicative metrics (NAVSIM's ``EgoProgress`` normalisation)."""
+    masked = raw * multiplicative
+    norm = masked.max()
+    if version == "v1":
+        if norm > cfg.progress_distance_threshold:
+            return masked / norm
+        return np.where(multiplicative == 0.0, 0.0, 1.0)
+    if norm > cfg.progress_distance_threshold:
+        return np.clip(raw / norm, 0.0, 1.0)
+    return np.ones(len(raw))
 
 
 def finalise(
@@ -313,6 +318,47 @@ class PreparedScene:
         values = finalise(values, self.version, self.cfg)
         return {k: values[k] for k in keys}
 
+    def score_group(self, trajectories, human_penalty_filter: bool = True) -> list[dict[str, float]]:
+        """Score ``G`` plans of this scene, each as ``score`` scores it alone (no previous frame).
+
+        The map, the agents' observation, PDM-Closed's reference and the human's sub-scores
+        are prepared once for the group; the ``G`` plans are simulated and their geometry and
+        sub-scores computed in one batch beside the reference. Every sub-score but EP is a
+        trajectory's own; EP is normalised for each plan against the reference alone, as
+        NAVSIM scores a plan, so each result equals ``score(plan)``.
+        """
+        plans = np.asarray(trajectories, dtype=np.float64)
+        if plans.ndim != 3 or plans.shape[1:] != (8, 3):
+            raise ValueError(f"trajectories must have shape (G, 8, 3), got {plans.shape}")
+        if not np.isfinite(plans).all():
+            raise ValueError("trajectories contain NaN or Inf poses")
+        keys = score_keys(self.version)
+        if not self.judged:
+            return [dict.fromkeys(keys, math.nan) for _ in plans]
+        if self._reference is None:
+            self._plan_reference()
+        plan_states = self.simulate(plan_to_reference(plans))
+        states = np.concatenate([self._reference_states[None], plan_states])
+        result = evaluate_states(states, self.map, self.observation, self.version, self.history, self.cfg)
+        multiplicative = np.prod([result[k] for k in MULTIPLICATIVE[self.version]], axis=0)
+        human = self.human_scores if human_penalty_filter else {}
+        out = []
+        for g in range(len(plans)):
+            pair = [0, g + 1]
+            values = {k: float(result[k][g + 1]) for k in keys if k in result}
+            values["ego_progress"] = float(
+                _ego_progress(result["raw_progress"][pair], multiplicative[pair], self.version, self.cfg)[1]
+            )
+            for key in keys:
+                if human and (key in MULTIPLICATIVE[self.version] or key in _weights(self.version, self.cfg)):
+                    if key != "two_frame_extended_comfort" and human.get(key, 1.0) == 0.0:
+                        values[key] = 1.0
+            if self.version == "v2":
+                values["two_frame_extended_comfort"] = math.nan
+            values = finalise(values, self.version, self.cfg)
+            out.append({k: values[k] for k in keys})
+        return out
+
 
 def _as_plan(trajectory) -> np.ndarray:
     plan = np.asarray(trajectory, dtype=np.float64)
@@ -362,6 +408,23 @@ def score_scene(
     if previous is not None:
         before = (_as_plan(previous[0]), PreparedScene(_decoded(previous[1]), version))
     return prepared.score(plan, human_penalty_filter, before)
+
+
+def score_group(
+    trajectories, scene: Mapping, version: str = "v1", human_penalty_filter: bool = True
+) -> list[dict[str, float]]:
+    """Score ``G`` plans of one scene (e.g. a policy's samples) with NAVSIM's PDM score.
+
+    Each result equals ``score_scene(trajectories[g], scene, ...)``; the scene's map, agents
+    and PDM-Closed reference are prepared once for the group (``PreparedScene.score_group``).
+
+    Args:
+        trajectories: ``(G, 8, 3)`` ego-frame poses at 0.5 .. 4 s.
+        scene: one dataset row.
+        version: ``"v1"`` (PDMS) or ``"v2"`` (EPDMS, without the two-frame comfort term).
+        human_penalty_filter: NAVSIM's filter.
+    """
+    return PreparedScene(_decoded(scene), version).score_group(trajectories, human_penalty_filter)
 
 
 # ---------------------------------------------------------------------------- datasets

@@ -194,3 +194,33 @@ def test_lateral_collision_is_at_fault_only_across_lanes():
     straddling = straight_plan(10.0, y=np.full(8, 1.5))  # the ego rides on the lane line
     hit = score_scene(straddling, drifting(-0.5), "v1", human_penalty_filter=False)
     assert hit["no_at_fault_collisions"] == 0.0
+
+
+@pytest.mark.parametrize("version", ["v1", "v2"])
+def test_a_group_of_plans_scores_as_each_plan_alone(version):
+    """Shared preparation, batched simulation, EP normalised per plan: the same numbers as one by one."""
+    from read_vla.data.synthetic import make_scene
+    from read_vla.eval.pdm import score_group
+
+    lead = {"box": (25.0, 0.0, 0.0, 4.5, 2.0), "velocity": (6.0, 0.0)}
+    scenes = [road_row(agents=[lead]), make_scene(3), make_scene(11)]
+    rng = np.random.default_rng(0)
+    for scene in scenes:
+        expert = np.asarray(scene["trajectory"], dtype=np.float64)
+        plans = [expert, straight_plan(0.0), straight_plan(20.0), straight_plan(10.0, y=np.linspace(0, 6, 8))]
+        plans += [expert + rng.normal(0.0, [0.8, 0.8, 0.05], size=(8, 3)) for _ in range(4)]
+        group = score_group(np.stack(plans), scene, version)
+        for plan, scores in zip(plans, group):
+            alone = score_scene(plan, scene, version)
+            assert scores.keys() == alone.keys()
+            np.testing.assert_allclose([scores[k] for k in alone], list(alone.values()), rtol=0, atol=1e-12)
+        assert len({round(g["score"], 6) for g in group}) > 1  # the group's plans are told apart
+
+
+def test_a_group_is_refused_unless_it_is_plans_of_eight_poses():
+    from read_vla.eval.pdm import score_group
+
+    with pytest.raises(ValueError, match=r"trajectories must have shape \(G, 8, 3\), got \(8, 3\)"):
+        score_group(straight_plan(10.0), road_row())
+    with pytest.raises(ValueError, match="trajectories contain NaN or Inf poses"):
+        score_group(np.full((2, 8, 3), np.nan), road_row())

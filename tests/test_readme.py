@@ -276,7 +276,7 @@ def launch_plan(words: list[str], env: dict[str, str]):
         launch.default_config_file = saved_default
         logger.removeHandler(handler)
         for key, value in saved_env.items():
-            os.environ.pop(key) if value is None else os.environ.__setitem__(key, value)
+            os.environ.pop(key, None) if value is None else os.environ.__setitem__(key, value)
     return args, records.getvalue()
 
 
@@ -318,7 +318,7 @@ def launch(words: list[str], env: dict[str, str]) -> tuple[int, str, str]:
         for sig, handler in saved_handlers.items():
             signal.signal(sig, handler)
         for key, value in saved_env.items():
-            os.environ.pop(key) if value is None else os.environ.__setitem__(key, value)
+            os.environ.pop(key, None) if value is None else os.environ.__setitem__(key, value)
     return status, warning + output, warning
 
 

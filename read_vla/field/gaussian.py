@@ -19,18 +19,22 @@ cut off is in one set or the other):
 Each radius is the smallest whose ``E_grid`` is at most half the tolerance.
 
 Point queries sum a square ``(2r+1)^2`` window of cells around the point's nearest cell.
-With ``s`` the widest sigma on either axis, the dropped cells lie at least ``r + 1/2`` cells
-away along x or along y; each source is at most its own peak ``w / (2 pi sigma_x sigma_y)``,
-which is at most ``max C`` (attained at its own centre, a grid cell), times its decay, so
+With ``s`` the widest sigma on either axis, the dropped cells lie at least ``r + 1/2 + n``
+cells away along x (``n >= 0`` counting the dropped rows outwards, on either side) or along
+y. Along y, a Gaussian centred on a cell centre is monotone between two neighbouring cell
+centres, so at the point's ``y`` it is at most its value at the neighbouring centre on one
+side plus its value at the one on the other (at the nearest edge centre off the grid): the
+sources of row ``i`` together contribute at most ``C(i, q) + C(i, q + 1) <= 2 max C`` at
+``(x_i, y)``. Every source of row ``i`` contributes to the point at most
+``exp(-(x - x_i)^2 / (2 s^2))`` times that, so the dropped rows add at most
+``2 max C * 2 sum_{n >= 0} exp(-(r + 1/2 + n)^2 / (2 s^2))``, and the dropped columns the same
+with the axes exchanged:
 
-    |R_fast - R| / max C  <=  E_query(r) = 2 * [2 sum_{n >= 0} exp(-(r + 1/2 + n)^2 / (2 s^2))]
-                                           * (1 + sqrt(2 pi) s)
+    |R_fast - R| / max C  <=  E_query(r) = 8 sum_{n >= 0} exp(-(r + 1/2 + n)^2 / (2 s^2)).
 
-(the bracket bounds the decay summed over the dropped rows, the last factor the unit-peak
-profile summed over all columns; the leading 2 takes the union of the two axes).
 ``truncation_radius`` returns the smallest ``r`` whose bound is at most a tolerance; the
 default ``tolerance = 5e-5`` (half the 1e-4 the tests demand) gives ``rx = ry = 14`` for grid
-sampling (``E_grid <= 2.5e-5`` on each axis) and ``r = 16`` for queries at ``sigma = 3 m`` on
+sampling (``E_grid <= 2.5e-5`` on each axis) and ``r = 15`` for queries at ``sigma = 3 m`` on
 a 1 m grid. Grid profile terms whose exponent reaches 30 are dropped and query exponents are
 capped there (``_MAX_EXPONENT``), which changes either result by at most
 ``H W exp(-30) < 1e-9`` of the maximum. Since each ``s`` is the widest sigma actually present
@@ -62,8 +66,6 @@ import torch
 from . import fused
 from .grid import FieldGrid
 
-_SQRT_2PI = math.sqrt(2.0 * math.pi)
-
 
 # ---------------------------------------------------------------------------- the bound
 def truncation_bound(radius: int, sigma: float, resolution: float, window: bool = False) -> float:
@@ -80,7 +82,7 @@ def truncation_bound(radius: int, sigma: float, resolution: float, window: bool 
     if not window:
         return 2.0 * sum(math.exp(-((radius + n) ** 2) / (2.0 * s * s)) for n in range(1, 400))
     tail = sum(math.exp(-((radius + 0.5 + n) ** 2) / (2.0 * s * s)) for n in range(0, 400))
-    return 2.0 * (2.0 * tail) * (1.0 + _SQRT_2PI * s)
+    return 8.0 * tail
 
 
 @lru_cache(maxsize=256)
@@ -125,10 +127,22 @@ def _check_range(name: str, tensor: torch.Tensor, low: float, high: float, slack
     return hi
 
 
+class _ClampStraightThrough(torch.autograd.Function):
+    """``clamp(low, high)`` whose gradient passes unchanged (one pass each way)."""
+
+    @staticmethod
+    def forward(ctx, tensor, low: float, high: float):
+        return tensor.clamp(low, high)
+
+    @staticmethod
+    def backward(ctx, grad):
+        return grad, None, None
+
+
 def _clamp_straight_through(tensor: torch.Tensor, low: float, high: float) -> torch.Tensor:
     if not tensor.requires_grad:
         return tensor.clamp(low, high)
-    return tensor + (tensor.clamp(low, high) - tensor).detach()
+    return _ClampStraightThrough.apply(tensor, low, high)
 
 
 # ---------------------------------------------------------------------------- grid sampling

@@ -23,7 +23,7 @@ def test_truncation_radius_is_smallest_meeting_the_bound():
     assert r == 13
     assert truncation_bound(r, 3.0, 1.0) <= 5e-5 < truncation_bound(r - 1, 3.0, 1.0)
     q = truncation_radius(3.0, 1.0, 5e-5, window=True)
-    assert q == 16
+    assert q == 15
     assert truncation_bound(q, 3.0, 1.0, window=True) <= 5e-5 < truncation_bound(q - 1, 3.0, 1.0, window=True)
     assert truncation_radius(1.0, 1.0, 5e-5) < r
     # Grid sampling cuts off along both axes, each within half the tolerance.
@@ -105,6 +105,42 @@ def test_truncation_error_is_within_tolerance_and_the_radius_is_needed(lines):
         assert relative_error(12, 14) > field.tolerance
     if lines == "column":
         assert relative_error(14, 12) > field.tolerance
+
+
+@pytest.mark.parametrize("line", ["row", "column"])
+def test_query_truncation_error_is_within_its_bound_and_the_radius_is_needed(line):
+    # A line of the widest Gaussians just outside the query window: the points sit half a
+    # cell (less a hair) inside their nearest cell, towards the line, so the line lies
+    # r + 1/2 cells away and is dropped whole. The error stays within E_query; three cells
+    # less breaks the tolerance (the bound adds both sides, both neighbours and both axes).
+    grid = FieldGrid(num_slices=1)
+    weight = torch.zeros(1, 1, 80, 64)
+    sigma = torch.full_like(weight, 3.0)
+    if line == "row":
+        weight[0, 0, 10] = 1.0  # the line x = 10.5 m
+    else:
+        weight[0, 0, :, 10] = 1.0  # the line y = -21.0 m
+    field = GaussianRiskField(grid, weight, sigma, sigma)
+    r = field.query_radius
+    assert r == truncation_radius(3.0, 1.0, 5e-5, window=True) == 15
+
+    def points(radius):
+        # nearest cell radius + 1 cells from the line, the point 0.49 cells towards it
+        offset = radius + 1 - 0.49
+        along = torch.linspace(5.0, 60.0, 12) if line == "row" else torch.linspace(-25.0, 25.0, 12)
+        across = torch.full_like(along, 10.5 + offset if line == "row" else -21.0 + offset)
+        pts = torch.stack((across, along) if line == "row" else (along, across), dim=-1)
+        return pts[None]
+
+    def relative_error(radius):
+        field.query_radius = radius
+        pts = points(radius)
+        index = torch.zeros(1, pts.shape[1], dtype=torch.long)
+        exact = dense_field(grid, weight, sigma, sigma, pts, index)
+        return float((field.query(pts, index).double() - exact).abs().max() / field.sample_grid().max())
+
+    assert relative_error(r) <= truncation_bound(r, 3.0, 1.0, window=True) <= field.tolerance
+    assert relative_error(r - 3) > field.tolerance
 
 
 def test_query_matches_dense_inside_border_and_outside():

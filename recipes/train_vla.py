@@ -52,7 +52,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         description=__doc__.splitlines()[0],
         formatter_class=argparse.RawTextHelpFormatter,
         epilog="presets (--config recipes/configs/NAME.yaml):\n"
-        + preset_summaries(RECIPES / "configs", exclude_prefix="qa_"),
+        + preset_summaries(RECIPES / "configs", exclude_prefix=("qa_", "rl_")),
     )
     parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="training preset (YAML); default: tiny")
     parser.add_argument("--output-dir", help="where everything is written (default: outputs/<preset>)")

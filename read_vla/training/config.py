@@ -547,11 +547,13 @@ def flatten(data: dict, prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def preset_summaries(folder: str | Path, prefix: str = "", exclude_prefix: str | None = None) -> str:
+def preset_summaries(
+    folder: str | Path, prefix: str = "", exclude_prefix: str | tuple[str, ...] | None = None
+) -> str:
     """One line per preset in ``folder`` (``--help``'s list): its name and its comment's first line.
 
     Each preset opens with ``# name: what it is``; ``prefix`` / ``exclude_prefix`` pick the
-    stage's presets by file name (``qa_`` for stage 1).
+    stage's presets by file name (``qa_`` for stage 1, ``rl_`` for stage 3; a tuple excludes several).
     """
     lines = []
     for path in sorted(Path(folder).glob("*.yaml")):

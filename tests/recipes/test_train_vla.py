@@ -467,7 +467,7 @@ def test_help_lists_every_preset_with_its_first_sentence(recipe, capsys):
     text = capsys.readouterr().out
     listed = text.split("presets (--config recipes/configs/NAME.yaml):\n")[1].splitlines()
     names = sorted(
-        p.stem for p in (REPO / "recipes" / "configs").glob("*.yaml") if not p.stem.startswith("qa_")
+        p.stem for p in (REPO / "recipes" / "configs").glob("*.yaml") if not p.stem.startswith(("qa_", "rl_"))
     )
     assert [line.split()[0] for line in listed] == names
     assert (

@@ -191,6 +191,28 @@ class RLRun(RunHelpers):
     written: set = field(default_factory=set)
 
 
+def _make_accelerator(config: RLTrainingConfig):
+    """The READ stage's accelerator, whose DDP allows parameters the step leaves unused (the score
+    head of a one-proposal planner, whose categorical is certain)."""
+    from accelerate.utils import DistributedDataParallelKwargs
+
+    accelerator = make_accelerator(config)
+    if accelerator.num_processes > 1:
+        accelerator.ddp_handler = DistributedDataParallelKwargs(find_unused_parameters=True)
+    return accelerator
+
+
+def _freeze_the_field(model) -> None:
+    """The reward trains the plan, not the field: the decoder keeps its stage-2 weights, except
+    the coarse map a head that reads it (``head_reads_cells``) plans from."""
+    if not hasattr(model, "field_decoder"):
+        return
+    model.field_decoder.requires_grad_(False)
+    if model.config.head_reads_cells:
+        for parameter in model.field_decoder.coarse_parameters():
+            parameter.requires_grad_(True)
+
+
 def setup(config: RLTrainingConfig, args: argparse.Namespace) -> RLRun:
     from accelerate.utils import set_seed
 
@@ -199,7 +221,7 @@ def setup(config: RLTrainingConfig, args: argparse.Namespace) -> RLRun:
     from read_vla.training.optim import make_optimizer, make_scheduler
     from read_vla.training.rl import GaussianTrajectoryPolicy
 
-    accelerator = make_accelerator(config)
+    accelerator = _make_accelerator(config)
     log = accelerator.print
     threads = set_cpu_threads(config.train.cpu_threads, accelerator)
     if threads is not None:
@@ -212,6 +234,7 @@ def setup(config: RLTrainingConfig, args: argparse.Namespace) -> RLRun:
     train_set, _, test_set, statistics = load_data(config)
     set_seed(config.seed)
     model = ReadVLAForPlanning.from_pretrained(config.model.base, is_trainable=True)
+    _freeze_the_field(model)
     reference = None
     if config.rl.kl_weight > 0:
         reference = copy.deepcopy(model).eval().requires_grad_(False).to(accelerator.device)
@@ -261,6 +284,21 @@ def _mean_risk(field, trajectories: torch.Tensor) -> torch.Tensor:
     return trajectory_risk(field, trajectories[..., :2].float()).mean(-1)
 
 
+def _sample(run: RLRun, proposals: torch.Tensor, scores: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each scene's group, drawn from a generator seeded by the run's seed and the scene's place in
+    the stream: the same samples whatever the number of processes, and again after a resume."""
+    per_device = run.config.train.per_device_batch_size
+    first = run.samples + run.accelerator.process_index * per_device
+    drawn = []
+    for b in range(proposals.shape[0]):
+        generator = torch.Generator(device=proposals.device)
+        generator.manual_seed(run.config.seed * 1_000_003 + first + b)
+        drawn.append(
+            run.policy.sample(proposals[b : b + 1], scores[b : b + 1], run.config.rl.group_size, generator)
+        )
+    return torch.cat([d[0] for d in drawn]), torch.cat([d[1] for d in drawn])
+
+
 def grpo_step(run: RLRun, rows: list[dict]) -> dict[str, float] | None:
     """Sample, score, and update on one batch; the logged values, or None when no scene counted."""
     from read_vla.training.rl import bc_loss, group_advantages, policy_loss
@@ -270,7 +308,7 @@ def grpo_step(run: RLRun, rows: list[dict]) -> dict[str, float] | None:
     batch = to_device(run.collator(rows), accelerator.device)
     with torch.no_grad():
         old = run.model(**batch)
-        samples, index = policy.sample(old.proposals.double(), old.scores.double(), rl.group_size)
+        samples, index = _sample(run, old.proposals.double(), old.scores.double())
         old_log_prob = policy.log_prob(old.proposals.double(), old.scores.double(), samples, index)
         reference = run.reference(**batch) if run.reference is not None else None
     started = time.perf_counter()

@@ -103,3 +103,19 @@ def test_a_reward_that_cannot_vary_stops_the_run_in_one_line(recipe, start, tmp_
     assert recipe.main(args(start, tmp_path / "run", *extra)) == 2
     err = capsys.readouterr().err
     assert "the reward (weighted) does not vary across any group of the first batch" in err
+
+
+@pytest.mark.slow
+def test_two_processes_match_one_process(start, tmp_path):
+    """Global batch 2: one process x 2 scenes and two gloo processes x 1 scene draw the same
+    samples (seeded by each scene's place in the stream) and take the same steps."""
+    from tests.recipes.test_train_vla import launch, max_difference
+
+    settings = ["--set", "eval.final=false", "--set", "optim.eps=1e-6"]  # the planner has no dropout
+    one, two = tmp_path / "one", tmp_path / "two"
+    launch_rl = REPO / "recipes" / "train_rl.py"
+    launch(args(start, one, *settings, "--set", "train.per_device_batch_size=2"), tmp_path, recipe=launch_rl)
+    launch(
+        args(start, two, *settings, "--set", "train.per_device_batch_size=1"), tmp_path, 2, recipe=launch_rl
+    )
+    assert max_difference(weights(one / "model"), weights(two / "model")) <= 1e-5

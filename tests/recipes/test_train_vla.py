@@ -65,8 +65,10 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
-def launch(args: list[str], cwd: Path, processes: int = 1) -> subprocess.CompletedProcess:
-    """``accelerate launch`` the recipe on CPU with ``processes`` gloo processes, one thread each."""
+def launch(
+    args: list[str], cwd: Path, processes: int = 1, recipe: Path = RECIPE
+) -> subprocess.CompletedProcess:
+    """``accelerate launch`` a recipe (default this one) on CPU with ``processes`` gloo processes, one thread each."""
     env = dict(os.environ, **ONE_THREAD)
     flags = ["--num_processes", str(processes), "--num_machines", "1", "--mixed_precision", "no"]
     flags += ["--dynamo_backend", "no"]
@@ -77,7 +79,7 @@ def launch(args: list[str], cwd: Path, processes: int = 1) -> subprocess.Complet
         env["ACCELERATE_USE_CPU"] = "true"
         flags = ["--multi_gpu", *flags, "--main_process_port", str(free_port())]
     result = subprocess.run(
-        [str(ACCELERATE), "launch", *flags, str(RECIPE), *args],
+        [str(ACCELERATE), "launch", *flags, str(recipe), *args],
         cwd=cwd,
         env=env,
         capture_output=True,

@@ -55,9 +55,14 @@ import torch.nn.functional as F
 MAX_EXPONENT = 30.0
 FLOOR = math.exp(-MAX_EXPONENT)
 TINY_WEIGHT = 1e-20
-# Slices per compiled call: the stage buffers (``(rx + 1) H (W + 2 ry)`` floats per slice)
-# stay at a few MB, and a fixed size means one compiled kernel per radius.
-CHUNK_SLICES = 8
+# Slices per compiled call: the stage buffers (``(rx + 1) H (W + 2 ry)`` floats per slice,
+# 1.8 MB at 4 slices and r = 14) stay small, and a fixed size means one compiled kernel per
+# radius. In a training step the rest of the model frees and reallocates around the field,
+# and the C allocator hands freed memory back to the system: every buffer of a larger chunk
+# was then faulted in afresh each step. At 8 slices a tiny-preset step faulted 77 MB
+# (~20k pages) and spent 0.28 s; at 4 slices 17 MB and 0.22 s (bench_train.py). Alone,
+# 4 and 8 slices run equally fast.
+CHUNK_SLICES = 4
 # Smallest factor of the profile recurrence: below FLOOR, and products of two stay normal.
 _CHAIN_FLOOR = 1e-17
 

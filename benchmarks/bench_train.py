@@ -15,7 +15,10 @@
      field decoder and no field losses: the floor that the field's cost is measured against;
    - ``field part``: the field decoder and the five constraints alone, forward + backward
      from the risk hidden states. Its ratio to ``no field`` is the field's added cost,
-     measured without the run-to-run noise of two whole backbone passes.
+     measured without the run-to-run noise of two whole backbone passes;
+   - ``decoder part``: the field decoder alone (forward, and backward from a unit gradient
+     on its outputs): ``field part - decoder part`` is what the field's math costs
+     (``read_vla.field``: sampling the grid and the five constraints).
    Target: at the 2B shape the field adds at most 5% to a training step.
 
 Times are medians over ``--repeats`` rounds after one warm-up round; each round runs every
@@ -152,6 +155,13 @@ def step_field_only(model, batch, risk_states: torch.Tensor, image_maps=None) ->
     total.backward()
 
 
+def step_decoder_only(model, risk_states: torch.Tensor, image_maps=None) -> None:
+    """The field decoder alone: its outputs' sum backward, no sampling and no constraints."""
+    model.zero_grad(set_to_none=True)
+    field = model.field_decoder(risk_states.detach().requires_grad_(True), image_maps)
+    (field.weight.sum() + field.sigma_x.sum() + field.sigma_y.sum()).backward()
+
+
 def sampler(compiled: bool, function):
     """``function`` with the field's compiled grid sampler (``read_vla.field.compiled_sampling``) on or off."""
     from read_vla.field import compiled_sampling
@@ -189,6 +199,7 @@ def field_costs(model, batch, repeats: int, compiled: bool = False) -> dict[str,
         "beta = 0": sampler(compiled, with_beta_zero),
         "no field": lambda: step_without_field(model, batch),
         "field part": sampler(compiled, lambda: step_field_only(model, batch, risk_states, image_maps)),
+        "decoder part": lambda: step_decoder_only(model, risk_states, image_maps),
     }
     if compiled:
         variants["field on (block)"] = lambda: step_full(model, batch)
@@ -215,10 +226,17 @@ def print_costs(title: str, times: dict[str, float]) -> float:
             f"  READ / no_field step ratio: {times['field on'] / floor:.2f}x with the compiled sampler, "
             f"{times['field on (block)'] / floor:.2f}x with the block products"
         )
+    else:
+        print(f"  READ / no_field step ratio: {times['field on'] / floor:.2f}x with the block products")
     overhead = times["field part"] / floor
+    math_s = times["field part"] - times["decoder part"]
     print(
         f"  the field adds {100 * overhead:.1f}% to a training step (field part alone / no field); "
         f"whole steps differ by {100 * (times['field on'] / floor - 1):+.1f}%"
+    )
+    print(
+        f"  of the field part, the decoder takes {times['decoder part']:.4f} s and the field's math "
+        f"(sampling + five constraints) {math_s:.4f} s ({100 * math_s / times['field part']:.0f}%)"
     )
     print(
         f"  ablation controls: no_field (beta = 0) step / read step = "

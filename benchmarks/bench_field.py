@@ -15,8 +15,9 @@ in one run, each figure beside its baseline measured in the same interleaved rou
   sample, beside the stated bound (the tolerance, module docstring of ``gaussian.py``);
 - with ``--dense-grid``, ``dense_field`` over the whole batch (minutes on two cores).
 
-Times are the minimum over ``--repeats`` rounds after a warm-up round; each round runs every
-variant once, so all of them see the same machine load. Peak memory is the rise of the
+Times are the minimum over ``--repeats`` rounds (``--query-repeats`` for the point query, a
+few milliseconds each) after a warm-up round; each round runs every variant once, so all of
+them see the same machine load. Peak memory is the rise of the
 process's resident high-water mark (``VmHWM``, reset before each measurement through
 ``/proc/self/clear_refs``), so it counts every allocation.
 """
@@ -337,6 +338,9 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--points", type=int, default=64)
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument(
+        "--query-repeats", type=int, default=30, help="rounds of the point-query figure (milliseconds each)"
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default: 1, as in CI)")
     parser.add_argument("--no-compile", action="store_true", help="leave out the compiled sampler")
     parser.add_argument("--dense-grid", action="store_true", help="also time dense_field over the batch")
@@ -399,7 +403,9 @@ def main() -> None:
         parts = [f"{title}: {new * 1e3:.1f} ms" + ("" if "new" in times else " (block products)")]
         if "new" in times:
             parts.append(f"block products {times['block'] * 1e3:.1f} ms ({times['block'] / new:.2f}x)")
-        parts.append(f"baseline {times['baseline'] * 1e3:.1f} ms ({times['baseline'] / new:.2f}x faster)")
+        parts.append(
+            f"baseline (c10f5dd row products) {times['baseline'] * 1e3:.1f} ms ({times['baseline'] / new:.2f}x faster)"
+        )
         if target is not None:
             parts.append(f"target {target * 1e3:.0f} ms: {new / target:.2f}x of it")
         return " | ".join(parts)
@@ -450,7 +456,7 @@ def main() -> None:
                     grid, weight, sigma_x, sigma_y, points, index, dtype=torch.float32
                 ),
             },
-            args.repeats,
+            args.query_repeats,
         )
         print(
             f"query {B}x{args.points} points: {queries['new'] * 1e3:.2f} ms | dense_field (float32) "

@@ -482,6 +482,8 @@ def measure_field(config, device: Device, batch_size: int, repeats: int) -> dict
         "dense_field_s": seconds["dense"],
         "dense_over_sample_grid": round_ratios(times, "dense", "sample_grid"),
         "max_relative_error": error,
+        "tolerance": field.tolerance,  # the stated truncation bound, relative to the field's maximum
+        "within_bound": error <= field.tolerance,
         "losses_peak_memory_gib": device.peak_gib(measures["losses"]),
     }
 
@@ -639,7 +641,8 @@ def report(result: dict) -> str:
                 field["dense_field_s"],
                 ratio=(
                     f"{field['dense_over_sample_grid']:.1f}x sample_grid (max rel. error "
-                    f"{field['max_relative_error']:.1e}); query {field['query_points']} points/sample: "
+                    f"{field['max_relative_error']:.1e}, {'within' if field['within_bound'] else 'OUTSIDE'} "
+                    f"the bound {field['tolerance']:g}); query {field['query_points']} points/sample: "
                     f"{field['dense_over_query']:.1f}x faster than dense"
                 ),
             )

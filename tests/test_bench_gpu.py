@@ -78,8 +78,18 @@ def test_tiny_run_prints_the_table_and_writes_every_figure(tiny_run):
 
     field = result["field"]
     assert field["batch"] == 1 and field["grid"] == [8, 20, 16]
-    assert field["max_relative_error"] < 1e-3  # sample_grid agrees with the dense reference
-    for key in ("losses_fwd_bwd_s", "sample_grid_s", "dense_field_s", "dense_over_sample_grid"):
+    # sample_grid agrees with the dense reference within the stated truncation bound
+    assert field["within_bound"] and field["max_relative_error"] <= field["tolerance"] == 5e-5
+    assert "within the bound 5e-05" in printed
+    for key in (
+        "losses_fwd_bwd_s",
+        "baseline_losses_fwd_bwd_s",
+        "sample_grid_s",
+        "dense_field_s",
+        "dense_over_sample_grid",
+        "query_s",
+        "dense_over_query",
+    ):
         assert _finite_positive(field[key]), key
 
     full = result["full"]

@@ -82,11 +82,16 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
+def resolve_config(args: argparse.Namespace) -> RLTrainingConfig:
+    """The preset with ``--set`` overrides and ``--output-dir`` applied, validated."""
+    overrides = list(args.set) + ([f"output_dir={args.output_dir}"] if args.output_dir else [])
+    return load_config(args.config, overrides, schema=RLTrainingConfig)
+
+
 def check_run(args: argparse.Namespace) -> RLTrainingConfig:
     """The resolved configuration, once its planner, data and output folder are usable."""
     check_launch_device()
-    overrides = list(args.set) + ([f"output_dir={args.output_dir}"] if args.output_dir else [])
-    config = load_config(args.config, overrides, schema=RLTrainingConfig)
+    config = resolve_config(args)
     base = Path(config.model.base)
     if not (base / "config.json").is_file():
         raise ConfigError(

@@ -106,6 +106,7 @@ VALIDATED = {
     "accelerate launch --config_file recipes/accelerate/deepspeed_zero2.yaml recipes/train_vla.py --config recipes/configs/qwen3vl_2b_navsim.yaml": GPU,
     "accelerate launch --config_file recipes/accelerate/multi_node.yaml --num_machines 2 --machine_rank 0 --main_process_ip HOST recipes/train_vla.py --config recipes/configs/qwen3vl_2b_navsim.yaml": "needs two GPU machines",
     "accelerate launch --config_file recipes/accelerate/single_gpu.yaml recipes/train_qa.py --config recipes/configs/qa_qwen3vl_2b_navsim.yaml --set data.scenes=outputs/data/navsim": NAVSIM_2B,
+    "accelerate launch --config_file recipes/accelerate/cpu.yaml --num_cpu_threads_per_process 1 recipes/train_rl.py": "rl_tiny: 200 GRPO steps from the demo's planner (minutes); the rl_debug line before it runs the same recipe",
     "ACCELERATE_USE_CPU=1 accelerate launch --multi_gpu --num_processes 2 --num_machines 1 --mixed_precision no --dynamo_backend no recipes/train_vla.py": "the 1,200-step demo in two processes (15 min); tests/recipes/test_train_vla.py runs two gloo processes on the debug preset",
 }
 
@@ -230,7 +231,7 @@ def check_arguments(words: list[str]) -> None:
         return
     script, argv = Path(words[1]), words[2:]
     assert script.is_file(), f"{script} does not exist"
-    if script.parent.name == "recipes" and script.stem in ("train_vla", "train_qa"):
+    if script.parent.name == "recipes" and script.stem in ("train_vla", "train_qa", "train_rl"):
         recipe = load_recipe(script.resolve())
         recipe.resolve_config(recipe.parse_args(argv))
         return

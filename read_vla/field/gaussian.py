@@ -408,9 +408,15 @@ def _source_table(weight, sigma_x, sigma_y) -> torch.Tensor:
     cells with ``scale = 0`` around each slice stands for everything off the grid: window
     cells there are clamped onto it and add exactly 0, without a mask.
     """
-    w = weight * (weight > _TINY_WEIGHT)
-    rows = (w / (2.0 * math.pi * sigma_x * sigma_y), 0.5 / sigma_x**2, 0.5 / sigma_y**2)
-    return torch.stack([torch.nn.functional.pad(row, (1, 1, 1, 1)).reshape(-1) for row in rows])
+    B, T, H, W = weight.shape
+    # Written in place into the ring's interior: no padded copies or stacking, so a field's
+    # first query allocates one table and nothing else of its size.
+    table = weight.new_zeros(3, B, T, H + 2, W + 2)
+    scale, alpha_x, alpha_y = table[..., 1 : H + 1, 1 : W + 1].unbind(0)
+    scale.copy_(weight * (weight > _TINY_WEIGHT) / (2.0 * math.pi * sigma_x * sigma_y))
+    alpha_x.copy_(0.5 / sigma_x**2)
+    alpha_y.copy_(0.5 / sigma_y**2)
+    return table.view(3, -1)
 
 
 def _query_window(points, slice_index, table, shape, grid: FieldGrid, radius: int, backward: bool = False):

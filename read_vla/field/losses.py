@@ -151,7 +151,11 @@ def expert_path_loss(field: GaussianRiskField, trajectory: torch.Tensor) -> torc
         Scalar: mean over the batch and poses of ``R(x_k, y_k, t_k)^2``.
     """
     _check_trajectory(field, trajectory)
-    risk = field.query_trajectory(trajectory.to(field.dtype))  # (B, K)
+    return _expert_path_term(field.query_trajectory(trajectory.to(field.dtype)))
+
+
+def _expert_path_term(risk: torch.Tensor) -> torch.Tensor:
+    """Eq. (6) from the field at the expert's poses, ``risk (B, K)``."""
     return (risk**2).mean()
 
 
@@ -198,6 +202,13 @@ def kinematic_residual_loss(
     Returns:
         Scalar: mean over the batch of ``w_b * mean_k (R(p_kin, t_k) - target_k)^2``.
     """
+    p_kin, target, weight = _residual_inputs(field, trajectory, velocity, residual_scale, turn_scale)
+    index = torch.arange(p_kin.shape[1], device=p_kin.device).expand(p_kin.shape[:2])
+    return _residual_term(field.query(p_kin, index), target, weight)
+
+
+def _residual_inputs(field, trajectory, velocity, residual_scale, turn_scale: float):
+    """Eq. (7)'s query points ``p_kin (B, K, 2)``, targets ``(B, K)`` and sample weights ``(B,)``."""
     _check_trajectory(field, trajectory)
     B, K = trajectory.shape[:2]
     if velocity.shape != (B, 2):
@@ -217,10 +228,29 @@ def kinematic_residual_loss(
     p_kin = constant_velocity_rollout(velocity, times)  # (B, K, 2)
     residual = kinematic_residuals(traj, velocity, times)  # (B, K), the r_t of residual_scales
     target = (residual / scale).clamp(0.0, 1.0)
-    index = torch.arange(K, device=traj.device).expand(B, K)
-    risk = field.query(p_kin, index)  # (B, K)
-    weight = turn_weights(traj, turn_scale)  # (B,)
+    return p_kin, target, turn_weights(traj, turn_scale)
+
+
+def _residual_term(risk: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """Eq. (7) from the field on the rollout ``risk (B, K)``, its ``target (B, K)`` and ``weight (B,)``."""
     return (weight * ((risk - target) ** 2).mean(dim=1)).mean()
+
+
+def _point_terms(field: GaussianRiskField, targets: FieldTargets, turn_scale: float):
+    """``(gt, res)`` of Eq. (6) and (7) from one query of the expert's poses and the rollout.
+
+    One query instead of two: the window gathers and the backward's dense gradients of the
+    parameters are made once for both point sets.
+    """
+    _check_trajectory(field, targets.trajectory)
+    poses = targets.trajectory[..., :2].to(field.dtype)  # (B, K, 2)
+    p_kin, target, weight = _residual_inputs(
+        field, targets.trajectory, targets.velocity, targets.residual_scale, turn_scale
+    )
+    B, K = poses.shape[:2]
+    index = torch.arange(K, device=poses.device).expand(B, K)
+    risk = field.query(torch.cat((poses, p_kin), dim=1), torch.cat((index, index), dim=1))  # (B, 2K)
+    return _expert_path_term(risk[:, :K]), _residual_term(risk[:, K:], target, weight)
 
 
 def _check_trajectory(field: GaussianRiskField, trajectory: torch.Tensor) -> None:
@@ -313,19 +343,9 @@ def field_loss(
         zero = field.weight.sum() * 0.0
         parts.update(ndr=zero, agent=zero, reg=zero, dense=zero)
 
-    def point_term(name: str, fn):
-        if getattr(weights, name) > 0:
-            return fn()
-        with torch.no_grad():
-            return fn()
-
-    parts["gt"] = point_term("gt", lambda: expert_path_loss(field, targets.trajectory))
-    parts["res"] = point_term(
-        "res",
-        lambda: kinematic_residual_loss(
-            field, targets.trajectory, targets.velocity, targets.residual_scale, weights.turn_scale
-        ),
-    )
+    # A term of weight 0 is reported, detached below; without gradient when neither counts.
+    with torch.set_grad_enabled(torch.is_grad_enabled() and (weights.gt > 0 or weights.res > 0)):
+        parts["gt"], parts["res"] = _point_terms(field, targets, weights.turn_scale)
     total = field.weight.sum() * 0.0
     for name in PART_NAMES:
         w = getattr(weights, name)

@@ -234,6 +234,22 @@ def test_field_loss_is_weighted_sum_of_named_parts():
     assert torch.isfinite(w.grad).all() and w.grad.abs().sum() > 0
 
 
+def test_field_loss_point_terms_equal_their_own_functions_in_value_and_gradient():
+    # field_loss queries the expert's poses and the rollout together; each term must still be
+    # the one its own function gives, and so must the gradient (the two point sets differ).
+    field, w = _field(requires_grad=True)
+    targets = _targets()
+    weights = FieldLossWeights(ndr=0.0, agent=0.0, reg=0.0, gt=2.0, res=0.5)
+    total, parts = field_loss(field, targets, weights)
+    gt = expert_path_loss(field, targets.trajectory)
+    res = kinematic_residual_loss(field, targets.trajectory, targets.velocity, targets.residual_scale)
+    assert torch.equal(parts["gt"], gt.detach()) and torch.equal(parts["res"], res.detach())
+    assert gt.item() != res.item()
+    (joint,) = torch.autograd.grad(total, w)
+    (separate,) = torch.autograd.grad(2.0 * gt + 0.5 * res, w)
+    assert torch.allclose(joint, separate, rtol=1e-5, atol=1e-8) and separate.abs().sum() > 0
+
+
 @pytest.mark.parametrize("name", ["ndr", "agent", "reg", "gt", "res"])
 def test_zeroing_a_weight_removes_its_term(name):
     field, _ = _field(requires_grad=True)

@@ -454,9 +454,10 @@ def _query_window(points, slice_index, table, shape, grid: FieldGrid, radius: in
     scale, ax, ay = table.index_select(1, flat.reshape(-1)).view(3, B, n, D, D)
     dx = (points[..., 0, None] - (grid.x_min + (rows.to(points.dtype) + 0.5) * res))[..., :, None]
     dy = (points[..., 1, None] - (grid.y_min + (cols.to(points.dtype) + 0.5) * res))[..., None, :]
-    exponent = ax * dx**2 + ay * dy**2
-    live = exponent < _MAX_EXPONENT if backward else None  # past the cap the exponent is a constant
-    e = exponent.clamp_(max=_MAX_EXPONENT).neg_().exp_()
+    # -(ax dx^2 + ay dy^2), two passes over the window (the squared offsets are per row/column).
+    exponent = torch.mul(ax, -(dx**2)).addcmul_(ay, -(dy**2))
+    live = exponent > -_MAX_EXPONENT if backward else None  # past the cap the exponent is a constant
+    e = exponent.clamp_(min=-_MAX_EXPONENT).exp_()
     return scale, ax, ay, dx, dy, e, live, flat
 
 

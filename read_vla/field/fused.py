@@ -132,11 +132,20 @@ def half_profile(alpha: torch.Tensor, radius: int, resolution: float) -> torch.T
 
 
 def _forward_profiles(weight, sigma_x, sigma_y, rx: int, ry: int, resolution: float):
-    """``s X_u`` and ``Y_d`` of sources padded by ``ry`` zero-weight columns each side: ``(n, r + 1, H, W + 2 ry)``."""
-    weight = F.pad(weight, (ry, ry))
-    sigma_x, sigma_y = F.pad(sigma_x, (ry, ry), value=1.0), F.pad(sigma_y, (ry, ry), value=1.0)
+    """``s X_u`` and ``Y_d`` of the sources with ``ry`` zero columns each side: ``(n, r + 1, H, W + 2 ry)``."""
+    # The zero columns stand for sources of weight 0 (their products are exactly 0). They are
+    # concatenated to the profiles of the grid's own sources rather than padding the inputs:
+    # no profile is computed for them (3 in 10 of the work at r = 14) and no lane is masked.
     scale, ax, ay = source_terms(weight, sigma_x, sigma_y)
-    return scale[:, None] * half_profile(ax, rx, resolution), half_profile(ay, ry, resolution)
+    weighted_x = scale[:, None] * half_profile(ax, rx, resolution)
+    profile_y = half_profile(ay, ry, resolution)
+    return _zero_columns(weighted_x, ry), _zero_columns(profile_y, ry)
+
+
+def _zero_columns(tensor, ry: int):
+    """``tensor (..., W)`` with ``ry`` zero columns each side, concatenated (a pad masks every lane)."""
+    zeros = tensor.new_zeros(*tensor.shape[:-1], ry)
+    return torch.cat((zeros, tensor, zeros), dim=-1)
 
 
 def _forward_columns(weighted_x, profile_y, ry: int):
@@ -173,7 +182,7 @@ def _backward_fold(grad, rx: int, ry: int):
     folded = [grad] + [
         padded[:, rx + u : rx + u + H] + padded[:, rx - u : rx - u + H] for u in range(1, rx + 1)
     ]
-    return F.pad(torch.stack(folded, dim=1), (ry, ry))
+    return _zero_columns(torch.stack(folded, dim=1), ry)
 
 
 def _backward_columns(folded, profile_y, ry: int, resolution: float):

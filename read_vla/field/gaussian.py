@@ -481,7 +481,7 @@ class _Query(torch.autograd.Function):
             scale, *_, e, _, _ = _query_window(
                 points[:, part], slice_index[:, part], table, weight.shape, grid, radius
             )
-            out.append((scale * e).sum(dim=(-2, -1)))
+            out.append(e.mul_(scale).sum(dim=(-2, -1)))  # e is not needed after: no temporary
         return torch.cat(out, dim=1)
 
     @staticmethod

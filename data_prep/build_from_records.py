@@ -2,7 +2,7 @@
 
     python data_prep/build_from_records.py --records logs.jsonl --image-root images/ --out data/mine
 
-Each record holds the schema's fields (the README's "Record format", ``read_vla.data.records``)
+Each record holds the schema's fields (docs/record_format.md, ``read_vla.data.records``)
 with ``image`` a path under ``--image-root``. Every record is validated; the first bad one
 stops the build with its line, field and reason, unless ``--skip-invalid`` (then rejected
 records go to ``OUT/rejects.jsonl``). Records that name no split are grouped by ``log_name``

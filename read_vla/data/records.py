@@ -85,7 +85,7 @@ AGENT_TYPE_SYNONYMS = {
     "cone": "traffic_cone",
 }
 
-# A complete record: every field a record may hold (the README's "Record format" shows the
+# A complete record: every field a record may hold (docs/record_format.md shows the
 # same object; ``build_from_records.py --help`` prints it). In a records file it is one line.
 EXAMPLE_RECORD = {
     "token": "log-0042-000130",
@@ -144,7 +144,7 @@ EXAMPLE_RECORD = {
 }
 
 
-# Plain-text guide to every record field (``build_from_records.py --help``; the README has the
+# Plain-text guide to every record field (``build_from_records.py --help``; docs/record_format.md has the
 # same as a table). Frame: NAVSIM's ego frame at the current pose (read_vla/conventions.py).
 FIELD_GUIDE = """\
 Frame and units: every position is in the ego frame of the current pose (origin at the rear

@@ -1,6 +1,6 @@
 # qa_qwen3vl_2b_navsim: stage 1 (driving QA) for Qwen3-VL-2B on NAVSIM scenes, with LoRA.
 # The questions come from the NAVSIM scene dataset of the READ preset (qwen3vl_2b_navsim.yaml,
-# README "NAVSIM"), built once into data.path, its splits kept:
+# docs/navsim.md), built once into data.path, its splits kept:
 #   accelerate launch --config_file recipes/accelerate/single_gpu.yaml recipes/train_qa.py \
 #       --config recipes/configs/qa_qwen3vl_2b_navsim.yaml --set data.scenes=/data/navsim_scenes
 # Then stage 2 from the merged stage-1 model:

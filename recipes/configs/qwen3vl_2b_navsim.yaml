@@ -2,7 +2,7 @@
 # NAVSIM with the front camera image, the navigation command as text, Nr = 80 risk
 # latents and M = 6 trajectory queries, for 20 epochs on eight GPUs.
 #
-# Data (README, "NAVSIM"): navtrain with 2% of its logs held out for validation, navtest as
+# Data (docs/navsim.md): navtrain with 2% of its logs held out for validation, navtest as
 # the test split, joined into data.path (train / validation / test splits):
 #   python data_prep/build_navsim.py --split trainval --tokens $NAVSIM_DEVKIT_ROOT/navsim/planning/script/config/common/train_test_split/scene_filter/navtrain.yaml \
 #       --val-fraction 0.02 --num-proc 16 --out outputs/data/navsim_navtrain

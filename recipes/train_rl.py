@@ -249,7 +249,7 @@ def setup(config: RLTrainingConfig, args: argparse.Namespace) -> RLRun:
     scheduler = make_scheduler(optimizer, config.schedule, steps_total)
     model, optimizer = accelerator.prepare(model, optimizer)
     rl = config.rl
-    policy = GaussianTrajectoryPolicy(rl.sigma_xy, rl.sigma_heading, rl.sample_proposal)
+    policy = GaussianTrajectoryPolicy(rl.sigma_xy, rl.sigma_heading, rl.sample_proposal, rl.increments)
     log(
         f"GRPO on {len(train_set)} training scenes: {config.train.per_device_batch_size} scenes x {rl.group_size} "
         f"samples a step, reward {rl.reward} (PDM {rl.version}), {steps_total} steps from {config.model.base}"

@@ -7,7 +7,11 @@ The planner's proposals ``(B, M, K, 3)`` and score logits ``(B, M)`` define the 
     tau | m ~ N(proposals[m], diag(sigma^2))              the poses around it
 
 with one standard deviation per pose coordinate, ``sigma = (sigma_xy, sigma_xy,
-sigma_heading)`` for every pose (``GaussianTrajectoryPolicy``). A trajectory's
+sigma_heading)`` for every pose (``GaussianTrajectoryPolicy``). With ``increments`` the noise
+of pose ``k`` is instead the sum of ``k`` independent steps of that deviation (a random walk
+along the plan, covariance ``sigma^2 L L^T`` with ``L`` the lower-triangular ones): samples
+drift smoothly away from the proposal, as a driver's plan does, instead of jittering pose by
+pose; the density is that of the steps, ``N(tau_k - tau_(k-1) - (mu_k - mu_(k-1)); 0, sigma)``. A trajectory's
 log-probability is ``log softmax(scores)[m] + sum_k,c log N(tau_kc; mu_mkc, sigma_c)``; the
 deterministic plan (the mean of the best-scored proposal) is what ``Planner.plan`` returns
 and stays the policy's mode.
@@ -46,11 +50,13 @@ class GaussianTrajectoryPolicy:
         sample_proposal: draw the proposal from the score head's softmax; otherwise every
             sample is drawn around the best-scored proposal and its log-probability has no
             categorical term (one proposal: the same either way).
+        increments: the noise is a random walk of independent steps along the poses (above).
     """
 
     sigma_xy: float = 0.5
     sigma_heading: float = 0.05
     sample_proposal: bool = True
+    increments: bool = False
 
     def __post_init__(self) -> None:
         for name in ("sigma_xy", "sigma_heading"):
@@ -90,7 +96,16 @@ class GaussianTrajectoryPolicy:
             index = scores.argmax(dim=-1, keepdim=True).expand(B, group_size)
         means = torch.gather(proposals, 1, index[..., None, None].expand(B, group_size, K, 3))
         noise = torch.randn(means.shape, dtype=means.dtype, device=means.device, generator=generator)
-        return means + noise * self.sigma(means), index
+        noise = noise * self.sigma(means)
+        if self.increments:
+            noise = noise.cumsum(dim=-2)  # pose k: the sum of the first k steps
+        return means + noise, index
+
+    def _steps(self, offsets: torch.Tensor) -> torch.Tensor:
+        """Offsets from the mean ``(..., K, 3)`` as the independent draws behind them."""
+        if not self.increments:
+            return offsets
+        return torch.diff(offsets, dim=-2, prepend=torch.zeros_like(offsets[..., :1, :]))
 
     def log_prob(
         self, proposals: torch.Tensor, scores: torch.Tensor, trajectories: torch.Tensor, index: torch.Tensor
@@ -107,7 +122,7 @@ class GaussianTrajectoryPolicy:
         G = trajectories.shape[1]
         means = torch.gather(proposals, 1, index[..., None, None].expand(B, G, K, 3))
         sigma = self.sigma(means)
-        z = (trajectories.to(means.dtype) - means) / sigma
+        z = self._steps(trajectories.to(means.dtype) - means) / sigma
         gaussian = (-0.5 * z.square() - torch.log(sigma) - 0.5 * LOG_2PI).sum(dim=(-1, -2))
         if self.sample_proposal and M > 1:
             gaussian = gaussian + torch.gather(torch.log_softmax(scores.float(), dim=-1), 1, index).to(
@@ -129,9 +144,8 @@ class GaussianTrajectoryPolicy:
         for one proposal, an upper bound otherwise.
         """
         sigma = self.sigma(proposals)
-        gaussian = ((proposals - reference_proposals.to(proposals.dtype)) / sigma).square().sum(
-            dim=(-1, -2)
-        ) / 2
+        shift = self._steps(proposals - reference_proposals.to(proposals.dtype))
+        gaussian = (shift / sigma).square().sum(dim=(-1, -2)) / 2
         if not (self.sample_proposal and proposals.shape[1] > 1):
             index = scores.argmax(dim=-1, keepdim=True)
             return torch.gather(gaussian, 1, index)[:, 0]

@@ -41,6 +41,7 @@ class RLConfig:
     sigma_xy: float = 0.5  # m: the policy's standard deviation of every pose's x and y
     sigma_heading: float = 0.05  # rad: and of its heading
     sample_proposal: bool = True  # draw the proposal from the score head (False: the best one)
+    increments: bool = False  # the noise is a random walk along the poses (smooth samples), not per pose
     reward: str = "pdms"  # pdms (v1 score), epdms (v2 score) or weighted (reward_weights over sub-scores)
     reward_weights: dict = field(default_factory=dict)  # weighted only: sub-score -> weight
     risk_weight: float = 0.0  # subtract this times the sample's mean risk on the model's field

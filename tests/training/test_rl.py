@@ -153,3 +153,27 @@ def test_a_reward_for_leftward_plans_moves_the_plans_left_in_a_few_steps():
     assert (lateral.mean(-1) > 0.5).all() and (lateral > 0.2).all()  # every pose of every scene moved left
     # the unrewarded direction only drifts with the sampling noise, far less than the rewarded one moves
     assert proposals.detach()[..., 0].abs().mean() < lateral.mean() / 3
+
+
+def test_random_walk_noise_has_the_density_and_kl_of_its_covariance():
+    """``increments``: pose k's noise sums k steps, covariance sigma^2 L L^T (L: lower-triangular ones)."""
+    policy = GaussianTrajectoryPolicy(sigma_xy=0.3, sigma_heading=0.02, increments=True)
+    proposals, scores = heads(B=1, M=1)
+    trajectories, index = policy.sample(proposals, scores, 3, torch.Generator().manual_seed(2))
+    ones = torch.tril(torch.ones(8, 8, dtype=torch.float64))
+    expected = torch.zeros(1, 3, dtype=torch.float64)
+    for c, sigma in enumerate((0.3, 0.3, 0.02)):
+        walk = torch.distributions.MultivariateNormal(proposals[0, 0, :, c], sigma**2 * ones @ ones.T)
+        expected[0] += walk.log_prob(trajectories[0, :, :, c])
+    torch.testing.assert_close(policy.log_prob(proposals, scores, trajectories, index), expected)
+    # the spread grows with the pose: sqrt(k) steps
+    many, _ = policy.sample(proposals, scores, 20000, torch.Generator().manual_seed(0))
+    spread = (many[0] - proposals[0, 0]).std(0)[:, 0]
+    torch.testing.assert_close(
+        spread, 0.3 * torch.arange(1, 9, dtype=torch.float64).sqrt(), rtol=0.03, atol=0
+    )
+    # KL of two walks around means that differ by a constant offset: only the first step differs
+    moved = proposals + torch.tensor([0.3, 0.0, 0.0], dtype=torch.float64)
+    torch.testing.assert_close(
+        policy.kl(moved, scores, proposals, scores), torch.tensor([0.5], dtype=torch.float64)
+    )

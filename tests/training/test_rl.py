@@ -177,3 +177,37 @@ def test_random_walk_noise_has_the_density_and_kl_of_its_covariance():
     torch.testing.assert_close(
         policy.kl(moved, scores, proposals, scores), torch.tensor([0.5], dtype=torch.float64)
     )
+
+
+def test_a_reward_for_leftward_plans_moves_the_tiny_planner_left(tiny_base):
+    """The objective through a real planner: its proposals' log-probabilities carry the gradient."""
+    from read_vla.data.collator import ReadVLACollator
+    from read_vla.data.synthetic import make_scene
+    from read_vla.model import ReadVLAForPlanning
+    from tests.model.conftest import tiny_config
+
+    torch.manual_seed(0)
+    model = ReadVLAForPlanning.from_base(tiny_base, tiny_config())
+    config = model.config
+    collate = ReadVLACollator(
+        model.processor, config.num_risk_tokens, config.num_queries, grid=config.grid, padding_side="left"
+    )
+    batch = collate([make_scene(seed) for seed in range(4)])
+    policy = GaussianTrajectoryPolicy(sigma_xy=0.25, sigma_heading=0.02, increments=True)
+    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=5e-3)
+    model.train()
+    lateral = []
+    for _ in range(8):
+        with torch.no_grad():
+            old = model(**batch)
+            samples, index = policy.sample(old.proposals.double(), old.scores.double(), 6)
+            old_log_prob = policy.log_prob(old.proposals.double(), old.scores.double(), samples, index)
+        lateral.append(float(old.trajectory[:, -1, 1].mean()))
+        advantages = group_advantages(samples[..., 1].mean(-1))  # reward: the mean y, left is positive
+        output = model(**batch)
+        log_prob = policy.log_prob(output.proposals.double(), output.scores.double(), samples, index)
+        loss, _ = policy_loss(log_prob, old_log_prob, advantages)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    assert lateral[-1] - lateral[0] > 0.1, lateral  # the final pose moved left (a wrong sign moves it right)

@@ -10,7 +10,7 @@ from safetensors.torch import save_file
 from read_vla.field import FieldGrid
 from read_vla.files import current_umask, honour_umask, temporary_dir
 from read_vla.viz.field import plot_field
-from tests.recipes.test_training_checkpoint import save
+from tests.training.test_checkpoint import save
 
 
 @pytest.fixture(params=[0o022, 0o077])

@@ -56,6 +56,72 @@ def _image_size(text: str):
     return width, height
 
 
+def _add_scene_options(group) -> None:
+    """Which scenes: NAVSIM's scene-filter settings and a token list."""
+    group.add_argument(
+        "--num-history",
+        type=int,
+        metavar="N",
+        help="history frames incl. the current one (default: 4, or the YAML's)",
+    )
+    group.add_argument(
+        "--num-future", type=int, metavar="N", help="future frames, >= 8 (default: 8, or the YAML's)"
+    )
+    group.add_argument(
+        "--frame-interval",
+        type=_frame_interval,
+        metavar="N",
+        help="frames between scene starts; none = non-overlapping (default: 1, or the YAML's)",
+    )
+    group.add_argument(
+        "--has-route",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="keep only scenes whose current frame has a route (default: on, or the YAML's)",
+    )
+    group.add_argument(
+        "--tokens",
+        metavar="FILE",
+        help="token list (text, one per line, or JSON) or NAVSIM scene-filter YAML (default: none, all scenes)",
+    )
+
+
+def _add_row_options(group) -> None:
+    """Where the scenes go and what a row stores."""
+    group.add_argument(
+        "--output-split",
+        choices=("train", "validation", "test"),
+        help="split the scenes go to (default: test when SPLIT names test logs, else train)",
+    )
+    group.add_argument(
+        "--val-fraction",
+        type=float,
+        default=0.0,
+        help="share of training logs (hashed by name) put in validation instead (default: 0.0)",
+    )
+    group.add_argument(
+        "--test-fraction",
+        type=float,
+        default=0.0,
+        help="share of training logs (hashed by name) put in test instead (default: 0.0)",
+    )
+    group.add_argument(
+        "--image-size",
+        type=_image_size,
+        default=(512, 288),
+        help="WIDTHxHEIGHT of the stored front image, or original to keep the file (default: 512x288)",
+    )
+    group.add_argument(
+        "--image-quality", type=int, default=90, help="JPEG quality of resized images (default: 90)"
+    )
+    group.add_argument(
+        "--map-radius", type=float, default=100.0, help="metres of map kept around the ego (default: 100)"
+    )
+    group.add_argument(
+        "--format", choices=("arrow", "parquet"), default="arrow", help="storage format (default: arrow)"
+    )
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     env_data, env_maps = os.environ.get("OPENSCENE_DATA_ROOT"), os.environ.get("NUPLAN_MAPS_ROOT")
     parser = argparse.ArgumentParser(
@@ -77,32 +143,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         help=f"NUPLAN_MAPS_ROOT: the nuPlan maps (default: $NUPLAN_MAPS_ROOT = {env_maps or 'unset'})",
     )
     parser.add_argument("--out", required=True, metavar="DIR", help="output dataset folder")
-    parser.add_argument(
-        "--num-history",
-        type=int,
-        metavar="N",
-        help="history frames incl. the current one (default: 4, or the YAML's)",
-    )
-    parser.add_argument(
-        "--num-future", type=int, metavar="N", help="future frames, >= 8 (default: 8, or the YAML's)"
-    )
-    parser.add_argument(
-        "--frame-interval",
-        type=_frame_interval,
-        metavar="N",
-        help="frames between scene starts; none = non-overlapping (default: 1, or the YAML's)",
-    )
-    parser.add_argument(
-        "--has-route",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="keep only scenes whose current frame has a route (default: on, or the YAML's)",
-    )
-    parser.add_argument(
-        "--tokens",
-        metavar="FILE",
-        help="token list (text, one per line, or JSON) or NAVSIM scene-filter YAML (default: none, all scenes)",
-    )
+    _add_scene_options(parser.add_argument_group("scenes (NAVSIM's scene filter)"))
     parser.add_argument(
         "--num-proc", type=int, default=1, metavar="N", help="worker processes, over logs (default: 1)"
     )
@@ -117,38 +158,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument(
         "--overwrite", action="store_true", help="replace OUT and discard an unfinished build (default: off)"
     )
-    parser.add_argument(
-        "--output-split",
-        choices=("train", "validation", "test"),
-        help="split the scenes go to (default: test when SPLIT names test logs, else train)",
-    )
-    parser.add_argument(
-        "--val-fraction",
-        type=float,
-        default=0.0,
-        help="share of training logs (hashed by name) put in validation instead (default: 0.0)",
-    )
-    parser.add_argument(
-        "--test-fraction",
-        type=float,
-        default=0.0,
-        help="share of training logs (hashed by name) put in test instead (default: 0.0)",
-    )
-    parser.add_argument(
-        "--image-size",
-        type=_image_size,
-        default=(512, 288),
-        help="WIDTHxHEIGHT of the stored front image, or original to keep the file (default: 512x288)",
-    )
-    parser.add_argument(
-        "--image-quality", type=int, default=90, help="JPEG quality of resized images (default: 90)"
-    )
-    parser.add_argument(
-        "--map-radius", type=float, default=100.0, help="metres of map kept around the ego (default: 100)"
-    )
-    parser.add_argument(
-        "--format", choices=("arrow", "parquet"), default="arrow", help="storage format (default: arrow)"
-    )
+    _add_row_options(parser.add_argument_group("rows and splits"))
     parser.add_argument(
         "--merge",
         nargs="+",

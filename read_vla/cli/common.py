@@ -203,6 +203,27 @@ def _risk(field, trajectories):
 SELECTED = "model+field_select"
 
 
+def _refine_chunk(chunk, chunk_plans: dict, names: list[str], refine):
+    """Every planner's trajectory of each scene refined on the chunk's field, in one batch.
+
+    Each trajectory is one candidate of a batched refinement ``(B, P, K, 3)``, optimised on its
+    own as one at a time would be; float64 in, so trajectories left alone come back bit for bit.
+    Returns ``(after (B, P, K, 3), refined flags (B, P), seconds)``.
+    """
+    import numpy as np
+    import torch
+
+    from read_vla.refine import refine_trajectories
+
+    stacked = np.stack([chunk_plans[name] for name in names], axis=1)
+    started = time.perf_counter()
+    result = refine_trajectories(
+        torch.as_tensor(stacked, dtype=torch.float64, device=chunk.field.weight.device), chunk.field, refine
+    )
+    seconds = time.perf_counter() - started
+    return result.trajectories.detach().double().cpu().numpy(), result.refined.cpu().numpy(), seconds
+
+
 def field_pass(dataset, source, runs: dict, refine, batch_size: int, progress: bool, desc: str):
     """One pass over ``dataset`` in chunks: the field of every chunk, the model's plans (for a
     model source), terminal and mean risk of every planner, and (``refine``: a RefineConfig)
@@ -218,11 +239,9 @@ def field_pass(dataset, source, runs: dict, refine, batch_size: int, progress: b
         without ``refine``), and the model's ``(N, M, K, 3)`` proposals (or ``None``).
     """
     import numpy as np
-    import torch
     from tqdm.auto import tqdm
 
     from read_vla.eval.report import PlannerRun
-    from read_vla.refine import refine_trajectories
 
     N = len(dataset)
     model_plans, proposals, selected, model_seconds = [], [], [], 0.0
@@ -258,19 +277,7 @@ def field_pass(dataset, source, runs: dict, refine, batch_size: int, progress: b
                 risk = _risk(chunk.field, plans)
                 terminal[name][indices], mean[name][indices] = risk[:, -1], risk.mean(axis=1)
             if refine is not None:
-                # Every planner's trajectory of a scene is one candidate of one batched
-                # refinement (B, P, K, 3): each is optimised on its own, as one at a time would.
-                # float64 in: trajectories left alone come back bit for bit.
-                stacked = np.stack([chunk_plans[name] for name in runs], axis=1)
-                started = time.perf_counter()
-                result = refine_trajectories(
-                    torch.as_tensor(stacked, dtype=torch.float64, device=chunk.field.weight.device),
-                    chunk.field,
-                    refine,
-                )
-                seconds = time.perf_counter() - started
-                after_all = result.trajectories.detach().double().cpu().numpy()  # (B, P, K, 3)
-                flags = result.refined.cpu().numpy()  # (B, P)
+                after_all, flags, seconds = _refine_chunk(chunk, chunk_plans, list(runs), refine)
                 for p, name in enumerate(runs):
                     refine_seconds[name] += seconds / len(runs)  # shared equally
                     after = after_all[:, p]

@@ -240,6 +240,9 @@ def setup(config: RLTrainingConfig, args: argparse.Namespace) -> RLRun:
     set_seed(config.seed)
     model = ReadVLAForPlanning.from_pretrained(config.model.base, is_trainable=True)
     _freeze_the_field(model)
+    if config.rl.train == "head":  # the backbone and the placeholder rows keep their stage-2 weights
+        for name, parameter in model.named_parameters():
+            parameter.requires_grad_(name.startswith("trajectory_head."))
     reference = None
     if config.rl.kl_weight > 0:
         reference = copy.deepcopy(model).eval().requires_grad_(False).to(accelerator.device)

@@ -42,6 +42,7 @@ class RLConfig:
     sigma_heading: float = 0.05  # rad: and of its heading
     sample_proposal: bool = True  # draw the proposal from the score head (False: the best one)
     increments: bool = False  # the noise is a random walk along the poses (smooth samples), not per pose
+    train: str = "all"  # all: what the stage-2 checkpoint trains; head: the trajectory head alone
     reward: str = "pdms"  # pdms (v1 score), epdms (v2 score) or weighted (reward_weights over sub-scores)
     reward_weights: dict = field(default_factory=dict)  # weighted only: sub-score -> weight
     risk_weight: float = 0.0  # subtract this times the sample's mean risk on the model's field
@@ -94,6 +95,7 @@ class RLConfig:
         )
         _require(self.kl_weight >= 0, "rl.kl_weight", f"must be >= 0, got {self.kl_weight}")
         _require(self.bc_weight >= 0, "rl.bc_weight", f"must be >= 0, got {self.bc_weight}")
+        _require(self.train in ("all", "head"), "rl.train", f"must be all or head, got {self.train!r}")
         _require(self.score_num_proc >= 1, "rl.score_num_proc", f"must be >= 1, got {self.score_num_proc}")
 
     @property

@@ -119,9 +119,75 @@ def _reading(path, what: str):
         ) from None
 
 
+def _load_adapter_backbone(directory: Path, config, base_model_name_or_path, is_trainable, trust_remote_code):
+    """The base Qwen3-VL with the checkpoint's LoRA adapter (and its trained vision weights)."""
+    from peft import PeftModel
+
+    base = str(base_model_name_or_path or config.base_model_name_or_path)
+    try:
+        model = backbone_lib.load_qwen3_vl(base, config, trust_remote_code)
+    except (OSError, ValueError) as error:
+        raise ValueError(
+            f"{directory} is an adapter checkpoint and its base model {base} cannot be loaded "
+            f"({_first_line(error)}); pass the base model's folder or hub id (read-vla infer --base, "
+            "base_model_name_or_path=...)"
+        ) from None
+    rows = model.get_input_embeddings().weight.shape[0]
+    if config.backbone_vocab_size is not None and rows < config.backbone_vocab_size:
+        model.resize_token_embeddings(config.backbone_vocab_size, mean_resizing=False)
+    elif config.backbone_vocab_size is not None and rows != config.backbone_vocab_size:
+        raise ValueError(
+            f"{base}: the base model has {rows} embedding rows but the checkpoint was trained with "
+            f"{config.backbone_vocab_size}; pass the base model it was trained from"
+        )
+    with warnings.catch_warnings():
+        # See backbone.apply_training_mode: the tied LM head is never run by the planner.
+        warnings.filterwarnings("ignore", message=".*tie_word_embeddings.*", category=UserWarning)
+        with _reading(directory / ADAPTER_DIR, "LoRA adapter"):
+            backbone = PeftModel.from_pretrained(
+                model, str(directory / ADAPTER_DIR), is_trainable=is_trainable
+            )
+    if is_trainable:
+        # Before the copy below: trained vision weights come back into float32 storage exactly.
+        backbone_lib.set_vision_trainable(backbone, config)
+        upcast_trainable(None, backbone_lib.unwrap(backbone).model.visual)
+    if (directory / VISION_FILE).is_file():
+        tensors = _load_tensors(directory / VISION_FILE)
+        inner = backbone_lib.unwrap(backbone)
+        unknown = [n for n in tensors if n not in dict(inner.named_parameters())]
+        if unknown:
+            raise ValueError(f"{directory / VISION_FILE}: unknown backbone weights {unknown[:3]}")
+        with torch.no_grad():
+            for name, value in tensors.items():
+                inner.get_parameter(name).copy_(value)
+    return backbone
+
+
+def _load_heads(planner, directory: Path) -> None:
+    """The field decoder's and the trajectory head's weights, each checked against the config."""
+    state = _load_tensors(directory / HEADS_FILE)
+    expected = set(_heads_state(planner))
+    missing, unexpected = sorted(expected - set(state)), sorted(set(state) - expected)
+    if missing or unexpected:
+        raise ValueError(
+            f"{directory / HEADS_FILE}: does not match the config's heads "
+            f"(missing {missing[:3]}, unexpected {unexpected[:3]})"
+        )
+    built = _heads_state(planner)
+    for name in sorted(state):
+        if state[name].shape != built[name].shape:
+            raise ValueError(
+                f"{directory / HEADS_FILE}: weight {name} has shape {tuple(state[name].shape)} but "
+                f"{directory / 'config.json'} builds {tuple(built[name].shape)}; the config no longer matches "
+                "the weights: restore it from the training run (its model/config.json)"
+            )
+    for prefix in ("field_decoder", "trajectory_head"):
+        part = {k[len(prefix) + 1 :]: v for k, v in state.items() if k.startswith(prefix + ".")}
+        getattr(planner, prefix).load_state_dict(part, strict=False)
+
+
 def load(cls, directory, *, base_model_name_or_path=None, is_trainable=False, trust_remote_code=False):
     """Load a planner written by ``save`` (adapter, full or merged layout)."""
-    from peft import PeftModel
 
     directory = Path(directory)
     if not (directory / "config.json").is_file():
@@ -143,43 +209,9 @@ def load(cls, directory, *, base_model_name_or_path=None, is_trainable=False, tr
             model = backbone_lib.load_qwen3_vl(directory / BACKBONE_DIR, config, trust_remote_code)
         backbone = backbone_lib.apply_training_mode(model, config) if is_trainable else model
     elif (directory / ADAPTER_DIR / "adapter_config.json").is_file():
-        base = str(base_model_name_or_path or config.base_model_name_or_path)
-        try:
-            model = backbone_lib.load_qwen3_vl(base, config, trust_remote_code)
-        except (OSError, ValueError) as error:
-            raise ValueError(
-                f"{directory} is an adapter checkpoint and its base model {base} cannot be loaded "
-                f"({_first_line(error)}); pass the base model's folder or hub id (read-vla infer --base, "
-                "base_model_name_or_path=...)"
-            ) from None
-        rows = model.get_input_embeddings().weight.shape[0]
-        if config.backbone_vocab_size is not None and rows < config.backbone_vocab_size:
-            model.resize_token_embeddings(config.backbone_vocab_size, mean_resizing=False)
-        elif config.backbone_vocab_size is not None and rows != config.backbone_vocab_size:
-            raise ValueError(
-                f"{base}: the base model has {rows} embedding rows but the checkpoint was trained with "
-                f"{config.backbone_vocab_size}; pass the base model it was trained from"
-            )
-        with warnings.catch_warnings():
-            # See backbone.apply_training_mode: the tied LM head is never run by the planner.
-            warnings.filterwarnings("ignore", message=".*tie_word_embeddings.*", category=UserWarning)
-            with _reading(directory / ADAPTER_DIR, "LoRA adapter"):
-                backbone = PeftModel.from_pretrained(
-                    model, str(directory / ADAPTER_DIR), is_trainable=is_trainable
-                )
-        if is_trainable:
-            # Before the copy below: trained vision weights come back into float32 storage exactly.
-            backbone_lib.set_vision_trainable(backbone, config)
-            upcast_trainable(None, backbone_lib.unwrap(backbone).model.visual)
-        if (directory / VISION_FILE).is_file():
-            tensors = _load_tensors(directory / VISION_FILE)
-            inner = backbone_lib.unwrap(backbone)
-            unknown = [n for n in tensors if n not in dict(inner.named_parameters())]
-            if unknown:
-                raise ValueError(f"{directory / VISION_FILE}: unknown backbone weights {unknown[:3]}")
-            with torch.no_grad():
-                for name, value in tensors.items():
-                    inner.get_parameter(name).copy_(value)
+        backbone = _load_adapter_backbone(
+            directory, config, base_model_name_or_path, is_trainable, trust_remote_code
+        )
     else:
         raise FileNotFoundError(
             f"{directory}: holds neither {ADAPTER_DIR}/adapter_config.json nor {BACKBONE_DIR}/config.json; "
@@ -189,25 +221,7 @@ def load(cls, directory, *, base_model_name_or_path=None, is_trainable=False, tr
         backbone_lib.freeze(backbone)
 
     planner = cls(config, backbone)
-    state = _load_tensors(directory / HEADS_FILE)
-    expected = set(_heads_state(planner))
-    missing, unexpected = sorted(expected - set(state)), sorted(set(state) - expected)
-    if missing or unexpected:
-        raise ValueError(
-            f"{directory / HEADS_FILE}: does not match the config's heads "
-            f"(missing {missing[:3]}, unexpected {unexpected[:3]})"
-        )
-    built = _heads_state(planner)
-    for name in sorted(state):
-        if state[name].shape != built[name].shape:
-            raise ValueError(
-                f"{directory / HEADS_FILE}: weight {name} has shape {tuple(state[name].shape)} but "
-                f"{directory / 'config.json'} builds {tuple(built[name].shape)}; the config no longer matches "
-                "the weights: restore it from the training run (its model/config.json)"
-            )
-    for prefix in ("field_decoder", "trajectory_head"):
-        part = {k[len(prefix) + 1 :]: v for k, v in state.items() if k.startswith(prefix + ".")}
-        getattr(planner, prefix).load_state_dict(part, strict=False)
+    _load_heads(planner, directory)
     if not (directory / STATISTICS_FILE).is_file():
         # Without them the targets would be de-normalised with the identity: different plans, no error.
         raise FileNotFoundError(

@@ -72,6 +72,61 @@ def over(rgba, background) -> tuple[float, float, float]:
     return tuple(alpha * c + (1.0 - alpha) * b for c, b in zip(colour, to_rgb(background)))
 
 
+def _draw_lanes(ax, lanes) -> None:
+    """Lane centrelines (the route's in green) with small arrows along their direction of travel."""
+    arrows = []
+    for lane in lanes:
+        centerline = np.asarray(lane["centerline"], dtype=np.float64)
+        line = _bev(centerline)
+        if lane["on_route"]:
+            ax.plot(line[:, 0], line[:, 1], color="#43a047", lw=0.9, alpha=0.8, zorder=2)
+        else:
+            ax.plot(line[:, 0], line[:, 1], color="#9e9e9e", lw=0.5, ls="--", zorder=2)
+        arrows.append(_direction_marks(centerline))
+    if arrows:
+        # Small arrows along every lane show its direction of travel.
+        marks = np.concatenate(arrows)
+        if len(marks):
+            start, step = _bev(marks[:, :2]), _bev(marks[:, 2:])
+            ax.quiver(
+                start[:, 0],
+                start[:, 1],
+                step[:, 0],
+                step[:, 1],
+                color="#616161",
+                angles="xy",
+                scale_units="xy",
+                scale=1.0,
+                width=0.004,
+                headwidth=4,
+                zorder=2,
+            )
+
+
+def _draw_agents(ax, agents) -> None:
+    """Each agent's box at t = 0, its future path and its last box, coloured by kind."""
+    for boxes, valid, kind in zip(agents["boxes"], agents["valid"], agents["type"]):
+        colour = TYPE_COLOURS.get(kind, STATIC_COLOUR)
+        if valid[0]:
+            ax.add_patch(
+                Polygon(_bev(_corners(boxes[0])), closed=True, facecolor=colour, alpha=0.85, zorder=4)
+            )
+        future = _bev(boxes[1:, :2][valid[1:]])
+        if len(future) and np.ptp(future, axis=0).max() > 0.3:
+            ax.plot(future[:, 0], future[:, 1], color=colour, lw=0.8, marker=".", ms=2.5, zorder=4)
+            ax.add_patch(
+                Polygon(
+                    _bev(_corners(boxes[-1])),
+                    closed=True,
+                    facecolor="none",
+                    edgecolor=colour,
+                    lw=0.6,
+                    ls="--",
+                    zorder=4,
+                )
+            )
+
+
 def _draw_bev(ax, row: Mapping, grid: FieldGrid) -> None:
     ax.set_facecolor(OUTSIDE_COLOUR)
     for polygon in row["drivable_area"]:
@@ -112,59 +167,13 @@ def _draw_bev(ax, row: Mapping, grid: FieldGrid) -> None:
             zorder=1,
         )
     )
-    arrows = []
-    for lane in row["lanes"]:
-        centerline = np.asarray(lane["centerline"], dtype=np.float64)
-        line = _bev(centerline)
-        if lane["on_route"]:
-            ax.plot(line[:, 0], line[:, 1], color="#43a047", lw=0.9, alpha=0.8, zorder=2)
-        else:
-            ax.plot(line[:, 0], line[:, 1], color="#9e9e9e", lw=0.5, ls="--", zorder=2)
-        arrows.append(_direction_marks(centerline))
-    if arrows:
-        # Small arrows along every lane show its direction of travel.
-        marks = np.concatenate(arrows)
-        if len(marks):
-            start, step = _bev(marks[:, :2]), _bev(marks[:, 2:])
-            ax.quiver(
-                start[:, 0],
-                start[:, 1],
-                step[:, 0],
-                step[:, 1],
-                color="#616161",
-                angles="xy",
-                scale_units="xy",
-                scale=1.0,
-                width=0.004,
-                headwidth=4,
-                zorder=2,
-            )
+    _draw_lanes(ax, row["lanes"])
     for polygon in red_lights_at(row, 0):
         ax.add_patch(Polygon(_bev(polygon), closed=True, facecolor="#e53935", alpha=0.6, zorder=3))
     route = _bev(row["route"])
     if len(route):
         ax.plot(route[:, 0], route[:, 1], color="#1565c0", lw=1.2, alpha=0.6, zorder=3, label="route")
-    agents = row["agents"]
-    for boxes, valid, kind in zip(agents["boxes"], agents["valid"], agents["type"]):
-        colour = TYPE_COLOURS.get(kind, STATIC_COLOUR)
-        if valid[0]:
-            ax.add_patch(
-                Polygon(_bev(_corners(boxes[0])), closed=True, facecolor=colour, alpha=0.85, zorder=4)
-            )
-        future = _bev(boxes[1:, :2][valid[1:]])
-        if len(future) and np.ptp(future, axis=0).max() > 0.3:
-            ax.plot(future[:, 0], future[:, 1], color=colour, lw=0.8, marker=".", ms=2.5, zorder=4)
-            ax.add_patch(
-                Polygon(
-                    _bev(_corners(boxes[-1])),
-                    closed=True,
-                    facecolor="none",
-                    edgecolor=colour,
-                    lw=0.6,
-                    ls="--",
-                    zorder=4,
-                )
-            )
+    _draw_agents(ax, row["agents"])
     ego = np.array([EGO_REAR_TO_CENTER, 0.0, 0.0, EGO_LENGTH, EGO_WIDTH])
     ax.add_patch(Polygon(_bev(_corners(ego)), closed=True, facecolor="#212121", zorder=5))
     trajectory = np.asarray(row["trajectory"])

@@ -197,6 +197,40 @@ def _summary(values: np.ndarray, grid, view) -> str:
     )
 
 
+def _draw_inset(main, average, grid, vmax: float, view) -> None:
+    """The whole grid's time-averaged field in a corner of ``main``, with the view outlined."""
+    box = main.inset_axes([0.02, 0.62, 0.3, 0.36])
+    _draw_field(box, average, grid, vmax, contours=False)
+    box.add_patch(
+        Rectangle(
+            (view[2], view[0]),
+            view[3] - view[2],
+            view[1] - view[0],
+            fill=False,
+            edgecolor="white",
+            linewidth=1.0,
+        )
+    )
+    _setup(box, (grid.x_min, grid.x_max, grid.y_min, grid.y_max), labels=False)
+    box.set_xticks([])
+    box.set_yticks([])
+    for spine in box.spines.values():
+        spine.set_edgecolor("white")
+    box.set_title("whole grid", fontsize=6, color="white", pad=1)
+
+
+def _default_title(plans) -> str:
+    """The commands, the ego speed and each plan's mean risk."""
+    first = plans[0]
+    commands = ", ".join(p.command for p in plans)
+    refined = ", refined" if any(p.refined for p in plans) else ""
+    risks = ", ".join(f"{p.mean_risk:.3f}" for p in plans)
+    title = f"{commands} at {first.velocity[0]:.1f} m/s: mean risk along the plan {risks}{refined}"
+    if len(plans) > 1:
+        title += f" (field of {first.command})"
+    return title
+
+
 def plot_plan(
     plan,
     out=None,
@@ -269,24 +303,7 @@ def plot_plan(
             ax.set_ylabel(Y_LABEL, fontsize=7)
         ax.set_title(f"t = {times[k]:.1f} s (slice {k})", fontsize=8)
     if inset and framed:
-        box = main.inset_axes([0.02, 0.62, 0.3, 0.36])
-        _draw_field(box, average, grid, vmax, contours=False)
-        box.add_patch(
-            Rectangle(
-                (view[2], view[0]),
-                view[3] - view[2],
-                view[1] - view[0],
-                fill=False,
-                edgecolor="white",
-                linewidth=1.0,
-            )
-        )
-        _setup(box, (grid.x_min, grid.x_max, grid.y_min, grid.y_max), labels=False)
-        box.set_xticks([])
-        box.set_yticks([])
-        for spine in box.spines.values():
-            spine.set_edgecolor("white")
-        box.set_title("whole grid", fontsize=6, color="white", pad=1)
+        _draw_inset(main, average, grid, vmax, view)
     fig.colorbar(
         image,
         ax=fig.axes,
@@ -294,11 +311,6 @@ def plot_plan(
         label=f"risk R(x, y, t)  (R0 = {R0:g}: the constraints' target)",
     )
     if title is None:
-        commands = ", ".join(p.command for p in plans)
-        refined = ", refined" if any(p.refined for p in plans) else ""
-        risks = ", ".join(f"{p.mean_risk:.3f}" for p in plans)
-        title = f"{commands} at {first.velocity[0]:.1f} m/s: mean risk along the plan {risks}{refined}"
-        if len(plans) > 1:
-            title += f" (field of {first.command})"
+        title = _default_title(plans)
     fig.suptitle(title, fontsize=10)
     return fig if out is None else save_figure(fig, out, overwrite)

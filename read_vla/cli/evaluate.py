@@ -287,6 +287,46 @@ def _check_evaluate_args(args):
     return out, names, model, refine
 
 
+def _field_source(args, model, runs: dict):
+    """Where the field comes from (the model, the rule-based field, or nowhere) and the runs
+    with the model's own rows first; a model without a field refuses what needs one."""
+    from read_vla.eval.report import PlannerRun
+
+    if model is None:
+        return (RuleBasedSource() if args.refine or args.num_worst else None), runs
+    source = ModelSource(model, args.device, args.base, args.field_select)
+    if not source.has_field:
+        needs = [
+            flag
+            for flag, on in (("--refine", args.refine), ("--field-select", args.field_select is not None))
+            if on
+        ]
+        if needs:
+            raise CLIError(
+                f"{' and '.join(needs)}: {model} was trained with beta_field = 0 and has no risk field; "
+                "score it without them (or refine on the rule-based field with read-vla refine)"
+            )
+    runs = {"model": PlannerRun("model", None), **runs}
+    if args.field_select is not None:
+        runs = {"model": runs.pop("model"), SELECTED: PlannerRun(SELECTED, None), **runs}
+    return source, runs
+
+
+def _metadata(args, model, source, refine) -> dict:
+    """What ``eval_results.json`` records of the run besides the scores."""
+    metadata = {
+        "data": str(args.data),
+        "split": args.split,
+        "model": None if model is None else str(model),
+        "human_penalty_filter": not args.no_human_filter,
+    }
+    if args.refine:
+        metadata["refinement_field"] = source.name
+        metadata["rho"] = refine.rho if refine.rho_quantile is None else None
+        metadata["rho_quantile"] = refine.rho_quantile
+    return metadata
+
+
 def _print_summary(report, args, num_scenes: int, refine, out: Path) -> None:
     import numpy as np
 
@@ -308,9 +348,8 @@ def _print_summary(report, args, num_scenes: int, refine, out: Path) -> None:
 
 
 def run(args) -> None:
-
     from read_vla.eval import scenes_from_dataset
-    from read_vla.eval.report import PlannerRun, score_planners
+    from read_vla.eval.report import score_planners
     from read_vla.eval.trajectory_files import write_trajectory_file
     from read_vla.files import temporary_dir
 
@@ -322,25 +361,7 @@ def run(args) -> None:
         dataset = dataset.select(range(args.limit))
     scenes = scenes_from_dataset(dataset)
     runs = _baseline_runs(names, scenes)
-    source = None
-    if model is not None:
-        source = ModelSource(model, args.device, args.base, args.field_select)
-        if not source.has_field:
-            needs = [
-                flag
-                for flag, on in (("--refine", args.refine), ("--field-select", args.field_select is not None))
-                if on
-            ]
-            if needs:
-                raise CLIError(
-                    f"{' and '.join(needs)}: {model} was trained with beta_field = 0 and has no risk field; "
-                    "score it without them (or refine on the rule-based field with read-vla refine)"
-                )
-        runs = {"model": PlannerRun("model", None), **runs}
-        if args.field_select is not None:
-            runs = {"model": runs.pop("model"), SELECTED: PlannerRun(SELECTED, None), **runs}
-    elif args.refine or args.num_worst:
-        source = RuleBasedSource()
+    source, runs = _field_source(args, model, runs)
     refined = {}
     if source is not None and (model is not None or args.refine):
         refined, _ = field_pass(
@@ -372,17 +393,7 @@ def run(args) -> None:
 
     work = temporary_dir(f".{out.name}.", out.parent)
     try:
-        metadata = {
-            "data": str(args.data),
-            "split": args.split,
-            "model": None if model is None else str(model),
-            "human_penalty_filter": not args.no_human_filter,
-        }
-        if args.refine:
-            metadata["refinement_field"] = source.name
-            metadata["rho"] = refine.rho if refine.rho_quantile is None else None
-            metadata["rho_quantile"] = refine.rho_quantile
-        report.write_json(work / "eval_results.json", **metadata)
+        report.write_json(work / "eval_results.json", **_metadata(args, model, source, refine))
         report.write_csv(work / "scores.csv")
         for run in ordered:
             poses = dict(zip(report.tokens, run.trajectories))

@@ -219,6 +219,24 @@ def _draw_inset(main, average, grid, vmax: float, view) -> None:
     box.set_title("whole grid", fontsize=6, color="white", pad=1)
 
 
+def _draw_slice_panels(fig, spec, plans, values, slices, grid, vmax: float, view) -> None:
+    """One small panel per slice, with its contours, the plans' poses at that slice and axis labels
+    on the outer panels."""
+    small_cols = spec.ncols - 1
+    small_rows = spec.nrows
+    times = grid.slice_times().numpy()
+    for index, k in enumerate(slices):
+        ax = fig.add_subplot(spec[index // small_cols, 1 + index % small_cols])
+        _draw_field(ax, values[k], grid, vmax, contours=True)
+        _draw_plans(ax, plans, k, proposals=False, legend=False)
+        _setup(ax, view, labels=False)
+        if index // small_cols == small_rows - 1 or index + small_cols >= len(slices):  # bottom of its column
+            ax.set_xlabel(X_LABEL, fontsize=7)
+        if index % small_cols == 0:
+            ax.set_ylabel(Y_LABEL, fontsize=7)
+        ax.set_title(f"t = {times[k]:.1f} s (slice {k})", fontsize=8)
+
+
 def _default_title(plans) -> str:
     """The commands, the ego speed and each plan's mean risk."""
     first = plans[0]
@@ -291,17 +309,7 @@ def plot_plan(
         bbox={"facecolor": "black", "alpha": 0.5, "edgecolor": "none", "pad": 2},
     )
     main.legend(loc="upper right", fontsize=6.5, framealpha=0.6)
-    times = grid.slice_times().numpy()
-    for index, k in enumerate(slices):
-        ax = fig.add_subplot(spec[index // small_cols, 1 + index % small_cols])
-        _draw_field(ax, values[k], grid, vmax, contours=True)
-        _draw_plans(ax, plans, k, proposals=False, legend=False)
-        _setup(ax, view, labels=False)
-        if index // small_cols == small_rows - 1 or index + small_cols >= len(slices):  # bottom of its column
-            ax.set_xlabel(X_LABEL, fontsize=7)
-        if index % small_cols == 0:
-            ax.set_ylabel(Y_LABEL, fontsize=7)
-        ax.set_title(f"t = {times[k]:.1f} s (slice {k})", fontsize=8)
+    _draw_slice_panels(fig, spec, plans, values, slices, grid, vmax, view)
     if inset and framed:
         _draw_inset(main, average, grid, vmax, view)
     fig.colorbar(

@@ -365,6 +365,37 @@ def _pose_risk(field, trajectory: np.ndarray, sample: int) -> np.ndarray:
         return _numpy(field.query(points, index)[sample])
 
 
+def _draw_pose_risk(
+    ax, field, grid, sample, before, after, before_style, after_style, with_agents, with_mask
+):
+    """The risk at every pose before and after refinement, and the legend of every mark drawn above."""
+    risk_before = _pose_risk(field, before, sample)
+    risk_after = _pose_risk(field, after, sample)
+    times = _numpy(grid.slice_times())[: len(risk_before)]
+    for label, risk, (colour, style) in (
+        ("before", risk_before, before_style),
+        ("after", risk_after, after_style),
+    ):
+        ax.plot(
+            times, risk, marker="o", linestyle=style, color=colour, label=f"{label} (mean {risk.mean():.3f})"
+        )
+    ax.set_xlabel("pose time t_k (s)", fontsize=8)
+    ax.set_ylabel("risk at pose k, slice k", fontsize=8)
+    ax.set_ylim(bottom=0.0)
+    ax.grid(alpha=0.3)
+    handles, _ = ax.get_legend_handles_labels()
+    handles.append(
+        Line2D(
+            [], [], marker="*", linestyle="none", color="grey", markersize=9, label="pose at the slice drawn"
+        )
+    )
+    if with_agents:
+        handles.append(Patch(facecolor="none", edgecolor="black", label="agent box (arrow: 1 s of motion)"))
+    if with_mask:
+        handles.append(non_drivable_handle())
+    ax.legend(handles=handles, fontsize=8, loc="upper left")
+
+
 def plot_refinement(
     field,
     before,
@@ -421,32 +452,19 @@ def plot_refinement(
     vmax = max(1.0, float(values.max()))
     _draw_panels(fig, axes, values, grid, slices, vmax, items, agents, valid, velocities, mask, view, False)
 
-    risk_before = _pose_risk(field, before, sample)
-    risk_after = _pose_risk(field, after, sample)
-    times = _numpy(grid.slice_times())[: len(risk_before)]
     ax = fig.add_subplot(spec[1, :])
-    for label, risk, (colour, style) in (
-        ("before", risk_before, before_style),
-        ("after", risk_after, after_style),
-    ):
-        ax.plot(
-            times, risk, marker="o", linestyle=style, color=colour, label=f"{label} (mean {risk.mean():.3f})"
-        )
-    ax.set_xlabel("pose time t_k (s)", fontsize=8)
-    ax.set_ylabel("risk at pose k, slice k", fontsize=8)
-    ax.set_ylim(bottom=0.0)
-    ax.grid(alpha=0.3)
-    handles, _ = ax.get_legend_handles_labels()
-    handles.append(
-        Line2D(
-            [], [], marker="*", linestyle="none", color="grey", markersize=9, label="pose at the slice drawn"
-        )
+    _draw_pose_risk(
+        ax,
+        field,
+        grid,
+        sample,
+        before,
+        after,
+        before_style,
+        after_style,
+        agents is not None,
+        mask is not None,
     )
-    if agents is not None:
-        handles.append(Patch(facecolor="none", edgecolor="black", label="agent box (arrow: 1 s of motion)"))
-    if mask is not None:
-        handles.append(non_drivable_handle())
-    ax.legend(handles=handles, fontsize=8, loc="upper left")
     ax.tick_params(labelsize=7)
     if title:
         fig.suptitle(title, fontsize=11)

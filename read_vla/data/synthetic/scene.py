@@ -68,6 +68,33 @@ def _red_zone(world: World) -> np.ndarray:
     return np.stack([outer[0], outer[1], xy[1], xy[0]])
 
 
+def _lane_rows(road_map, local) -> list[dict]:
+    """Every lane of the map (and the junction's connector on the route), in the frame ``local`` maps to."""
+    lanes = []
+    for road in road_map.roads:
+        on_route = {direction for key, direction in road_map.on_route if key == id(road)}
+        for direction, _, centreline in road.lanes():
+            lanes.append(
+                {
+                    "centerline": local(centreline.points),
+                    "polygon": local(strip_polygon(centreline, road.lane_width / 2, -road.lane_width / 2)),
+                    "on_route": direction in on_route,
+                    "speed_limit": float(road.speed_limit),
+                }
+            )
+    if road_map.connector is not None:
+        width = road_map.connector_width
+        lanes.append(
+            {
+                "centerline": local(road_map.connector.points),
+                "polygon": local(strip_polygon(road_map.connector, width / 2, -width / 2)),
+                "on_route": True,
+                "speed_limit": float(road_map.speed_limit),
+            }
+        )
+    return lanes
+
+
 def world_to_row(world: World, config: SyntheticConfig, token: str) -> dict:
     """The schema row of ``world`` (without the image), everything in the ego frame."""
     road_map = world.road_map
@@ -99,28 +126,7 @@ def world_to_row(world: World, config: SyntheticConfig, token: str) -> dict:
         velocity[index] = (c * vx + s * vy, -s * vx + c * vy)
 
     drivable = [local(p) for p in road_map.drivable_polygons()]
-    lanes = []
-    for road in road_map.roads:
-        on_route = {direction for key, direction in road_map.on_route if key == id(road)}
-        for direction, _, centreline in road.lanes():
-            lanes.append(
-                {
-                    "centerline": local(centreline.points),
-                    "polygon": local(strip_polygon(centreline, road.lane_width / 2, -road.lane_width / 2)),
-                    "on_route": direction in on_route,
-                    "speed_limit": float(road.speed_limit),
-                }
-            )
-    if road_map.connector is not None:
-        width = road_map.connector_width
-        lanes.append(
-            {
-                "centerline": local(road_map.connector.points),
-                "polygon": local(strip_polygon(road_map.connector, width / 2, -width / 2)),
-                "on_route": True,
-                "speed_limit": float(road_map.speed_limit),
-            }
-        )
+    lanes = _lane_rows(road_map, local)
     junction = road_map.junction
     route_section = route.section(max(0.0, s0 - ROUTE_BEHIND), s0 + ROUTE_AHEAD)
     return {

@@ -631,6 +631,32 @@ def record_to_row(
         raise
 
 
+def _history(record) -> tuple[np.ndarray, bool]:
+    """``(ego_history (NUM_HISTORY, 3), has_history)``: given poses (headings wrapped) or zeros."""
+    if record.get("ego_history") is not None:
+        ego_history = _array(record["ego_history"], (NUM_HISTORY, 3), "ego_history")
+        ego_history[:, 2] = wrap_angle(ego_history[:, 2])
+        has_history = record.get("has_history", True)
+    else:
+        ego_history = np.zeros((NUM_HISTORY, 3))
+        has_history = record.get("has_history", False)
+        if has_history:
+            raise RecordError("has_history is true but no ego_history is given", "has_history")
+    if not isinstance(has_history, bool):
+        raise RecordError(f"expected true or false, got {has_history!r}", "has_history")
+    return ego_history, has_history
+
+
+def _timestamp(record) -> int:
+    """Microseconds as an integer (a whole float is accepted)."""
+    timestamp = record.get("timestamp", 0)
+    if isinstance(timestamp, float) and timestamp.is_integer():
+        timestamp = int(timestamp)
+    if isinstance(timestamp, bool) or not isinstance(timestamp, int):
+        raise RecordError(f"expected an integer number of microseconds, got {timestamp!r}", "timestamp")
+    return timestamp
+
+
 def _record_to_row(record, image_root: Path, default_token, limits: RecordLimits) -> tuple[dict, str]:
     if not isinstance(record, Mapping):
         raise RecordError(f"expected a JSON object, got {type(record).__name__}")
@@ -671,22 +697,8 @@ def _record_to_row(record, image_root: Path, default_token, limits: RecordLimits
     route = _array(record.get("route"), (None, 2), "route")
     if len(route) == 1:
         raise RecordError("expected no vertices or at least 2, got 1", "route")
-    if record.get("ego_history") is not None:
-        ego_history = _array(record["ego_history"], (NUM_HISTORY, 3), "ego_history")
-        ego_history[:, 2] = wrap_angle(ego_history[:, 2])
-        has_history = record.get("has_history", True)
-    else:
-        ego_history = np.zeros((NUM_HISTORY, 3))
-        has_history = record.get("has_history", False)
-        if has_history:
-            raise RecordError("has_history is true but no ego_history is given", "has_history")
-    if not isinstance(has_history, bool):
-        raise RecordError(f"expected true or false, got {has_history!r}", "has_history")
-    timestamp = record.get("timestamp", 0)
-    if isinstance(timestamp, float) and timestamp.is_integer():
-        timestamp = int(timestamp)
-    if isinstance(timestamp, bool) or not isinstance(timestamp, int):
-        raise RecordError(f"expected an integer number of microseconds, got {timestamp!r}", "timestamp")
+    ego_history, has_history = _history(record)
+    timestamp = _timestamp(record)
     source = _string(record, "source", "records")
     if source not in SOURCES:
         raise RecordError(f"expected one of {', '.join(SOURCES)}, got {source!r}", "source")

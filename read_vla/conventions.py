@@ -18,6 +18,26 @@ EGO_WIDTH = 2.297  # m, without mirrors
 EGO_WHEEL_BASE = 3.089  # m
 EGO_REAR_TO_CENTER = 1.461  # m, rear axle forward to the box centre
 
+# NAVSIM's PDM sub-scores, in its order: PDMS (v1) and EPDMS (v2) (navsim/evaluate/pdm_score.py).
+PDM_V1_SUBSCORES = (
+    "no_at_fault_collisions",
+    "drivable_area_compliance",
+    "ego_progress",
+    "time_to_collision_within_bound",
+    "comfort",
+)
+PDM_V2_SUBSCORES = (
+    "no_at_fault_collisions",
+    "drivable_area_compliance",
+    "driving_direction_compliance",
+    "traffic_light_compliance",
+    "ego_progress",
+    "time_to_collision_within_bound",
+    "lane_keeping",
+    "history_comfort",
+    "two_frame_extended_comfort",
+)
+
 NUM_POSES = 8  # K: future poses per trajectory
 POSE_DT = 0.5  # seconds between poses; pose k is at POSE_DT * (k + 1)
 

@@ -57,6 +57,8 @@ from train_vla import (  # noqa: E402
     run_stages,
     save,
     set_cpu_threads,
+    stage_overrides,
+    stage_parser,
     stop_agreed,
     total_steps,
 )
@@ -66,30 +68,11 @@ DEFAULT_CONFIG = RECIPES / "configs" / "qa_tiny.yaml"
 
 # ---------------------------------------------------------------------------- command line
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    from read_vla.training.config import preset_summaries
-
-    parser = argparse.ArgumentParser(
-        description=__doc__.splitlines()[0],
-        formatter_class=argparse.RawTextHelpFormatter,
-        epilog="presets (--config recipes/configs/NAME.yaml):\n"
-        + preset_summaries(RECIPES / "configs", prefix="qa_"),
-    )
-    parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="preset (YAML); default: qa_tiny")
-    parser.add_argument("--output-dir", help="where everything is written (default: outputs/<preset>)")
-    parser.add_argument(
-        "--resume", help="'auto' (newest complete checkpoint of --output-dir) or a checkpoint folder"
-    )
-    parser.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value (repeat)"
-    )
-    return parser.parse_args(argv)
+    return stage_parser(__doc__, DEFAULT_CONFIG, prefix="qa_").parse_args(argv)
 
 
 def resolve_config(args: argparse.Namespace) -> QATrainingConfig:
-    overrides = list(args.set)
-    if args.output_dir:
-        overrides.append(f"output_dir={args.output_dir}")
-    return load_config(args.config, overrides, schema=QATrainingConfig)
+    return load_config(args.config, stage_overrides(args), schema=QATrainingConfig)
 
 
 # ---------------------------------------------------------------------------- inputs

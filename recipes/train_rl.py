@@ -54,6 +54,8 @@ from train_vla import (  # noqa: E402  (beside this recipe: the accelerator, thr
     run_stages,
     save,
     set_cpu_threads,
+    stage_overrides,
+    stage_parser,
     stop_agreed,
     table_columns,
     total_steps,
@@ -63,29 +65,12 @@ DEFAULT_CONFIG = RECIPES / "configs" / "rl_tiny.yaml"
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    from read_vla.training.config import preset_summaries
-
-    parser = argparse.ArgumentParser(
-        description=__doc__.splitlines()[0],
-        formatter_class=argparse.RawTextHelpFormatter,
-        epilog="presets (--config recipes/configs/NAME.yaml):\n"
-        + preset_summaries(RECIPES / "configs", prefix="rl_"),
-    )
-    parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="preset (YAML); default: rl_tiny")
-    parser.add_argument("--output-dir", help="where everything is written (default: outputs/<preset>)")
-    parser.add_argument(
-        "--resume", help="'auto' (newest complete checkpoint of --output-dir) or a checkpoint folder"
-    )
-    parser.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key"
-    )
-    return parser.parse_args(argv)
+    return stage_parser(__doc__, DEFAULT_CONFIG, prefix="rl_").parse_args(argv)
 
 
 def resolve_config(args: argparse.Namespace) -> RLTrainingConfig:
     """The preset with ``--set`` overrides and ``--output-dir`` applied, validated."""
-    overrides = list(args.set) + ([f"output_dir={args.output_dir}"] if args.output_dir else [])
-    return load_config(args.config, overrides, schema=RLTrainingConfig)
+    return load_config(args.config, stage_overrides(args), schema=RLTrainingConfig)
 
 
 def check_run(args: argparse.Namespace) -> RLTrainingConfig:

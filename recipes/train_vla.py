@@ -45,16 +45,22 @@ DEFAULT_CONFIG = RECIPES / "configs" / "tiny.yaml"
 
 
 # ---------------------------------------------------------------------------- command line
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
+def stage_parser(
+    doc: str, default_config: Path, prefix: str = "", exclude_prefix=None
+) -> argparse.ArgumentParser:
+    """Every stage's command line: ``--config`` (its presets listed in ``--help``), ``--output-dir``,
+    ``--resume`` and ``--set`` (the stage's presets are those whose name starts with ``prefix``)."""
     from read_vla.training.config import preset_summaries
 
     parser = argparse.ArgumentParser(
-        description=__doc__.splitlines()[0],
+        description=doc.splitlines()[0],
         formatter_class=argparse.RawTextHelpFormatter,
         epilog="presets (--config recipes/configs/NAME.yaml):\n"
-        + preset_summaries(RECIPES / "configs", exclude_prefix=("qa_", "rl_")),
+        + preset_summaries(RECIPES / "configs", prefix=prefix, exclude_prefix=exclude_prefix),
     )
-    parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="training preset (YAML); default: tiny")
+    parser.add_argument(
+        "--config", default=str(default_config), help=f"preset (YAML); default: {Path(default_config).stem}"
+    )
     parser.add_argument("--output-dir", help="where everything is written (default: outputs/<preset>)")
     parser.add_argument(
         "--resume", help="'auto' (newest complete checkpoint of --output-dir) or a checkpoint folder"
@@ -66,13 +72,20 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         metavar="KEY=VALUE",
         help="override a config value (dotted key; repeat)",
     )
-    return parser.parse_args(argv)
+    return parser
+
+
+def stage_overrides(args: argparse.Namespace) -> list[str]:
+    """``--set`` items, then ``--output-dir`` as ``output_dir=...``."""
+    return list(args.set) + ([f"output_dir={args.output_dir}"] if args.output_dir else [])
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    return stage_parser(__doc__, DEFAULT_CONFIG, exclude_prefix=("qa_", "rl_")).parse_args(argv)
 
 
 def resolve_config(args: argparse.Namespace) -> TrainingConfig:
-    overrides = list(args.set)
-    if args.output_dir:
-        overrides.append(f"output_dir={args.output_dir}")
+    overrides = stage_overrides(args)
     return load_config(args.config, overrides)
 
 

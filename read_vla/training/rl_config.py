@@ -11,26 +11,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from read_vla.conventions import PDM_V1_SUBSCORES, PDM_V2_SUBSCORES
+
 from .config import TrainingConfig, _require
 
 REWARDS = ("pdms", "epdms", "weighted")
-V1_SUBSCORES = (
-    "no_at_fault_collisions",
-    "drivable_area_compliance",
-    "ego_progress",
-    "time_to_collision_within_bound",
-    "comfort",
-)
-V2_SUBSCORES = (
-    "no_at_fault_collisions",
-    "drivable_area_compliance",
-    "driving_direction_compliance",
-    "traffic_light_compliance",
-    "ego_progress",
-    "time_to_collision_within_bound",
-    "lane_keeping",
-    "history_comfort",
-)
+V1_SUBSCORES = PDM_V1_SUBSCORES
+V2_SUBSCORES = tuple(
+    k for k in PDM_V2_SUBSCORES if k != "two_frame_extended_comfort"
+)  # a group has no previous frame
 
 
 @dataclass

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from read_vla.conventions import PDM_V1_SUBSCORES, PDM_V2_SUBSCORES
 from read_vla.files import atomic_file
 from read_vla.workers import start_pool
 
@@ -34,24 +35,8 @@ from .scene import Observation, PDMMap, build_map, forecast_observation, logged_
 from .simulation import initial_state, interpolate_poses, plan_to_reference, simulate
 
 VERSIONS = ("v1", "v2")
-V1_KEYS = (
-    "no_at_fault_collisions",
-    "drivable_area_compliance",
-    "ego_progress",
-    "time_to_collision_within_bound",
-    "comfort",
-)
-V2_KEYS = (
-    "no_at_fault_collisions",
-    "drivable_area_compliance",
-    "driving_direction_compliance",
-    "traffic_light_compliance",
-    "ego_progress",
-    "time_to_collision_within_bound",
-    "lane_keeping",
-    "history_comfort",
-    "two_frame_extended_comfort",
-)
+V1_KEYS = PDM_V1_SUBSCORES
+V2_KEYS = PDM_V2_SUBSCORES
 MULTIPLICATIVE = {
     "v1": ("no_at_fault_collisions", "drivable_area_compliance"),
     "v2": (

@@ -295,7 +295,16 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--no-compile", action="store_true", help="time the block-product sampler only (no compiled sampler)"
     )
+    parser.add_argument(
+        "--keep-freed-memory",
+        action="store_true",
+        help="let glibc keep freed memory for reuse, as the recipes do on CPU (train.cpu_keep_freed_memory)",
+    )
     args = parser.parse_args(argv)
+    if args.keep_freed_memory:
+        from read_vla.training.runtime import keep_freed_memory
+
+        print(f"glibc keeps freed memory for reuse: {keep_freed_memory()}")
 
     from read_vla.testing import make_tiny_base
     from read_vla.training.config import load_config

@@ -403,7 +403,7 @@ def setup(config: QATrainingConfig, args: argparse.Namespace) -> QARun:
 
     accelerator = make_accelerator(config)
     log = accelerator.print
-    threads = set_cpu_threads(config.train.cpu_threads, accelerator)
+    threads = set_cpu_threads(config.train.cpu_threads, accelerator, config.train.cpu_keep_freed_memory)
     if threads is not None:
         log(f"{threads} CPU threads per process (train.cpu_threads={config.train.cpu_threads})")
     output_dir = config.resolved_output_dir

@@ -213,7 +213,7 @@ def setup(config: RLTrainingConfig, args: argparse.Namespace) -> RLRun:
 
     accelerator = _make_accelerator(config)
     log = accelerator.print
-    threads = set_cpu_threads(config.train.cpu_threads, accelerator)
+    threads = set_cpu_threads(config.train.cpu_threads, accelerator, config.train.cpu_keep_freed_memory)
     if threads is not None:
         log(f"{threads} CPU threads per process (train.cpu_threads={config.train.cpu_threads})")
     output_dir = config.resolved_output_dir

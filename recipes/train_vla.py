@@ -160,10 +160,15 @@ def make_accelerator(config: TrainingConfig):
     )
 
 
-def set_cpu_threads(requested: int, accelerator) -> int | None:
-    """Set torch's intra-op threads on CPU (``train.cpu_threads``); the count, or None on GPU."""
+def set_cpu_threads(requested: int, accelerator, keep_freed_memory: bool = False) -> int | None:
+    """Set torch's intra-op threads on CPU (``train.cpu_threads``) and, asked, let the C library
+    keep freed memory for reuse (``train.cpu_keep_freed_memory``); the count, or None on GPU."""
     if accelerator.device.type != "cpu":
         return None
+    if keep_freed_memory:
+        from read_vla.training.runtime import keep_freed_memory as keep
+
+        keep()
     if requested == 0:
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
         local = int(os.environ.get("LOCAL_WORLD_SIZE", accelerator.num_processes))
@@ -576,7 +581,7 @@ def check_run(args: argparse.Namespace) -> TrainingConfig:
 def _set_up_runtime(config: TrainingConfig, accelerator) -> None:
     """CPU threads, the compiled field sampler, and a warning for a CPU launch that started one process."""
     log = accelerator.print
-    threads = set_cpu_threads(config.train.cpu_threads, accelerator)
+    threads = set_cpu_threads(config.train.cpu_threads, accelerator, config.train.cpu_keep_freed_memory)
     if threads is not None:
         log(f"{threads} CPU threads per process (train.cpu_threads={config.train.cpu_threads})")
     if config.train.field_compile and accelerator.device.type == "cpu":

@@ -171,6 +171,10 @@ class TrainConfig:
     # the same values, about 3x faster, after about a minute of compiling on the first step).
     # READ_VLA_FIELD_COMPILE=1 turns them on as well. No effect on GPU.
     field_compile: bool = False
+    # On CPU, let glibc keep freed memory for reuse (read_vla.training.runtime.keep_freed_memory):
+    # steps no longer fault their buffers in afresh (0.196 s against 0.208-0.217 s a tiny-preset step),
+    # and the process keeps up to 256 MB of freed memory mapped. No effect on GPU.
+    cpu_keep_freed_memory: bool = True
 
     def __post_init__(self) -> None:
         _require(

@@ -107,3 +107,36 @@ def gather_rows(accelerator, local: np.ndarray, total: int) -> np.ndarray:
         count = len(range(rank, total, world))
         out[rank::world] = gathered[rank, :count]
     return out
+
+
+# glibc's mallopt parameters (malloc.h).
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_THRESHOLD = -3
+KEEP_FREED_BYTES = 256 * 2**20
+
+
+def keep_freed_memory(threshold: int = KEEP_FREED_BYTES, libc=None) -> bool:
+    """Ask glibc's malloc to keep freed memory for reuse instead of handing it back to the system.
+
+    A CPU training step frees and allocates the same large buffers every step. By default glibc
+    serves blocks above a threshold with fresh ``mmap``s and trims the heap's top, so each step
+    page-faults its buffers in anew (tens of MB a step on the tiny preset). With both
+    thresholds at ``threshold`` bytes those blocks stay in the heap and are reused: the tiny
+    preset's step measured 0.196-0.197 s against 0.208-0.217 s without (two runs each of
+    ``benchmarks/bench_train.py --skip-2b`` with and without ``--keep-freed-memory``). The process keeps up to that much freed memory mapped.
+
+    Returns whether both settings took effect (False where the C library is not glibc).
+    """
+    import ctypes
+
+    if libc is None:
+        try:
+            libc = ctypes.CDLL("libc.so.6")
+        except OSError:
+            return False
+    mallopt = getattr(libc, "mallopt", None)
+    if mallopt is None:
+        return False
+    return bool(mallopt(_M_MMAP_THRESHOLD, int(threshold))) and bool(
+        mallopt(_M_TRIM_THRESHOLD, int(threshold))
+    )

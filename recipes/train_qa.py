@@ -56,9 +56,9 @@ from train_vla import (  # noqa: E402
     resume_from,
     run_stages,
     save,
-    set_cpu_threads,
     stage_overrides,
     stage_parser,
+    start_run,
     stop_agreed,
     total_steps,
 )
@@ -403,14 +403,7 @@ def setup(config: QATrainingConfig, args: argparse.Namespace) -> QARun:
 
     accelerator = make_accelerator(config)
     log = accelerator.print
-    threads = set_cpu_threads(config.train.cpu_threads, accelerator, config.train.cpu_keep_freed_memory)
-    if threads is not None:
-        log(f"{threads} CPU threads per process (train.cpu_threads={config.train.cpu_threads})")
-    output_dir = config.resolved_output_dir
-    if accelerator.is_main_process:
-        output_dir.mkdir(parents=True, exist_ok=True)
-        (output_dir / "config.yaml").write_text(config.to_yaml())
-    log(f"# resolved configuration ({args.config})\n{config.to_yaml()}")
+    output_dir = start_run(config, args, accelerator)
     with accelerator.main_process_first():
         if accelerator.is_main_process:
             ensure_inputs(config, log)

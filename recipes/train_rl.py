@@ -53,9 +53,9 @@ from train_vla import (  # noqa: E402  (beside this recipe: the accelerator, thr
     run_evaluation,
     run_stages,
     save,
-    set_cpu_threads,
     stage_overrides,
     stage_parser,
+    start_run,
     stop_agreed,
     table_columns,
     total_steps,
@@ -213,14 +213,7 @@ def setup(config: RLTrainingConfig, args: argparse.Namespace) -> RLRun:
 
     accelerator = _make_accelerator(config)
     log = accelerator.print
-    threads = set_cpu_threads(config.train.cpu_threads, accelerator, config.train.cpu_keep_freed_memory)
-    if threads is not None:
-        log(f"{threads} CPU threads per process (train.cpu_threads={config.train.cpu_threads})")
-    output_dir = config.resolved_output_dir
-    if accelerator.is_main_process:
-        output_dir.mkdir(parents=True, exist_ok=True)
-        (output_dir / "config.yaml").write_text(config.to_yaml())
-    log(f"# resolved configuration ({args.config})\n{config.to_yaml()}")
+    output_dir = start_run(config, args, accelerator)
     train_set, _, test_set, statistics = load_data(config)
     set_seed(config.seed)
     model = ReadVLAForPlanning.from_pretrained(config.model.base, is_trainable=True)
@@ -322,9 +315,12 @@ def grpo_step(run: RLRun, rows: list[dict]) -> dict[str, float] | None:
             f"the reward ({rl.reward}) does not vary across any group of the first batch: every sample of a scene "
             f"scores alike; raise rl.sigma_xy (now {rl.sigma_xy}) or choose a reward that depends on the plan"
         )
-    experts = torch.stack(
-        [torch.as_tensor(np.asarray(r["trajectory"]), dtype=torch.float32) for r in rows]
-    ).to(samples.device)
+    experts = None
+    if rl.bc_weight > 0:
+        experts = torch.stack(
+            [torch.as_tensor(np.asarray(r["trajectory"]), dtype=torch.float32) for r in rows]
+        )
+        experts = experts.to(samples.device)
     stats: dict[str, float] = {}
     for _ in range(rl.updates_per_batch):
         output = run.model(**batch)

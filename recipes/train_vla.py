@@ -578,12 +578,24 @@ def check_run(args: argparse.Namespace) -> TrainingConfig:
     return config
 
 
-def _set_up_runtime(config: TrainingConfig, accelerator) -> None:
-    """CPU threads, the compiled field sampler, and a warning for a CPU launch that started one process."""
+def start_run(config, args, accelerator) -> Path:
+    """What every stage does first: CPU threads (and the allocator), the output folder with the
+    resolved ``config.yaml``, and that configuration in the log. Returns the output folder."""
     log = accelerator.print
     threads = set_cpu_threads(config.train.cpu_threads, accelerator, config.train.cpu_keep_freed_memory)
     if threads is not None:
         log(f"{threads} CPU threads per process (train.cpu_threads={config.train.cpu_threads})")
+    output_dir = config.resolved_output_dir
+    if accelerator.is_main_process:
+        output_dir.mkdir(parents=True, exist_ok=True)
+        (output_dir / "config.yaml").write_text(config.to_yaml())
+    log(f"# resolved configuration ({args.config})\n{config.to_yaml()}")
+    return output_dir
+
+
+def _set_up_runtime(config: TrainingConfig, accelerator) -> None:
+    """The compiled field sampler, and a warning for a CPU launch that started one process."""
+    log = accelerator.print
     if config.train.field_compile and accelerator.device.type == "cpu":
         from read_vla.field import compiled_sampling
 
@@ -613,12 +625,8 @@ def setup(config: TrainingConfig, args: argparse.Namespace) -> Run:
 
     accelerator = make_accelerator(config)
     log = accelerator.print
+    output_dir = start_run(config, args, accelerator)
     _set_up_runtime(config, accelerator)
-    output_dir = config.resolved_output_dir
-    if accelerator.is_main_process:
-        output_dir.mkdir(parents=True, exist_ok=True)
-        (output_dir / "config.yaml").write_text(config.to_yaml())
-    log(f"# resolved configuration ({args.config})\n{config.to_yaml()}")
     with accelerator.main_process_first():
         if accelerator.is_main_process:
             ensure_inputs(config, log)

@@ -38,6 +38,7 @@ import torch
 from train_inputs import ensure_inputs, preflight, read_vla_config  # beside this recipe
 
 from read_vla.training.config import ConfigError, TrainingConfig, flatten, load_config
+from read_vla.training.runtime import check_launch_device, global_batch_size, is_sharded
 
 RECIPES = Path(__file__).resolve().parent
 
@@ -427,20 +428,6 @@ def resume_from(path, config, model, optimizer, scheduler, accelerator) -> tuple
     return loaded.step, int(loaded.trainer_state["samples_seen"])
 
 
-def is_sharded(accelerator) -> bool:
-    from accelerate.utils import DistributedType
-
-    return accelerator.distributed_type in (DistributedType.FSDP, DistributedType.DEEPSPEED)
-
-
-def global_batch_size(config: TrainingConfig, accelerator) -> int:
-    return (
-        config.train.per_device_batch_size
-        * accelerator.num_processes
-        * config.train.gradient_accumulation_steps
-    )
-
-
 def export_model(model, accelerator, folder: Path, rebuild) -> None:
     """``save_pretrained`` of the trained planner into ``folder`` (this run's own export).
 
@@ -468,20 +455,6 @@ def refresh_model_card(model, folder: Path) -> None:
 
 
 # ---------------------------------------------------------------------------- main
-def check_launch_device() -> None:
-    """A launch that asks for a GPU (an Accelerate config with ``gpu_ids``) where CUDA is missing
-    stops with one line instead of training on the CPU unasked."""
-    wants_gpu = os.environ.get("ACCELERATE_USE_CPU", "").lower() == "false" and os.environ.get(
-        "CUDA_VISIBLE_DEVICES", ""
-    ) not in ("", "-1")
-    if wants_gpu and not torch.cuda.is_available():
-        raise ConfigError(
-            f"the launch asks for GPU(s) (CUDA_VISIBLE_DEVICES={os.environ['CUDA_VISIBLE_DEVICES']}, from the "
-            "Accelerate config's gpu_ids) but this machine has no usable CUDA GPU (torch.cuda.is_available() "
-            "is False); launch with --config_file recipes/accelerate/cpu.yaml to train on the CPU"
-        )
-
-
 def _is_main_process() -> bool:
     """Before the Accelerator exists: whether this is the first process (launchers set RANK)."""
     return os.environ.get("RANK", "0") == "0" and os.environ.get("LOCAL_RANK", "0") == "0"

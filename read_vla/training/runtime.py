@@ -1,4 +1,5 @@
-"""Small pieces of the training loop: moving batches, averaging logged values, timing.
+"""Small pieces of the training loop: the launch's device, the global batch, moving batches,
+averaging logged values, timing, sharding rows over processes.
 
 Kept out of the recipe so that ``recipes/train_vla.py`` reads as setup, ``train_step``,
 loop and clean-up.
@@ -6,11 +7,48 @@ loop and clean-up.
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Mapping
 
 import numpy as np
 import torch
+
+
+def check_launch_device() -> None:
+    """A launch that asks for a GPU (an Accelerate config with ``gpu_ids``) where CUDA is missing
+    stops with one line instead of training on the CPU unasked.
+
+    Raises:
+        ConfigError: naming the GPUs asked for and the CPU launch to use instead.
+    """
+    from read_vla.training.config import ConfigError
+
+    wants_gpu = os.environ.get("ACCELERATE_USE_CPU", "").lower() == "false" and os.environ.get(
+        "CUDA_VISIBLE_DEVICES", ""
+    ) not in ("", "-1")
+    if wants_gpu and not torch.cuda.is_available():
+        raise ConfigError(
+            f"the launch asks for GPU(s) (CUDA_VISIBLE_DEVICES={os.environ['CUDA_VISIBLE_DEVICES']}, from the "
+            "Accelerate config's gpu_ids) but this machine has no usable CUDA GPU (torch.cuda.is_available() "
+            "is False); launch with --config_file recipes/accelerate/cpu.yaml to train on the CPU"
+        )
+
+
+def is_sharded(accelerator) -> bool:
+    """Whether the weights are sharded over the processes (FSDP or DeepSpeed)."""
+    from accelerate.utils import DistributedType
+
+    return accelerator.distributed_type in (DistributedType.FSDP, DistributedType.DEEPSPEED)
+
+
+def global_batch_size(config, accelerator) -> int:
+    """Samples per optimizer step over every process: per device x processes x accumulation."""
+    return (
+        config.train.per_device_batch_size
+        * accelerator.num_processes
+        * config.train.gradient_accumulation_steps
+    )
 
 
 def to_device(batch: Mapping, device: torch.device) -> dict:

@@ -1,8 +1,20 @@
-"""The training loop's small pieces: the C library asked to keep freed memory for reuse."""
+"""The training loop's small pieces: the C library asked to keep freed memory for reuse, the
+global batch, a GPU launch without a GPU."""
 
 from __future__ import annotations
 
-from read_vla.training.runtime import KEEP_FREED_BYTES, keep_freed_memory
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+from read_vla.training.config import ConfigError
+from read_vla.training.runtime import (
+    KEEP_FREED_BYTES,
+    check_launch_device,
+    global_batch_size,
+    keep_freed_memory,
+)
 
 
 class FakeLibc:
@@ -32,3 +44,23 @@ def test_the_real_c_library_accepts_the_setting():
         assert keep_freed_memory() is False
         return
     assert keep_freed_memory(libc=libc) is True
+
+
+def test_the_global_batch_is_per_device_times_processes_times_accumulation():
+    config = SimpleNamespace(train=SimpleNamespace(per_device_batch_size=3, gradient_accumulation_steps=2))
+    assert global_batch_size(config, SimpleNamespace(num_processes=4)) == 24
+
+
+def test_a_gpu_launch_without_cuda_stops_with_one_line(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    monkeypatch.setenv("ACCELERATE_USE_CPU", "False")
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0,1")
+    with pytest.raises(
+        ConfigError, match=r"asks for GPU\(s\) \(CUDA_VISIBLE_DEVICES=0,1, .*recipes/accelerate/cpu.yaml"
+    ):
+        check_launch_device()
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "-1")  # no GPU asked for: nothing to say
+    check_launch_device()
+    monkeypatch.setenv("ACCELERATE_USE_CPU", "True")
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0")
+    check_launch_device()

@@ -10,10 +10,10 @@
 Every training variant runs ``recipes/train_vla.py`` on the same preset (default: the tiny
 demo) with the same data, steps, batch and seeds; only the variant's settings differ. Seed
 ``s`` sets both the data order (``seed``) and the heads' and placeholder rows' initialisation
-(``model.config.init_seed``). Each finished model is then scored by ``read-vla evaluate`` on
-the preset's test split (PDMS and its sub-scores, ADE/FDE, collision and off-road rates), and
-the recipe's own final evaluation adds the input checks (image sensitivity, command
-following, field AUROCs). Inference-time rows (``+refine``, ``+field_select``) reuse the
+(``model.config.init_seed``). Each finished model is then scored as ``read-vla evaluate`` scores
+it (``read_vla.eval.evaluate_checkpoint``) on the preset's test split (PDMS and its sub-scores,
+ADE/FDE, collision and off-road rates), and the recipe's own final evaluation adds the input
+checks (image sensitivity, command following, field AUROCs). Inference-time rows (``+refine``, ``+field_select``) reuse the
 ``read`` checkpoints; ``--rho`` or ``--rho-quantile`` sets ``+refine``'s threshold (to rescore
 finished runs at another one, delete their ``runs/read/seed-<s>/evaluate/`` folders and pass
 ``--resume``: nothing is retrained).
@@ -21,7 +21,7 @@ finished runs at another one, delete their ``runs/read/seed-<s>/evaluate/`` fold
 Writes, under ``--out``:
 
     runs/<variant>/seed-<s>/     the recipe's output folder (model/, eval_results.json, logs)
-    runs/<variant>/seed-<s>/evaluate/   read-vla evaluate's eval_results.json and scores.csv
+    runs/<variant>/seed-<s>/evaluate/   eval_results.json and scores.csv, as read-vla evaluate writes them
     ablation.json                every metric per variant and seed, means, 95% intervals, and
                                  the paired differences against ``read``
     ablation.md                  the same as tables, the paper's rows beside ours
@@ -76,7 +76,7 @@ class Variant:
     ``settings(config)`` returns the recipe's ``--set`` items given the preset's resolved
     model settings (so relative weights can follow the preset). Inference rows have
     ``base`` (the trained variant whose checkpoints they evaluate) and ``planner`` (the row of
-    ``read-vla evaluate`` to read); ``same_as`` names a variant with identical settings whose
+    the evaluation to read); ``same_as`` names a variant with identical settings whose
     runs are reported again instead of retrained.
     """
 
@@ -208,7 +208,7 @@ SUITES = {
     "paper": Suite(tuple(VARIANTS), 3),
     "quick": Suite(("read", "no_field", "+refine", "+field_select"), 1, ("train.max_steps=20",)),
 }
-# Every run: no periodic validation, no PDM in the recipe (read-vla evaluate scores it).
+# Every run: no periodic validation, no PDM in the recipe (Ablation.evaluate scores it).
 RUN_SETTINGS = ("eval.every_steps=0", "eval.pdm=false")
 
 
@@ -345,43 +345,38 @@ class Ablation:
         return seconds
 
     def evaluate(self, run: Run) -> float:
-        from read_vla.cli import main as read_vla_main
+        """Score ``run``'s model on the test split as ``read-vla evaluate`` does (PDMS and its
+        sub-scores, ADE/FDE, rates; ``+refine`` and ``+field_select`` where the rows need them)
+        and write its ``eval_results.json`` and ``scores.csv`` into ``run.evaluation``."""
+        from read_vla.data.io import load_scenes
+        from read_vla.eval import evaluate_checkpoint
+        from read_vla.planner import Planner
 
         refine, select = self.needs(run)
-        baselines = "constant_velocity,constant_acceleration" if run.variant == "read" else ""
-        argv = [
-            "evaluate",
-            "--data",
-            str(self.config.data.path),
-            "--split",
-            self.config.data.test_split,
-            "--model",
-            str(run.folder / "model"),
-            "--baselines",
-            baselines,
-            "--num-worst",
-            "0",
-            "--num-proc",
-            str(self.args.num_proc),
-            "--out",
-            str(run.evaluation),
-            "--overwrite",
-            "--quiet",
-        ]
-        if self.config.eval.test_scenes:
-            argv += ["--limit", str(self.config.eval.test_scenes)]
-        if refine:
-            argv += ["--refine"]
-            if self.args.rho is not None:
-                argv += ["--rho", str(self.args.rho)]
-            if self.args.rho_quantile is not None:
-                argv += ["--rho-quantile", str(self.args.rho_quantile)]
-        if select:
-            argv += ["--field-select", str(self.args.select_margin)]
+        baselines = ("constant_velocity", "constant_acceleration") if run.variant == "read" else ()
+        data, split, model = self.config.data.path, self.config.data.test_split, run.folder / "model"
         started = time.perf_counter()
-        code = read_vla_main(argv)
-        if code != 0:
-            raise AblationError(f"{run.variant} seed {run.seed}: read-vla evaluate failed (status {code})")
+        try:
+            dataset, _ = load_scenes(data, split)
+            report = evaluate_checkpoint(
+                Planner.from_pretrained(model, device="cpu"),
+                dataset,
+                limit=self.config.eval.test_scenes or None,
+                baselines=baselines,
+                refine=_refine_config(self.args) if refine else None,
+                select_margin=self.args.select_margin if select else None,
+                num_proc=self.args.num_proc,
+            )
+        except (KeyError, OSError, ValueError) as error:
+            message = str(error.args[0] if isinstance(error, KeyError) and error.args else error)
+            raise AblationError(
+                f"{run.variant} seed {run.seed}: scoring {model} failed ({message.splitlines()[0]})"
+            ) from None
+        print(report.table(), flush=True)
+        run.evaluation.mkdir(parents=True, exist_ok=True)
+        report.write_csv(run.evaluation / "scores.csv")
+        # Last: a run counts as finished once its eval_results.json is there.
+        report.write_json(run.evaluation / "eval_results.json", data=str(data), split=split, model=str(model))
         return time.perf_counter() - started
 
     def execute(self) -> None:
@@ -496,6 +491,15 @@ class Ablation:
         if any(v["runs"] for v in report["variants"].values()):
             plot_ablation(report, self.out / "ablation.png")
         return report
+
+
+def _refine_config(args: argparse.Namespace):
+    """``+refine``'s ``RefineConfig``: ``--rho`` or ``--rho-quantile``, else the default threshold."""
+    from read_vla.refine import RefineConfig
+
+    if args.rho_quantile is not None:
+        return RefineConfig(rho_quantile=args.rho_quantile)
+    return RefineConfig(rho=args.rho) if args.rho is not None else RefineConfig()
 
 
 def _requested_threshold(args: argparse.Namespace) -> tuple[float | None, float | None]:

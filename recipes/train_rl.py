@@ -432,7 +432,9 @@ def finish(run: RLRun) -> None:
     if run.test_set is None or not config.eval.final:
         return
     model.eval()
-    results = run_evaluation(model, run.test_set, config.eval.test_scenes, run.collator, accelerator, config)
+    results = run_evaluation(
+        model, run.test_set, config.eval.test_scenes, run.collator, accelerator, config
+    ).results()
     if accelerator.is_main_process:
         path = write_eval_results(
             results,

@@ -291,34 +291,38 @@ def train_step(
 
 
 # ---------------------------------------------------------------------------- evaluation
-def run_evaluation(model, dataset, limit, collator, accelerator, config: TrainingConfig) -> dict:
-    """Score the model and the baselines on the first ``limit`` scenes of ``dataset``."""
-    from read_vla.eval import OpenLoopScorer, evaluate, scenes_from_dataset
+def planning_model(model, collator, accelerator):
+    """``read_vla.eval.PlanningModel`` of the model being trained: the module DDP wraps is called
+    (its wrapper would sync buffers on every call), FSDP/DeepSpeed's wrapper itself."""
+    from read_vla.eval import PlanningModel
+
+    plain = accelerator.unwrap_model(model)
+    return PlanningModel(model if is_sharded(accelerator) else plain, collator, accelerator.device, plain)
+
+
+def run_evaluation(model, dataset, limit, collator, accelerator, config: TrainingConfig):
+    """Score the model and the baselines on the first ``limit`` scenes of ``dataset``: a
+    ``ScoreReport`` without a headline score (open-loop, per command, and the PDM score when
+    ``eval.pdm``); every process plans its share of the rows."""
+    from read_vla.eval import OpenLoopScorer, PDMScorer, RowShard, evaluate_checkpoint
     from read_vla.eval.command_following import CommandScorer
-    from read_vla.eval.input_checks import forward_rows
     from read_vla.training.runtime import gather_rows, shard_rows
 
     total = len(dataset) if limit is None else min(limit, len(dataset))
     mine = shard_rows(total, accelerator.num_processes, accelerator.process_index)
-    # DDP's wrapper would sync buffers on every call; the plain module computes the same plans.
-    planner = model if is_sharded(accelerator) else accelerator.unwrap_model(model)
-    rows = [dataset[i] for i in mine]
-    plans = forward_rows(
-        planner,
-        rows,
-        collator,
-        accelerator.device,
-        config.eval.batch_size,
-        planner=accelerator.unwrap_model(model),
-    )
-    plans = gather_rows(accelerator, plans, total)
-    scenes = scenes_from_dataset(dataset, total)
     scorers = [OpenLoopScorer(), CommandScorer()]
     if config.eval.pdm:
-        from read_vla.eval import PDMScorer
-
         scorers.append(PDMScorer(version=config.eval.pdm_version, num_proc=config.eval.pdm_num_proc))
-    return evaluate({"model": plans}, scenes, scorers=scorers, baselines=config.eval.baselines)
+    return evaluate_checkpoint(
+        planning_model(model, collator, accelerator),
+        dataset,
+        limit=total,
+        baselines=[*config.eval.baselines, "expert"],
+        version=None,
+        scorers=scorers,
+        batch_size=config.eval.batch_size,
+        shard=RowShard(mine, lambda plans, count: gather_rows(accelerator, plans, count)),
+    )
 
 
 def table_columns(config: TrainingConfig) -> tuple[str, ...]:
@@ -339,14 +343,11 @@ def run_input_checks(model, dataset, target_collator, accelerator, config: Train
     limit = config.eval.input_check_scenes or config.eval.test_scenes
     total = len(dataset) if limit is None else min(limit, len(dataset))
     return input_checks(
-        model,
+        planning_model(model, target_collator, accelerator),
         [dataset[i] for i in range(total)],
-        target_collator,
-        accelerator.device,
         batch_size=config.eval.batch_size,
         border=config.eval.field_border,
         seed=config.seed,
-        planner=accelerator.unwrap_model(model),
     )
 
 
@@ -676,7 +677,7 @@ def _validate(run: Run) -> None:
     config = run.config
     results = run_evaluation(
         run.model, run.validation_set, config.eval.num_scenes, run.eval_collator, run.accelerator, config
-    )
+    ).results()
     run.accelerator.log(
         {f"eval/{p}/{m}": v for p, e in results["planners"].items() for m, v in e.items()}, step=run.step
     )
@@ -763,7 +764,7 @@ def finish(run: Run) -> None:
         return
     results = run_evaluation(
         model, run.test_set, config.eval.test_scenes, run.eval_collator, accelerator, config
-    )
+    ).results()
     if config.eval.input_checks:
         target_collator = make_collator(
             config, accelerator.unwrap_model(model), with_targets=True, padding_side="left"

@@ -25,15 +25,11 @@ from pathlib import Path
 from read_vla.errors import CLIError
 
 from .common import (
-    SELECTED,
-    ModelSource,
-    RuleBasedSource,
     add_pdm_version,
     add_threshold,
     check_model,
     check_positive,
-    dataset_rows,
-    field_pass,
+    load_planner,
     load_split,
     refine_config,
     threshold_text,
@@ -106,26 +102,6 @@ def _baseline_names(text: str) -> list[str]:
     return names
 
 
-# ---------------------------------------------------------------------------- fields
-
-
-def _baseline_runs(names, scenes) -> dict:
-    import numpy as np
-
-    from read_vla.eval import baseline_trajectories
-    from read_vla.eval.report import PlannerRun
-
-    runs = {}
-    for name in names:
-        if name == "expert":
-            runs[name] = PlannerRun(name, np.stack([s.trajectory for s in scenes]).astype(np.float64))
-            continue
-        started = time.perf_counter()
-        plans = baseline_trajectories([name], scenes)[name]
-        runs[name] = PlannerRun(name, plans, plan_seconds=time.perf_counter() - started)
-    return runs
-
-
 def _score_text(report, planner: str, index: int) -> str:
     from read_vla.eval.report import SUBSCORE_ABBREVIATIONS
 
@@ -161,6 +137,7 @@ def _draw_worst(report, dataset, source, primary: str, refine, count: int, folde
     import torch
 
     from read_vla.eval.metrics import ego_boxes
+    from read_vla.eval.model_rows import dataset_rows
     from read_vla.refine import refine_trajectories
     from read_vla.viz.scores import plot_scene_review
 
@@ -287,15 +264,12 @@ def _check_evaluate_args(args):
     return out, names, model, refine
 
 
-def _field_source(args, model, runs: dict):
-    """Where the field comes from (the model, the rule-based field, or nowhere) and the runs
-    with the model's own rows first; a model without a field refuses what needs one."""
-    from read_vla.eval.report import PlannerRun
-
+def _field_planner(args, model):
+    """The planner of ``--model`` (None without one); a model without a field refuses what needs one."""
     if model is None:
-        return (RuleBasedSource() if args.refine or args.num_worst else None), runs
-    source = ModelSource(model, args.device, args.base, args.field_select)
-    if not source.has_field:
+        return None
+    planner = load_planner(model, args.device, args.base)
+    if not planner.model.config.uses_field:
         needs = [
             flag
             for flag, on in (("--refine", args.refine), ("--field-select", args.field_select is not None))
@@ -306,25 +280,7 @@ def _field_source(args, model, runs: dict):
                 f"{' and '.join(needs)}: {model} was trained with beta_field = 0 and has no risk field; "
                 "score it without them (or refine on the rule-based field with read-vla refine)"
             )
-    runs = {"model": PlannerRun("model", None), **runs}
-    if args.field_select is not None:
-        runs = {"model": runs.pop("model"), SELECTED: PlannerRun(SELECTED, None), **runs}
-    return source, runs
-
-
-def _metadata(args, model, source, refine) -> dict:
-    """What ``eval_results.json`` records of the run besides the scores."""
-    metadata = {
-        "data": str(args.data),
-        "split": args.split,
-        "model": None if model is None else str(model),
-        "human_penalty_filter": not args.no_human_filter,
-    }
-    if args.refine:
-        metadata["refinement_field"] = source.name
-        metadata["rho"] = refine.rho if refine.rho_quantile is None else None
-        metadata["rho_quantile"] = refine.rho_quantile
-    return metadata
+    return planner
 
 
 def _print_summary(report, args, num_scenes: int, refine, out: Path) -> None:
@@ -348,8 +304,8 @@ def _print_summary(report, args, num_scenes: int, refine, out: Path) -> None:
 
 
 def run(args) -> None:
-    from read_vla.eval import scenes_from_dataset
-    from read_vla.eval.report import score_planners
+    from read_vla.eval import evaluate_checkpoint
+    from read_vla.eval.model_rows import ModelSource, RuleBasedSource
     from read_vla.eval.trajectory_files import write_trajectory_file
     from read_vla.files import temporary_dir
 
@@ -359,33 +315,18 @@ def run(args) -> None:
     dataset, args.split = load_split(args.data, args.split)
     if args.limit is not None and args.limit < len(dataset):
         dataset = dataset.select(range(args.limit))
-    scenes = scenes_from_dataset(dataset)
-    runs = _baseline_runs(names, scenes)
-    source, runs = _field_source(args, model, runs)
-    refined = {}
-    if source is not None and (model is not None or args.refine):
-        refined, _ = field_pass(
-            dataset,
-            source,
-            runs,
-            refine if args.refine else None,
-            args.batch_size,
-            progress,
-            desc="model" if model is not None else "rule-based field",
-        )
-    ordered = []
-    for name, run in runs.items():
-        ordered.append(run)
-        if name in refined:
-            ordered.append(refined[name])
+    planner = _field_planner(args, model)
     try:
-        report = score_planners(
-            ordered,
-            scenes,
+        report = evaluate_checkpoint(
+            planner,
             dataset,
+            baselines=names,
+            refine=refine if args.refine else None,
+            select_margin=args.field_select,
             version=args.version,
-            num_proc=args.num_proc,
             human_penalty_filter=not args.no_human_filter,
+            num_proc=args.num_proc,
+            batch_size=args.batch_size,
             progress=progress,
         )
     except ValueError as error:
@@ -393,19 +334,25 @@ def run(args) -> None:
 
     work = temporary_dir(f".{out.name}.", out.parent)
     try:
-        report.write_json(work / "eval_results.json", **_metadata(args, model, source, refine))
+        report.write_json(
+            work / "eval_results.json",
+            data=str(args.data),
+            split=args.split,
+            model=None if model is None else str(model),
+        )
         report.write_csv(work / "scores.csv")
-        for run in ordered:
+        for name, run in report.runs.items():
             poses = dict(zip(report.tokens, run.trajectories))
-            write_trajectory_file(work / "trajectories" / f"{run.name}.json", poses)
+            write_trajectory_file(work / "trajectories" / f"{name}.json", poses)
         _write_plots(report, work / "plots", refine if args.refine else None)
         primary = "model" if model is not None else names[0]
-        if args.num_worst and source is not None and not getattr(source, "has_field", True):
+        if args.num_worst and planner is not None and not planner.model.config.uses_field:
             print(f"note: {model} has no risk field (beta_field = 0); no worst-scene pictures drawn")
-        elif args.num_worst and source is not None:
+        elif args.num_worst:
+            source = ModelSource(planner) if planner is not None else RuleBasedSource()
             _draw_worst(report, dataset, source, primary, refine, args.num_worst, work / "plots" / "worst")
         _commit_folder(work, out)
     finally:
         if work.exists():
             shutil.rmtree(work, ignore_errors=True)
-    _print_summary(report, args, len(scenes), refine, out)
+    _print_summary(report, args, len(report.tokens), refine, out)

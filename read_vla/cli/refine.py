@@ -11,13 +11,11 @@ from pathlib import Path
 from read_vla.errors import CLIError
 
 from .common import (
-    ModelSource,
-    RuleBasedSource,
     add_pdm_version,
     add_threshold,
     check_model,
     check_positive,
-    field_pass,
+    load_planner,
     load_split,
     refine_config,
     threshold_text,
@@ -56,8 +54,8 @@ def add(sub) -> None:
 def run(args) -> None:
     import numpy as np
 
-    from read_vla.eval import scenes_from_dataset
-    from read_vla.eval.report import PlannerRun, score_planners, trajectories_by_token
+    from read_vla.eval import evaluate_checkpoint
+    from read_vla.eval.report import trajectories_by_token
     from read_vla.eval.trajectory_files import (
         TrajectoryFileError,
         file_format,
@@ -90,28 +88,29 @@ def run(args) -> None:
             f"({len(unknown)} of {len(tokens)} tokens unknown); pass the --data/--split the scenes come from"
         )
     subset = dataset.select([index[t] for t in tokens])
-    scenes = scenes_from_dataset(subset)
     plans = trajectories_by_token(source_file.trajectories, tokens)
-    source = ModelSource(model, args.device, args.base) if model is not None else RuleBasedSource()
-    if not getattr(source, "has_field", True):
+    planner = load_planner(model, args.device, args.base) if model is not None else None
+    if planner is not None and not planner.model.config.uses_field:
         raise CLIError(
             f"--field-model: {model} was trained with beta_field = 0 and has no risk field; "
             "pass --rule-based-field or a planner trained with a field"
         )
-    runs = {"input": PlannerRun("input", plans)}
-    refined, _ = field_pass(subset, source, runs, refine, args.batch_size, progress, desc="refine")
-    after = refined["input"]
     try:
-        report = score_planners(
-            [runs["input"], after],
-            scenes,
+        report = evaluate_checkpoint(
+            planner,
             subset,
+            baselines=(),
+            trajectories={"input": plans},
+            include_model=False,
+            refine=refine,
             version=args.version,
             num_proc=args.num_proc,
+            batch_size=args.batch_size,
             progress=progress,
         )
     except ValueError as error:
         raise CLIError(str(error).splitlines()[0]) from None
+    after = report.runs["input+refine"]
     write_trajectory_file(
         out, dict(zip(tokens, after.trajectories)), like=source_file, overwrite=args.overwrite
     )

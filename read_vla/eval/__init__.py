@@ -1,4 +1,6 @@
-"""Scoring plans: open-loop metrics, cheap baselines, and ``evaluate`` -> ``eval_results.json``."""
+"""Scoring plans: open-loop metrics, cheap baselines, NAVSIM's PDM score, and the one entry point
+``evaluate_checkpoint`` (plan a split with a model and the baselines) -> ``ScoreReport`` ->
+``eval_results.json``."""
 
 from .baselines import BASELINES, constant_acceleration, constant_velocity
 from .command_following import CommandScorer, command_following, command_following_per_scene
@@ -8,7 +10,6 @@ from .evaluate import (
     PDMScorer,
     Scorer,
     baseline_trajectories,
-    evaluate,
     format_table,
     scene_from_row,
     scenes_from_dataset,
@@ -30,7 +31,10 @@ from .metrics import (
     offroad_polygons,
     offroad_raster,
 )
+from .model_rows import PlanningModel
 from .pdm import ScoreTable, score_dataset, score_scene
+from .report import PlannerRun, ScoreReport, score_planners
+from .run import RowShard, evaluate_checkpoint
 from .sensitivity import command_flip, image_sensitivity, shuffled_image_indices, state_spread, turning_mask
 
 __all__ = [
@@ -41,6 +45,10 @@ __all__ = [
     "EvalScene",
     "OpenLoopScorer",
     "PDMScorer",
+    "PlannerRun",
+    "PlanningModel",
+    "RowShard",
+    "ScoreReport",
     "ScoreTable",
     "Scorer",
     "average_displacement_error",
@@ -58,7 +66,7 @@ __all__ = [
     "displacement_errors",
     "ego_boxes",
     "ego_corners",
-    "evaluate",
+    "evaluate_checkpoint",
     "field_quality",
     "final_displacement_error",
     "format_table",
@@ -69,6 +77,7 @@ __all__ = [
     "scene_from_row",
     "scenes_from_dataset",
     "score_dataset",
+    "score_planners",
     "score_scene",
     "shuffled_image_indices",
     "state_spread",

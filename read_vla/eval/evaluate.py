@@ -1,12 +1,15 @@
-"""Score planners on a set of scenes and write ``eval_results.json``.
+"""What scoring reads and who scores: scenes, the ``Scorer`` protocol, ``eval_results.json``.
 
-``evaluate`` takes each planner's trajectories for the same scenes and runs every scorer
-over them. The default scorer is ``OpenLoopScorer`` (ADE, FDE, collision and off-road
-rates, ``metrics.py``); any object with a ``name`` and the ``Scorer`` call signature can be
-added (the PDM-style score plugs in the same way). Per-scene values are averaged over the
-scenes where they are defined (NaN marks "not judged", e.g. off-road without a map).
+``EvalScene`` is what a scorer needs from one scene row (``scenes_from_dataset``). A scorer
+takes every planner's trajectories for the same scenes and returns per-scene arrays:
+``OpenLoopScorer`` (ADE, FDE, collision and off-road rates, ``metrics.py``), ``PDMScorer``
+(NAVSIM's PDM score, ``pdm/``), ``CommandScorer`` (``command_following.py``), or any object
+with a ``name`` and the ``Scorer`` call signature. ``read_vla.eval.report.score_planners``
+runs them and averages each value over the scenes where it is defined (NaN marks "not
+judged", e.g. off-road without a map); ``read_vla.eval.run.evaluate_checkpoint`` is the entry
+point that plans the scenes first.
 
-``eval_results.json``::
+``eval_results.json`` (``ScoreReport.results``, written by ``write_eval_results``)::
 
     {"split": "test", "num_scenes": 200, "step": 1200,
      "planners": {"model": {"num_scenes": 200, "ade": 0.61, "fde": 1.52,
@@ -26,6 +29,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
+from read_vla.conventions import PDM_V1_SUBSCORES, PDM_V2_SUBSCORES
 from read_vla.files import write_text_atomic
 
 from .baselines import BASELINES
@@ -187,31 +191,23 @@ class PDMScorer:
             human_penalty_filter=self.human_penalty_filter,
             progress=self.progress,
         )
-        headline = "pdms" if self.version == "v1" else "epdms"
-        out = {headline: table.columns["score"]}
-        for key, values in table.columns.items():
-            if key not in ("score", "multiplicative_metrics_prod", "weighted_metrics"):
-                out[key] = values
+        out = {self.headline: table.columns["score"]}
+        for key in self.subscores:
+            out[key] = table.columns[key]
         return out
 
+    @property
+    def headline(self) -> str:
+        """The score's column: ``pdms`` (v1) or ``epdms`` (v2)."""
+        return "pdms" if self.version == "v1" else "epdms"
 
-# Per-scene key -> name of its mean in the results (rates read better as rates).
-_MEAN_NAMES = {"collision": "collision_rate", "offroad": "offroad_rate"}
-
-
-def _summarise(per_scene: dict[str, np.ndarray]) -> dict[str, float | int]:
-    out: dict[str, float | int] = {}
-    for key, values in per_scene.items():
-        values = np.asarray(values, dtype=np.float64)
-        judged = ~np.isnan(values)
-        name = _MEAN_NAMES.get(key, key)
-        out[name] = float(values[judged].mean()) if judged.any() else float("nan")
-        if not judged.all():
-            out[f"{name}_num_scenes"] = int(judged.sum())
-    return out
+    @property
+    def subscores(self) -> tuple[str, ...]:
+        """NAVSIM's sub-scores of the version, in the order of its tables."""
+        return PDM_V1_SUBSCORES if self.version == "v1" else PDM_V2_SUBSCORES
 
 
-# ---------------------------------------------------------------------------- evaluate
+# ---------------------------------------------------------------------------- baselines
 def baseline_trajectories(names: Sequence[str], scenes: Sequence[EvalScene]) -> dict[str, np.ndarray]:
     """Each named baseline's ``(N, K, 3)`` plans for ``scenes`` (names from ``BASELINES``)."""
     velocity = torch.from_numpy(np.stack([s.velocity for s in scenes]))
@@ -222,51 +218,6 @@ def baseline_trajectories(names: Sequence[str], scenes: Sequence[EvalScene]) -> 
             raise ValueError(f"unknown baseline {name!r}; available: {', '.join(sorted(BASELINES))}")
         out[name] = BASELINES[name](velocity, acceleration).numpy()
     return out
-
-
-def evaluate(
-    predictions: Mapping[str, np.ndarray],
-    scenes: Sequence[EvalScene],
-    scorers: Sequence[Scorer] | None = None,
-    baselines: Sequence[str] = ("constant_velocity",),
-    include_expert: bool = True,
-) -> dict:
-    """Score every planner on the same scenes.
-
-    Args:
-        predictions: planner name -> ``(N, K, 3)`` trajectories for ``scenes`` in order.
-        scenes: the scenes.
-        scorers: default ``[OpenLoopScorer()]``; each adds its per-scene means to every entry.
-        baselines: names from ``BASELINES`` to plan and score alongside.
-        include_expert: also score the logged expert (``expert``): ADE 0 by definition, and
-            its collision and off-road rates show what the geometry allows.
-
-    Returns:
-        ``{"num_scenes": N, "planners": {name: {"num_scenes": N, "ade": ..., ...}}}``.
-    """
-    if not scenes:
-        raise ValueError("evaluate needs at least one scene")
-    scorers = list(scorers) if scorers is not None else [OpenLoopScorer()]
-    planners = dict(predictions)
-    for name, plans in baseline_trajectories(baselines, scenes).items():
-        planners.setdefault(name, plans)
-    if include_expert:
-        planners.setdefault("expert", np.stack([s.trajectory for s in scenes]))
-    entries = {}
-    for name, plans in planners.items():
-        plans = np.asarray(plans, dtype=np.float64)
-        expected = (len(scenes), *scenes[0].trajectory.shape)
-        if plans.shape != expected:
-            raise ValueError(
-                f"planner {name!r}: expected trajectories of shape {expected}, got {plans.shape}"
-            )
-        if not np.isfinite(plans).all():
-            raise ValueError(f"planner {name!r} produced NaN or Inf poses")
-        entry: dict[str, float | int] = {"num_scenes": len(scenes)}
-        for scorer in scorers:
-            entry.update(_summarise(scorer(plans, scenes)))
-        entries[name] = entry
-    return {"num_scenes": len(scenes), "planners": entries}
 
 
 def write_eval_results(results: Mapping, path: str | Path, **metadata) -> Path:
@@ -290,7 +241,7 @@ def _finite_or_null(value):
 def format_table(
     results: Mapping, columns: Sequence[str] = ("ade", "fde", "collision_rate", "offroad_rate")
 ) -> str:
-    """A Markdown table of ``evaluate``'s results, one row per planner."""
+    """A Markdown table of ``eval_results.json``'s planners (``ScoreReport.results``), one row each."""
     header = "| planner | scenes | " + " | ".join(columns) + " |"
     rule = "| --- | ---: | " + " | ".join("---:" for _ in columns) + " |"
     rows = [header, rule]

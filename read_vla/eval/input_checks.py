@@ -5,68 +5,24 @@ Run over held-out rows after training (``recipes/train_vla.py`` writes the resul
 (``eval.sensitivity``), the left/right command flip and command following, the spread of the
 risk states across scenes, and the field's AUROCs on non-drivable cells and agents beside the
 scene-blind reference (``eval.field_quality``). The model is only called: this module imports
-nothing of ``read_vla.model``.
+nothing of ``read_vla.model`` (``model_rows`` runs it).
 """
 
 from __future__ import annotations
 
-import inspect
-
 import numpy as np
-import torch
 
 from read_vla.eval.field_quality import field_quality, scene_blind_reference
+from read_vla.eval.model_rows import as_planning_model, forward_rows
 from read_vla.eval.sensitivity import command_flip, image_sensitivity, state_spread
 
 
-@torch.no_grad()
-def forward_rows(
-    model, rows: list[dict], collator, device, batch_size: int, with_field: bool = False, planner=None
-):
-    """Plans ``(N, K, 3)`` of ``rows`` and, ``with_field``, the field's grid samples
-    ``(N, T, H, W)`` (None for a model without a field, ``beta_field = 0``), the risk states
-    ``(N, Nr, d)`` and the collator's masks.
-
-    ``model`` is called (a wrapped model, e.g. by DDP or FSDP, is fine); ``planner`` is the
-    plain ``ReadVLAForPlanning`` inside it (default: ``model`` itself), whose config and
-    ``risk_field`` are read. The collator must add the field's targets (``with_targets``).
-    """
-    planner = model if planner is None else planner
-    if not rows:  # e.g. a process whose shard of the rows is empty
-        empty = np.zeros((0, planner.config.num_poses, 3), dtype=np.float32)
-        return empty if not with_field else (empty, None, None, None, None)
-    targets = {"non_drivable", "agent_occupancy", "trajectory", "rule_based_target"}
-    keep = set(inspect.signature(planner.forward).parameters) - targets
-    sample_field = with_field and planner.config.uses_field
-    plans, values, states, non_drivable, agents = [], [], [], [], []
-    was_training = model.training
-    model.eval()
-    for begin in range(0, len(rows), batch_size):
-        batch = collator(rows[begin : begin + batch_size])
-        output = model(
-            **{k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items() if k in keep}
-        )
-        plans.append(output.trajectory.float().cpu().numpy())
-        if sample_field:
-            values.append(planner.risk_field(output).sample_grid().float().cpu().numpy())
-        if with_field:
-            states.append(output.risk_hidden_states.float().cpu().numpy())
-            non_drivable.append(batch["non_drivable"].numpy())
-            agents.append(batch["agent_occupancy"].numpy())
-    model.train(was_training)
-    if not with_field:
-        return np.concatenate(plans)
-    values = np.concatenate(values) if sample_field else None
-    return (np.concatenate(plans), values, *(np.concatenate(x) for x in (states, non_drivable, agents)))
-
-
-def input_checks(
-    model, rows: list[dict], collator, device, *, batch_size: int, border: int, seed: int, planner=None
-) -> dict:
+def input_checks(planner, rows: list[dict], *, batch_size: int, border: int, seed: int) -> dict:
     """Does the model read its inputs? Image and command sensitivity, and the field's quality.
 
     Args:
-        model, planner, collator, device: as for ``forward_rows``.
+        planner: a ``PlanningModel`` (or a ``read_vla.planner.Planner``) whose collator adds
+            the field's targets (``with_targets``): ``model_rows.forward_rows``.
         rows: the scenes, with their counterfactual groups (``group_id``) where they have them.
         batch_size: scenes per forward pass.
         border: cells at the grid's border left out of the field's AUROCs.
@@ -76,22 +32,21 @@ def input_checks(
         ``{"sensitivity": {"model": ...}, "field": {"model": ..., "scene_blind_reference": ...}}``
         (no ``field`` for a model without one).
     """
+    planner = as_planning_model(planner)
     experts = np.stack([np.asarray(row["trajectory"], dtype=np.float64) for row in rows])
     groups = [row.get("group_id") or "" for row in rows]
     size = batch_size
-    own, values, states, non_drivable, agents = forward_rows(
-        model, rows, collator, device, size, with_field=True, planner=planner
-    )
+    own, values, states, non_drivable, agents = forward_rows(planner, rows, size, with_field=True)
 
     def plan_with_images(scene_indices, image_indices):
         if list(scene_indices) == list(image_indices):
             return own[list(scene_indices)]
         swapped = [dict(rows[i], image=rows[j]["image"]) for i, j in zip(scene_indices, image_indices)]
-        return forward_rows(model, swapped, collator, device, size, planner=planner)
+        return forward_rows(planner, swapped, size)
 
     def plan_with_commands(scene_indices, commands):
         changed = [dict(rows[i], command=c) for i, c in zip(scene_indices, commands)]
-        return forward_rows(model, changed, collator, device, size, planner=planner)
+        return forward_rows(planner, changed, size)
 
     results = {
         "sensitivity": {

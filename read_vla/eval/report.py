@@ -1,12 +1,15 @@
-"""Score several planners on one scene split with the PDM score and the open-loop metrics.
+"""Score several planners on one scene split: ``score_planners`` -> ``ScoreReport``.
 
 ``score_planners`` takes every planner's trajectories for the same scenes (a ``PlannerRun``
-each: the model, the baselines, the expert, any of them refined) and returns a
-``ScoreReport``: per-scene values of every PDM sub-score, the PDMS (v1) or EPDMS (v2), ADE,
-FDE, open-loop collision and off-road, the terminal and mean risk on a field when one was
-queried (with how well that risk ranks the plans that fail, ``risk_failure_auroc``), and the
-planning time. The report writes ``eval_results.json`` (means per planner) and
-``scores.csv`` (one row per scene and planner) and prints one table.
+each: the model, the baselines, the expert, any of them refined) and runs the scorers over
+them: by default NAVSIM's PDM score as the headline (the PDMS of v1 or the EPDMS of v2, with
+every sub-score) and the open-loop metrics (ADE, FDE, open-loop collision and off-road), and
+any other ``Scorer`` asked for. With the per-scene values it keeps the terminal and mean risk
+on a field when one was queried (with how well that risk ranks the plans that fail,
+``risk_failure_auroc``) and the planning time. The ``ScoreReport`` gives the
+``eval_results.json`` content (``results``: means per planner), ``scores.csv`` (one row per
+scene and planner) and one table. ``read_vla.eval.run.evaluate_checkpoint`` makes the
+trajectories (a model's, the baselines') and calls it.
 
 The benchmark figure is NAVSIM's: the mean over scenes of the per-scene score, never a
 product of mean sub-scores. Per-scene NaN (a sub-score that does not apply, e.g. v2's
@@ -27,7 +30,7 @@ import numpy as np
 
 from read_vla.files import atomic_file
 
-from .evaluate import EvalScene, OpenLoopScorer, write_eval_results
+from .evaluate import EvalScene, OpenLoopScorer, PDMScorer, Scorer, write_eval_results
 from .field_quality import auroc
 
 SCORE_NAMES = {"v1": "pdms", "v2": "epdms"}
@@ -44,8 +47,6 @@ SUBSCORE_ABBREVIATIONS = {
     "history_comfort": "HC",
     "two_frame_extended_comfort": "EC",
 }
-# Parts of the scorer's output that are intermediate products, not sub-scores.
-_INTERMEDIATE = ("multiplicative_metrics_prod", "weighted_metrics", "weighted_metrics_array")
 OPEN_LOOP_COLUMNS = ("ade", "fde", "collision", "offroad")
 _MEAN_NAMES = {"collision": "collision_rate", "offroad": "offroad_rate"}
 
@@ -101,14 +102,18 @@ class ScoreReport:
 
     Attributes:
         tokens: the ``N`` scene tokens, in scene order.
-        version: ``v1`` or ``v2``.
+        version: the headline score's, ``v1`` (PDMS) or ``v2`` (EPDMS); ``None`` for a report
+            without one (the training recipes' evaluations: the means are their scorers'
+            alone, NAVSIM's PDM score among them when asked for, and no planning times).
         per_scene: planner -> column -> ``(N,)`` float array (NaN: not judged).
         runs: planner -> its ``PlannerRun``.
-        subscores: the PDM sub-score columns, in NAVSIM's order.
+        subscores: the headline's PDM sub-score columns, in NAVSIM's order.
+        metadata: what the run was (``human_penalty_filter``, the refinement's field and
+            threshold); written under the caller's own keys by ``write_json``.
     """
 
     tokens: list[str]
-    version: str
+    version: str | None
     per_scene: dict[str, dict[str, np.ndarray]]
     runs: dict[str, PlannerRun]
     subscores: list[str]
@@ -117,10 +122,14 @@ class ScoreReport:
     @property
     def score(self) -> str:
         """The name of the headline score column (``pdms`` or ``epdms``)."""
+        if self.version is None:
+            raise ValueError("this report has no headline score (it was scored with version=None)")
         return score_name(self.version)
 
     def means(self, planner: str) -> dict[str, float | int]:
-        """Means over the scenes where each value is defined (plus ``*_num_scenes`` where some are not)."""
+        """Means over the scenes where each value is defined (plus ``*_num_scenes`` where some are
+        not), ``risk_failure_auroc`` where a field was queried, the planning time per scene
+        (``plan_time_ms``, with a headline score) and, for a refined planner, ``refined_of``."""
         out: dict[str, float | int] = {"num_scenes": len(self.tokens)}
         for column, values in self.per_scene[planner].items():
             judged = ~np.isnan(values)
@@ -134,16 +143,21 @@ class ScoreReport:
                 columns["mean_risk"], columns["collision"], columns["offroad"]
             )
         run = self.runs[planner]
-        out["plan_time_ms"] = (
-            float("nan") if run.plan_seconds is None else 1000.0 * run.plan_seconds / len(self.tokens)
-        )
+        if self.version is not None:
+            out["plan_time_ms"] = (
+                float("nan") if run.plan_seconds is None else 1000.0 * run.plan_seconds / len(self.tokens)
+            )
         if run.base is not None:
             out["refined_of"] = run.base
         return out
 
     def results(self) -> dict:
-        """The ``eval_results.json`` content (``evaluate``'s layout plus the refinement pairs)."""
+        """The ``eval_results.json`` content: ``{"version", "score", "num_scenes", "planners":
+        {name: means}, "refinement": {base: before and after}}``; without a headline score only
+        ``{"num_scenes", "planners"}`` (the training recipes' layout)."""
         planners = {name: self.means(name) for name in self.per_scene}
+        if self.version is None:
+            return {"num_scenes": len(self.tokens), "planners": planners}
         data = {
             "version": self.version,
             "score": self.score,
@@ -172,8 +186,10 @@ class ScoreReport:
 
     # ------------------------------------------------------------------ files
     def write_json(self, path, **metadata) -> Path:
-        """``eval_results.json`` (atomic); ``metadata`` (split, data, model, ...) goes on top."""
-        return write_eval_results(self.results(), path, **{**self.metadata, **metadata})
+        """``eval_results.json`` (atomic): ``metadata`` (data, split, model, ...) on top, then the
+        report's own ``metadata``, then ``results()``."""
+        own = {key: value for key, value in self.metadata.items() if key not in metadata}
+        return write_eval_results(self.results(), path, **metadata, **own)
 
     def csv_columns(self) -> list[str]:
         seen: list[str] = []
@@ -229,50 +245,49 @@ class ScoreReport:
         return "\n".join(lines)
 
 
-def _order_subscores(columns: Sequence[str], score: str) -> list[str]:
-    known = [name for name in SUBSCORE_ABBREVIATIONS if name in columns]
-    other = [c for c in columns if c not in known and c not in (score, "score", *_INTERMEDIATE)]
-    return known + other
-
-
 def score_planners(
     runs: Sequence[PlannerRun],
     scenes: Sequence[EvalScene],
-    dataset,
-    version: str = "v1",
+    version: str | None = "v1",
+    scorers: Sequence[Scorer] | None = None,
     num_proc: int = 1,
     human_penalty_filter: bool = True,
     progress: bool = True,
 ) -> ScoreReport:
-    """Score every planner on the same scenes with the PDM score and the open-loop metrics.
+    """Score every planner on the same scenes: the headline PDM score, then the scorers.
 
     Args:
         runs: the planners; each ``trajectories`` is ``(N, K, 3)`` in the order of ``scenes``.
-        scenes: the ``N`` scenes as ``EvalScene`` (``scenes_from_dataset(dataset)``).
-        dataset: the same ``N`` scene rows as a ``datasets.Dataset`` (for the PDM scorer).
-        version: ``v1`` (PDMS) or ``v2`` (EPDMS).
-        num_proc: processes of the PDM scorer.
+        scenes: the ``N`` scenes as ``EvalScene`` (``scenes_from_dataset``: they carry the
+            PDM scorer's columns).
+        version: the headline score, NAVSIM's PDM score: ``v1`` (PDMS) or ``v2`` (EPDMS), each
+            planner's first column; ``None``: no headline (``ScoreReport.version``).
+        scorers: scored after the headline, in order (``Scorer``); default ``[OpenLoopScorer()]``.
+        num_proc: processes of the headline PDM scorer.
         human_penalty_filter: NAVSIM's option: a sub-score the logged expert fails is set to 1.
-        progress: show the scorer's progress bars.
+        progress: show the headline scorer's progress bars.
 
     Returns:
         The ``ScoreReport``.
-    """
-    from .pdm import score_dataset
 
-    score = score_name(version)
+    Raises:
+        ValueError: no scenes, a planner name twice, trajectories of another shape than the
+            scenes' or with NaN or Inf poses, or an unknown version.
+    """
+    headline = None
+    if version is not None:
+        score_name(version)  # the version's check
+        headline = PDMScorer(version, human_penalty_filter, num_proc, progress)
     if not scenes:
         raise ValueError("score_planners needs at least one scene")
-    if len(dataset) != len(scenes):
-        raise ValueError(f"dataset has {len(dataset)} rows but {len(scenes)} scenes were given")
     names = [run.name for run in runs]
     duplicates = sorted({n for n in names if names.count(n) > 1})
     if duplicates:
         raise ValueError(f"planner names must be unique; repeated: {', '.join(duplicates)}")
+    chain = [headline] if headline is not None else []
+    chain += list(scorers) if scorers is not None else [OpenLoopScorer()]
     expected = (len(scenes), *scenes[0].trajectory.shape)
-    open_loop = OpenLoopScorer()
     per_scene: dict[str, dict[str, np.ndarray]] = {}
-    subscores: list[str] = []
     for run in runs:
         plans = np.asarray(run.trajectories, dtype=np.float64)
         if plans.shape != expected:
@@ -281,24 +296,10 @@ def score_planners(
             )
         if not np.isfinite(plans).all():
             raise ValueError(f"planner {run.name!r} produced NaN or Inf poses")
-        table = score_dataset(
-            plans,
-            dataset,
-            version=version,
-            num_proc=num_proc,
-            human_penalty_filter=human_penalty_filter,
-            progress=progress,
-        )
-        if list(table.tokens) != [s.token for s in scenes]:
-            raise ValueError("the PDM scorer returned scenes in another order than the dataset's")
-        columns = dict(table.columns)
-        values: dict[str, np.ndarray] = {score: np.asarray(columns["score"], dtype=np.float64)}
-        if not subscores:
-            subscores = _order_subscores(list(columns), score)
-        for name in subscores:
-            values[name] = np.asarray(columns[name], dtype=np.float64)
-        for name, column in open_loop(plans, scenes).items():
-            values[name] = np.asarray(column, dtype=np.float64)
+        values: dict[str, np.ndarray] = {}
+        for scorer in chain:
+            for name, column in scorer(plans, scenes).items():
+                values[name] = np.asarray(column, dtype=np.float64)
         for name in ("terminal_risk", "mean_risk"):
             column = getattr(run, name)
             if column is not None:
@@ -311,7 +312,7 @@ def score_planners(
         version=version,
         per_scene=per_scene,
         runs={run.name: run for run in runs},
-        subscores=subscores,
+        subscores=list(headline.subscores) if headline is not None else [],
     )
 
 

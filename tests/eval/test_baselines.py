@@ -1,4 +1,4 @@
-"""Baselines in closed form, and ``evaluate`` / ``eval_results.json`` on hand-made scenes."""
+"""Baselines in closed form, and ``score_planners`` / ``eval_results.json`` on hand-made scenes."""
 
 import json
 import math
@@ -9,13 +9,15 @@ import torch
 
 from read_vla.eval import (
     EvalScene,
+    PlannerRun,
     constant_acceleration,
     constant_velocity,
-    evaluate,
     format_table,
     scene_from_row,
+    score_planners,
     write_eval_results,
 )
+from read_vla.eval.run import baseline_runs
 
 TIMES = 0.5 * (np.arange(8) + 1)
 
@@ -62,15 +64,21 @@ def make_scene(token: str, speed: float, expert_speed: float, blocker_x: float |
     )
 
 
-def test_evaluate_counts_and_rates(tmp_path):
+def test_score_planners_counts_and_rates(tmp_path):
     # Scene a: the ego drives 10 m/s toward a parked car at 30 m while the expert stops
     # short of it at 2 m/s; scene b: free road, the expert keeps 10 m/s.
     scenes = [make_scene("a", 10.0, 2.0, 30.0), make_scene("b", 10.0, 10.0, None)]
     offroad_plan = np.stack([s.trajectory for s in scenes]).copy()
     offroad_plan[:, :, 1] = 5.0  # both scenes driven 5 m to the left, off the 8 m road
-    results = evaluate({"left": offroad_plan}, scenes, baselines=("constant_velocity",))
+    runs = [
+        PlannerRun("left", offroad_plan),
+        *baseline_runs(["constant_velocity", "expert"], scenes).values(),
+    ]
+    results = score_planners(runs, scenes, version=None).results()
     planners = results["planners"]
-    assert set(planners) == {"left", "constant_velocity", "expert"}
+    assert list(results) == ["num_scenes", "planners"]  # no headline score: the scorers' means alone
+    assert list(planners) == ["left", "constant_velocity", "expert"]
+    assert list(planners["left"]) == ["num_scenes", "ade", "fde", "collision_rate", "offroad_rate"]
     cv = planners["constant_velocity"]
     assert cv["num_scenes"] == 2
     assert cv["collision_rate"] == 0.5 and cv["offroad_rate"] == 0.0
@@ -87,18 +95,30 @@ def test_evaluate_counts_and_rates(tmp_path):
     assert "| constant_velocity | 2 |" in table and "0.500" in table
 
 
-def test_evaluate_rejects_wrong_shapes_and_nan():
+def test_score_planners_rejects_wrong_shapes_nan_and_repeated_names():
     scenes = [make_scene("a", 10.0, 10.0, None)]
-    with pytest.raises(ValueError, match="planner 'bad': expected trajectories of shape"):
-        evaluate({"bad": np.zeros((1, 4, 3))}, scenes)
-    with pytest.raises(ValueError, match="planner 'nan' produced NaN"):
-        evaluate({"nan": np.full((1, 8, 3), np.nan)}, scenes)
+    with pytest.raises(
+        ValueError, match=r"planner 'bad': expected trajectories of shape \(1, 8, 3\), got \(1, 4, 3\)"
+    ):
+        score_planners([PlannerRun("bad", np.zeros((1, 4, 3)))], scenes, version=None)
+    with pytest.raises(ValueError, match="planner 'nan' produced NaN or Inf poses"):
+        score_planners([PlannerRun("nan", np.full((1, 8, 3), np.nan))], scenes, version=None)
+    twice = [PlannerRun("a", np.zeros((1, 8, 3))), PlannerRun("a", np.zeros((1, 8, 3)))]
+    with pytest.raises(ValueError, match="planner names must be unique; repeated: a"):
+        score_planners(twice, scenes, version=None)
+    with pytest.raises(ValueError, match="score_planners needs at least one scene"):
+        score_planners([], [], version=None)
+    with pytest.raises(ValueError, match="version must be one of v1, v2, got 'v3'"):
+        score_planners([], scenes, version="v3")
 
 
 def test_offroad_without_map_is_not_judged():
     scene = make_scene("a", 10.0, 10.0, None)
     scene.drivable_area = []
-    results = evaluate({}, [scene], baselines=("constant_velocity",))
+    results = score_planners(
+        list(baseline_runs(["constant_velocity"], [scene]).values()), [scene], version=None
+    )
+    results = results.results()
     entry = results["planners"]["constant_velocity"]
     assert math.isnan(entry["offroad_rate"]) and entry["offroad_rate_num_scenes"] == 0
 

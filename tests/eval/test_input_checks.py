@@ -1,10 +1,8 @@
-"""The input checks: a model run over rows, and their summary lines (n/a, never nan)."""
+"""The input checks' summary lines (n/a, never nan)."""
 
 from __future__ import annotations
 
-import torch
-
-from read_vla.eval.input_checks import format_input_checks, forward_rows
+from read_vla.eval.input_checks import format_input_checks
 
 
 def test_the_input_checks_say_n_a_where_the_rows_hold_nothing_to_measure():
@@ -36,19 +34,3 @@ def test_the_input_checks_say_n_a_where_the_rows_hold_nothing_to_measure():
     text = format_input_checks(results)
     assert "on 3 turning scenes 4.00 m; following 0.900 (a command-blind plan: n/a)" in text
     assert "turning scenes: ADE 1.200 m, constant velocity n/a; final lateral error 0.80 m" in text
-
-
-def test_no_rows_give_no_plans_without_calling_the_model():
-    class Unused(torch.nn.Module):
-        class config:
-            num_poses = 8
-
-        def forward(self, **batch):
-            raise AssertionError("called")
-
-    plans = forward_rows(Unused(), [], collator=None, device="cpu", batch_size=4)
-    assert plans.shape == (0, 8, 3)
-    plans, values, *rest = forward_rows(
-        Unused(), [], collator=None, device="cpu", batch_size=4, with_field=True
-    )
-    assert plans.shape == (0, 8, 3) and values is None

@@ -7,7 +7,15 @@ import math
 import numpy as np
 import pytest
 
-from read_vla.eval import OpenLoopScorer, PDMScorer, evaluate, scene_from_row, score_dataset, score_scene
+from read_vla.eval import (
+    OpenLoopScorer,
+    PDMScorer,
+    PlannerRun,
+    scene_from_row,
+    score_dataset,
+    score_planners,
+    score_scene,
+)
 from read_vla.eval.pdm import simulate_plans
 from read_vla.eval.pdm.simulation import initial_state
 
@@ -145,15 +153,24 @@ def test_v2_finds_the_previous_frame_for_extended_comfort(tmp_path):
         table.to_csv(path)
 
 
-def test_pdm_scorer_plugs_into_evaluate():
+def test_pdm_scorer_plugs_into_score_planners_and_is_the_headline_score():
     rows = [road_row(token="a"), road_row(token="b")]
     scenes = [scene_from_row(r) for r in rows]
-    results = evaluate(
-        {"plan": np.stack([straight_plan(10.0)] * 2)}, scenes, scorers=[PDMScorer("v2")], baselines=()
-    )
+    plans = np.stack([straight_plan(10.0)] * 2)
+    runs = [PlannerRun("plan", plans)]
+    results = score_planners(runs, scenes, version=None, scorers=[PDMScorer("v2")]).results()
     entry = results["planners"]["plan"]
     assert entry["epdms"] > 0.9 and entry["no_at_fault_collisions"] == 1.0
-    assert "expert" in results["planners"]
+    # The same scorer as the headline: the same values, first, with the version named on top.
+    headline = score_planners(runs, scenes, version="v2", progress=False)
+    assert headline.subscores == list(PDMScorer("v2").subscores)
+    columns = headline.per_scene["plan"]
+    assert list(columns)[:10] == ["epdms", *PDMScorer("v2").subscores]
+    table = score_dataset(plans, rows, "v2", progress=False)
+    np.testing.assert_array_equal(columns["epdms"], table.columns["score"])
+    means = headline.results()
+    assert means["version"] == "v2" and means["score"] == "epdms"
+    np.testing.assert_equal({k: means["planners"]["plan"][k] for k in entry}, entry)  # NaN: NaN
 
 
 def test_scene_without_a_map_is_not_judged_and_bad_plans_are_refused():

@@ -1,11 +1,11 @@
 """The risk field: grid, Gaussian field, the five constraints, targets and the rule-based field.
 
 Pure tensor math: nothing here holds ``nn.Module`` state or parses configuration, and
-nothing here imports the rest of the project.
+nothing here imports the rest of the project but the leaves ``conventions`` and ``geometry``.
 """
 
 from .fused import compiled_sampling
-from .gaussian import GaussianRiskField, dense_field, truncation_radius
+from .gaussian import GaussianRiskField, truncation_radius
 from .grid import FieldGrid
 from .losses import (
     FieldLossWeights,
@@ -20,6 +20,7 @@ from .losses import (
     sparsity_loss,
     turn_weights,
 )
+from .reference import dense_field
 from .rule_based import RuleBasedFieldConfig, rule_based_field, rule_based_parameters, rule_based_values
 from .targets import (
     constant_velocity_rollout,

@@ -108,18 +108,43 @@ def _separating_axes_overlap(a: np.ndarray, b: np.ndarray, margin: float) -> np.
     return ~separated
 
 
-def points_in_boxes(points: np.ndarray, boxes: np.ndarray, eps: float = 1e-5) -> np.ndarray:
-    """``(N, P)`` bool: whether each of ``(P, 2)`` points lies in each of ``(N, 5)`` boxes (edges count)."""
-    points = np.asarray(points, dtype=np.float64)
-    boxes = np.asarray(boxes, dtype=np.float64)
-    dx = points[None, :, 0] - boxes[:, None, 0]
-    dy = points[None, :, 1] - boxes[:, None, 1]
-    c, s = np.cos(boxes[:, None, 2]), np.sin(boxes[:, None, 2])
-    along = dx * c + dy * s
-    across = -dx * s + dy * c
-    return (np.abs(along) <= boxes[:, None, 3] * 0.5 + eps) & (
-        np.abs(across) <= boxes[:, None, 4] * 0.5 + eps
+def points_in_boxes(points, boxes, eps: float = 1e-5):
+    """Whether each point lies inside each rotated box (boundary included).
+
+    The one box test of the project: numpy arrays (computed in float64) or torch tensors (in
+    their own dtype and on their own device, e.g. ``read_vla.field.targets.rasterize_boxes``).
+
+    Args:
+        points: ``(P, 2)`` of ``(x, y)``.
+        boxes: ``(N, 5)`` of ``(x, y, heading, length, width)``; length runs along the heading.
+        eps: slack in metres that keeps points exactly on an edge inside despite rounding.
+
+    Returns:
+        ``(N, P)`` bool, of the inputs' kind.
+    """
+    if not hasattr(points, "remainder"):  # numpy (a torch tensor stays one, without importing torch here)
+        points = np.asarray(points, dtype=np.float64)
+        boxes = np.asarray(boxes, dtype=np.float64)
+    return coordinates_in_boxes(points[None, :, 0], points[None, :, 1], boxes, eps)
+
+
+def coordinates_in_boxes(x, y, boxes, eps: float = 1e-5):
+    """``(N, P)`` bool: point ``(x[n, p], y[n, p])`` inside box ``n`` of ``boxes (N, 5)``.
+
+    ``x`` and ``y`` are ``(N or 1, P)``, numpy or torch alike (``points_in_boxes`` for a shared
+    ``(P, 2)`` set); each box may test its own points.
+    """
+    dx = x - boxes[:, None, 0]  # (N, P)
+    dy = y - boxes[:, None, 1]
+    heading = boxes[:, None, 2]
+    cos, sin = (
+        (heading.cos(), heading.sin())
+        if hasattr(heading, "remainder")
+        else (np.cos(heading), np.sin(heading))
     )
+    along = dx * cos + dy * sin
+    across = -dx * sin + dy * cos
+    return (abs(along) <= boxes[:, None, 3] * 0.5 + eps) & (abs(across) <= boxes[:, None, 4] * 0.5 + eps)
 
 
 def points_in_polygon(points: np.ndarray, polygon: np.ndarray, boundary: bool = True) -> np.ndarray:

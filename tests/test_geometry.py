@@ -92,6 +92,21 @@ def test_points_in_polygon_and_boxes_with_and_without_boundary():
     assert inside.tolist() == [[True, True, False]]
 
 
+def test_points_in_boxes_is_one_test_for_numpy_and_torch():
+    # A 4 x 2 m box at (10, 5) turned 90 degrees: its length runs along y, y in [3, 7], x in [9, 11].
+    box = np.array([[10.0, 5.0, math.pi / 2, 4.0, 2.0], [0.0, 0.0, 0.0, 1.0, 1.0]])
+    points = np.array([[10.0, 6.9], [10.0, 7.2], [10.9, 5.0], [11.2, 5.0], [0.5, 0.5], [9.0, 3.0]])
+    expected = [[True, False, True, False, False, True], [False, False, False, False, True, False]]
+    assert points_in_boxes(points, box).tolist() == expected  # corners count (the last point)
+    inside = points_in_boxes(
+        torch.tensor(points, dtype=torch.float32), torch.tensor(box, dtype=torch.float32)
+    )
+    assert isinstance(inside, torch.Tensor) and inside.tolist() == expected
+    from read_vla.field.targets import points_in_boxes as field_points_in_boxes
+
+    assert field_points_in_boxes is points_in_boxes  # the field's masks use the same test
+
+
 def test_rasterisation_rule_counts_cell_centres_on_the_boundary():
     triangle = np.array([[0.0, 0.0], [4.0, 0.0], [0.0, 4.0]])
     centres = np.stack(np.meshgrid(np.arange(5.0), np.arange(5.0), indexing="ij"), axis=-1)

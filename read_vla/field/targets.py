@@ -20,6 +20,9 @@ from read_vla import geometry
 
 from .grid import FieldGrid
 
+# The box test has one owner, numpy and torch alike; the field's masks import it from here too.
+points_in_boxes = geometry.points_in_boxes
+
 
 def _as_tensor(value, name: str, dtype=torch.float32) -> torch.Tensor:
     if isinstance(value, torch.Tensor):
@@ -29,31 +32,6 @@ def _as_tensor(value, name: str, dtype=torch.float32) -> torch.Tensor:
     if not torch.isfinite(tensor).all():
         raise ValueError(f"{name} contains NaN or Inf")
     return tensor
-
-
-def points_in_boxes(points: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
-    """Whether each point lies inside each rotated box (boundary included).
-
-    Args:
-        points: ``(P, 2)`` of ``(x, y)``.
-        boxes: ``(N, 5)`` of ``(x, y, heading, length, width)``; length runs along the heading.
-
-    Returns:
-        ``(N, P)`` bool.
-    """
-    return _inside(points[None, :, 0], points[None, :, 1], boxes)
-
-
-def _inside(x: torch.Tensor, y: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
-    """``(N, P)`` bool: points ``(x, y)``, each ``(N or 1, P)``, inside box ``n`` of ``boxes (N, 5)``."""
-    dx = x - boxes[:, None, 0]  # (N, P)
-    dy = y - boxes[:, None, 1]
-    cos, sin = torch.cos(boxes[:, None, 2]), torch.sin(boxes[:, None, 2])
-    along = dx * cos + dy * sin
-    across = -dx * sin + dy * cos
-    # A tiny slack keeps centres that lie exactly on an edge inside despite rounding.
-    eps = 1e-5
-    return (along.abs() <= boxes[:, None, 3] * 0.5 + eps) & (across.abs() <= boxes[:, None, 4] * 0.5 + eps)
 
 
 def rasterize_boxes(boxes, grid: FieldGrid, valid=None, include_center_cell: bool = True) -> torch.Tensor:
@@ -116,7 +94,7 @@ def rasterize_boxes(boxes, grid: FieldGrid, valid=None, include_center_cell: boo
         cells = torch.arange(H * W).expand(b.shape[0], -1)
         on_grid = torch.ones_like(cells, dtype=torch.bool)
     points = centers[cells]  # (M, K, 2)
-    hit = _inside(points[..., 0], points[..., 1], b) & on_grid
+    hit = geometry.coordinates_in_boxes(points[..., 0], points[..., 1], b) & on_grid
     out[(slices[:, None] * (H * W) + cells)[hit]] = True
     if include_center_cell:
         on = grid.contains(b[:, :2])

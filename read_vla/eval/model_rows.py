@@ -185,11 +185,10 @@ class ModelSource:
     name = "model"
     needs_images = True
 
-    def __init__(self, planner, select_margin: float | None = None, with_field: bool = True):
+    def __init__(self, planner, select_margin: float | None = None):
         self.planner = as_planning_model(planner)
         self.select_margin = select_margin
-        # False for a model trained with beta_field = 0, or when no field is asked for.
-        self.has_field = with_field and has_field(self.planner)
+        self.has_field = has_field(self.planner)  # False for a model trained with beta_field = 0
 
     def __call__(self, rows) -> PlannedRows:
         return plan_rows(self.planner, rows, with_field=self.has_field, select_margin=self.select_margin)

@@ -83,7 +83,6 @@ def evaluate_checkpoint(
     baselines: Sequence[str] = ("constant_velocity",),
     trajectories: Mapping[str, np.ndarray] | None = None,
     include_model: bool = True,
-    risks: bool = True,
     refine=None,
     select_margin: float | None = None,
     version: str | None = "v1",
@@ -98,6 +97,8 @@ def evaluate_checkpoint(
 
     Planners, in the report's order: ``model``, ``model+field_select``, ``trajectories``'
     planners, then ``baselines``; with ``refine`` each is followed by ``<name>+refine``.
+    Where there is a field (the model's, or the rule-based one when refining without a model)
+    every planner's plans are queried on it (``terminal_risk``, ``mean_risk``).
 
     Args:
         planner: the model: a ``read_vla.planner.Planner`` (a loaded checkpoint), a
@@ -109,10 +110,9 @@ def evaluate_checkpoint(
         trajectories: other planners' ``(N, K, 3)`` plans of the rows, by name (e.g. a file's,
             as ``read-vla refine`` scores them).
         include_model: score the model's own plans (``False``: the model gives its field only).
-        risks: query every planner's plans on the field (``terminal_risk``, ``mean_risk``):
-            the model's, or the rule-based one when refining without a model.
-        refine: a ``read_vla.refine.RefineConfig``: also score every planner refined on that
-            field (``<name>+refine``, the paper's refinement of frozen planners).
+        refine: a ``read_vla.refine.RefineConfig``: also score every planner refined on the
+            field (``<name>+refine``, the paper's refinement of frozen planners): the model's,
+            or the rule-based one without a model.
         select_margin: also score ``model+field_select``, the lowest-risk proposal among those
             whose score probability is within this margin of the best's (``read_vla.selection``).
         version: the headline score, NAVSIM's PDM score ``v1`` (PDMS) or ``v2`` (EPDMS);
@@ -151,13 +151,9 @@ def evaluate_checkpoint(
         rows = [dataset[i] for i in shard.indices]
         runs["model"].trajectories = shard.gather(forward_rows(planner, rows, batch_size), len(dataset))
     elif planner is not None or refine is not None:
-        with_field = risks or refine is not None or select_margin is not None
-        source = ModelSource(planner, select_margin, with_field) if planner is not None else RuleBasedSource()
+        source = ModelSource(planner, select_margin) if planner is not None else RuleBasedSource()
         desc = "model" if planner is not None else "rule-based field"
         refined, _ = field_pass(dataset, source, runs, refine, batch_size, progress, desc)
-        if not risks:
-            for run in runs.values():
-                run.terminal_risk = run.mean_risk = None
     ordered = []
     for name, run in runs.items():
         ordered.append(run)

@@ -751,3 +751,13 @@ class GaussianRiskField:
         if isinstance(index, int):
             index = slice(index, index + 1)
         return self._like(self.weight[index], self.sigma_x[index], self.sigma_y[index])
+
+
+def __getattr__(name: str):
+    # The exact reference lives in reference.py (which imports this module); it stays
+    # importable from here as it was.
+    if name == "dense_field":
+        from .reference import dense_field
+
+        return dense_field
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -363,7 +363,7 @@ def check_run(args: argparse.Namespace) -> QATrainingConfig:
 
 def _question_splits(config: QATrainingConfig, log):
     """Training, validation and test questions (``QAPairs``), and the training split's commonest answers."""
-    from read_vla.data.qa_builder import QAPairs, load_driving_qa
+    from read_vla.data.qa_builder import QAConversations, QAPairs, load_driving_qa
     from read_vla.eval.driving_qa import majority_answers
 
     splits = load_driving_qa(config.data.path)
@@ -380,7 +380,10 @@ def _question_splits(config: QATrainingConfig, log):
         config.data.test_split = fallback or config.data.test_split
         config.eval.final = fallback is not None
     kinds = config.data.kinds or None
-    train_pairs = QAPairs(splits[config.data.train_split], kinds)
+    train = splits[config.data.train_split]
+    train_pairs = (
+        QAConversations(train, kinds, config.seed) if config.data.conversations else QAPairs(train, kinds)
+    )
     validation_pairs = None
     if config.eval.every_steps > 0 and config.data.eval_split in splits:
         validation_pairs = QAPairs(splits[config.data.eval_split], kinds, config.eval.num_questions)
@@ -429,7 +432,8 @@ def setup(config: QATrainingConfig, args: argparse.Namespace) -> QARun:
         )
     log(
         f"effective global batch {global_batch_size(config, accelerator)}; {steps_total} optimizer steps over "
-        f"{len(train_pairs)} training questions ({num_scenes} scenes)"
+        f"{train_pairs.num_questions} training questions ({num_scenes} scenes"
+        + (f", {len(train_pairs)} conversations)" if config.data.conversations else ")")
     )
     run = QARun(
         config, accelerator, model, processor, optimizer, scheduler, collator, generation_collator,

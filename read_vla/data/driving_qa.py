@@ -124,6 +124,9 @@ ANSWERS: dict[str, tuple[str, ...]] = {
 }
 # The kinds a tiny base must answer well before it counts as seeing (issue gates).
 GATED_KINDS = ("road_bend", "lead_vehicle", "traffic_light")
+# A follow-up is asked only when the kind it follows has a certain answer, so being asked it
+# tells that answer: in a conversation it always comes after the kind it follows.
+FOLLOW_UPS = {"bend_distance": "road_bend", "junction_exits": "junction_distance", "lead_gap": "lead_vehicle"}
 
 
 @dataclass(frozen=True)
@@ -361,6 +364,24 @@ def driving_qa(row: Mapping) -> list[QAPair]:
         if answer is not None:
             pairs.append(_pair(kind, answer))
     return pairs
+
+
+def conversation_order(kinds: Sequence[str], rng: np.random.Generator) -> list[int]:
+    """A random order of one scene's questions in which each follow-up comes right after the kind it follows.
+
+    The questions are grouped (a kind with its follow-ups, in ``QUESTION_KINDS`` order), the
+    groups are shuffled, and a follow-up whose kind is not among ``kinds`` stands alone.
+
+    Returns:
+        The indices into ``kinds`` in the order asked.
+    """
+    position = {kind: i for i, kind in enumerate(kinds)}
+    groups: dict[int, list[int]] = {}
+    for i, kind in enumerate(kinds):
+        lead = position.get(FOLLOW_UPS.get(kind, kind), i)
+        groups.setdefault(lead, []).append(i)
+    ordered = [sorted(members, key=lambda i: (i != lead, i)) for lead, members in groups.items()]
+    return [i for g in rng.permutation(len(ordered)) for i in ordered[g]]
 
 
 def balance_pairs(

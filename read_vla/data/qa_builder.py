@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from read_vla.data.builders import _check_out, _commit, _datasets_progress, _progress
-from read_vla.data.driving_qa import QUESTION_KINDS, balance_pairs, driving_qa
+from read_vla.data.driving_qa import QUESTION_KINDS, balance_pairs, conversation_order, driving_qa
 
 QA_BUILD_FILE = "qa_build.json"
 QA_FORMAT_VERSION = "1.0"
@@ -286,6 +286,11 @@ class QAPairs:
         return len(self.index)
 
     @property
+    def num_questions(self) -> int:
+        """Questions in all (one per item)."""
+        return len(self.index)
+
+    @property
     def kinds(self) -> list[str]:
         return [self._text["kinds"][row][position] for row, position in self.index]
 
@@ -301,4 +306,67 @@ class QAPairs:
             "question": self._text["questions"][row][position],
             "answer": self._text["answers"][row][position],
             "kind": self._text["kinds"][row][position],
+        }
+
+
+class QAConversations:
+    """The questions of a driving-QA split as conversations: one item per scene, all its questions in turn.
+
+    Item ``i`` is ``{"token", "image", "questions", "answers", "kinds"}``: scene ``i``'s questions
+    (those of ``kinds``) in a seeded random order in which a follow-up comes right after the
+    question it follows (:func:`read_vla.data.driving_qa.conversation_order`). One image then
+    carries every answer of its scene into one loss, as DriveLM-style frame conversations do;
+    held-out questions are still asked one at a time (:class:`QAPairs`). Scenes with no question
+    of ``kinds`` are left out.
+
+    Args:
+        dataset: one split of :func:`load_driving_qa`.
+        kinds: keep only these kinds (``None`` or empty: all).
+        seed: seed of the turn orders (item ``i`` always has the same order).
+    """
+
+    def __init__(self, dataset, kinds: list[str] | None = None, seed: int = 0):
+        self.dataset = dataset
+        self.seed = seed
+        text = dataset.select_columns(["token", "questions", "answers", "kinds"])[:]
+        self._rows = []
+        for row, row_kinds in enumerate(text["kinds"]):
+            kept = [p for p, kind in enumerate(row_kinds) if not kinds or kind in kinds]
+            if not kept:
+                continue
+            order = conversation_order([row_kinds[p] for p in kept], np.random.default_rng((seed, row)))
+            positions = [kept[i] for i in order]
+            self._rows.append(
+                (
+                    row,
+                    text["token"][row],
+                    *[[text[c][row][p] for p in positions] for c in ("questions", "answers", "kinds")],
+                )
+            )
+        self._num_questions = sum(len(r[2]) for r in self._rows)
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    @property
+    def num_questions(self) -> int:
+        """Questions over all conversations."""
+        return self._num_questions
+
+    @property
+    def kinds(self) -> list[str]:
+        return [kind for row in self._rows for kind in row[4]]
+
+    @property
+    def answers(self) -> list[str]:
+        return [answer for row in self._rows for answer in row[3]]
+
+    def __getitem__(self, item: int) -> dict:
+        row, token, questions, answers, kinds = self._rows[item]
+        return {
+            "token": token,
+            "image": self.dataset[row]["image"],
+            "questions": list(questions),
+            "answers": list(answers),
+            "kinds": list(kinds),
         }

@@ -13,6 +13,10 @@ it, and ``labels`` supervise only the reply: the answer's tokens and the end-of-
 that closes it (so generation learns to stop); every other position is ``-100``. Without
 answers (generation) the text ends at the generation prompt, left-padded, and ``model.generate``
 writes the reply.
+
+A conversation sample ``{"image", "questions", "answers"}`` (``QAConversations``: every question
+of one scene) renders as consecutive user and assistant turns after the one image, and
+``labels`` supervise every reply, each with its end-of-turn token.
 """
 
 from __future__ import annotations
@@ -104,45 +108,104 @@ class DrivingQACollator:
             )
         return context, full[len(context) :].rstrip()
 
+    def conversation_texts(self, questions: Sequence[str], answers: Sequence[str]) -> tuple[str, list[str]]:
+        """``(text, replies)``: a conversation of the question and answer turns after one image, and each
+        assistant reply as the chat template closes it (trailing whitespace dropped)."""
+        template = self.processor.apply_chat_template
+        messages = self.messages(questions[0])
+        text, replies = "", []
+        for turn, (question, answer) in enumerate(zip(questions, answers)):
+            if turn:
+                messages.append({"role": "user", "content": [{"type": "text", "text": question}]})
+            context = template(messages, tokenize=False, add_generation_prompt=True)
+            messages.append({"role": "assistant", "content": [{"type": "text", "text": answer}]})
+            full = template(messages, tokenize=False)
+            if (
+                not context.startswith(text)
+                or not full.startswith(context)
+                or answer not in full[len(context) :]
+            ):
+                raise ValueError(
+                    "the processor's chat template does not render a conversation as its turns in order; "
+                    "use a Qwen3-VL processor whose template does"
+                )
+            replies.append(full[len(context) :].rstrip())
+            text = context + replies[-1]
+        return text, replies
+
     # ------------------------------------------------------------------ batch
+    def _sample_texts(self, sample: Mapping, where: str) -> tuple[str, list[str]]:
+        """``(text, replies)`` of one sample, single question or conversation, checked."""
+        if "questions" in sample:
+            questions, answers = sample.get("questions"), sample.get("answers") if self.with_answers else None
+            if not isinstance(questions, Sequence) or isinstance(questions, str) or not questions:
+                raise ValueError(f"{where}: 'questions' must be a non-empty list of strings")
+            if not self.with_answers:
+                raise ValueError(
+                    f"{where}: a conversation ('questions') needs with_answers=True; ask one question at a time"
+                )
+            if (
+                not isinstance(answers, Sequence)
+                or isinstance(answers, str)
+                or len(answers) != len(questions)
+            ):
+                raise ValueError(
+                    f"{where}: 'answers' must be a list with one answer per question ({len(questions)})"
+                )
+            for question, answer in zip(questions, answers):
+                if not isinstance(question, str) or not question.strip():
+                    raise ValueError(f"{where}: every question must be a non-empty string")
+                if not isinstance(answer, str) or not answer.strip():
+                    raise ValueError(f"{where}: every answer must be a non-empty string")
+            return self.conversation_texts(questions, answers)
+        question = sample.get("question")
+        if not isinstance(question, str) or not question.strip():
+            raise ValueError(f"{where}: 'question' must be a non-empty string")
+        answer = sample.get("answer") if self.with_answers else None
+        if self.with_answers and (not isinstance(answer, str) or not answer.strip()):
+            raise ValueError(f"{where}: 'answer' must be a non-empty string (with_answers=True)")
+        context, reply = self.texts(question, answer)
+        return context + reply, [reply] if reply else []
+
     def __call__(self, samples: Sequence[Mapping]) -> dict[str, torch.Tensor]:
         if isinstance(samples, Mapping) or not len(samples):
             raise ValueError("the collator takes a non-empty list of samples")
         texts, replies, images = [], [], []
         for index, sample in enumerate(samples):
             where = f"sample {index}" + (f" (token {sample['token']!r})" if sample.get("token") else "")
-            question = sample.get("question")
-            if not isinstance(question, str) or not question.strip():
-                raise ValueError(f"{where}: 'question' must be a non-empty string")
-            answer = sample.get("answer") if self.with_answers else None
-            if self.with_answers and (not isinstance(answer, str) or not answer.strip()):
-                raise ValueError(f"{where}: 'answer' must be a non-empty string (with_answers=True)")
             if sample.get("image") is None:
                 raise ValueError(f"{where}: missing 'image'")
-            context, reply = self.texts(question, answer)
-            texts.append(context + reply)
-            replies.append(reply)
+            text, sample_replies = self._sample_texts(sample, where)
+            texts.append(text)
+            replies.append(sample_replies)
             images.append(self.resize(load_image(sample["image"], where)))
         batch = processor_batch(self.processor, texts, images, self.padding_side)
         if self.with_answers:
-            batch["labels"] = self._labels(batch["input_ids"], batch["attention_mask"], replies)
+            batch["labels"] = self._labels(batch["input_ids"], replies)
         return batch
 
-    def _labels(
-        self, input_ids: torch.Tensor, attention_mask: torch.Tensor, replies: list[str]
-    ) -> torch.Tensor:
-        """``(B, L)`` labels: each row's reply tokens (the last real ones), ``IGNORE_INDEX`` elsewhere."""
+    def _labels(self, input_ids: torch.Tensor, replies: list[list[str]]) -> torch.Tensor:
+        """``(B, L)`` labels: the tokens of each reply, right after its assistant header; ``IGNORE_INDEX`` elsewhere."""
         tokenizer = self.processor.tokenizer
+        header = torch.tensor(tokenizer("<|im_start|>assistant\n", add_special_tokens=False)["input_ids"])
         labels = torch.full_like(input_ids, IGNORE_INDEX)
-        for row, reply in enumerate(replies):
-            count = len(tokenizer(reply, add_special_tokens=False)["input_ids"])
-            real = attention_mask[row].nonzero().flatten()
-            end = int(real[-1]) + 1  # right or left padding: the real tokens end here
-            span = slice(end - count, end)
-            if tokenizer.decode(input_ids[row, span]) != reply:
+        for row, row_replies in enumerate(replies):
+            ids = input_ids[row]
+            windows = (
+                ids.unfold(0, len(header), 1) if len(ids) >= len(header) else ids[:0].reshape(0, len(header))
+            )
+            starts = ((windows == header).all(dim=1)).nonzero().flatten() + len(header)
+            if len(starts) != len(row_replies):
                 raise ValueError(
-                    f"sample {row}: the reply {reply!r} does not tokenise the same alone as after its prompt; "
+                    f"sample {row}: found {len(starts)} assistant turns for {len(row_replies)} replies; "
                     "the labels cannot be placed"
                 )
-            labels[row, span] = input_ids[row, span]
+            for start, reply in zip(starts.tolist(), row_replies):
+                span = slice(start, start + len(tokenizer(reply, add_special_tokens=False)["input_ids"]))
+                if tokenizer.decode(ids[span]) != reply:
+                    raise ValueError(
+                        f"sample {row}: the reply {reply!r} does not tokenise the same alone as after its prompt; "
+                        "the labels cannot be placed"
+                    )
+                labels[row, span] = ids[span]
         return labels

@@ -37,6 +37,9 @@ class QADataConfig:
         2.0  # QA build only: cap of an answer over its kind's rarest (null: none)
     )
     kinds: list[str] = field(default_factory=list)  # question kinds trained and scored (empty: all)
+    conversations: bool = (
+        False  # train on one sample per scene, all its questions as turns (held-out: one at a time)
+    )
     train_split: str = "train"  # split the model trains on
     eval_split: str = "validation"  # split of the periodic evaluation
     test_split: str = "test"  # split of the final evaluation (eval_results.json)

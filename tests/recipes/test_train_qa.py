@@ -112,6 +112,92 @@ def test_bad_samples_are_named(inputs, processor):
         DrivingQACollator(processor)([dict(row, image=None)])
 
 
+def conversations(inputs):
+    from read_vla.data.qa_builder import QAConversations, load_driving_qa
+
+    return QAConversations(load_driving_qa(inputs / "qa", "train"), seed=0)
+
+
+def test_a_conversation_supervises_every_reply_after_its_own_assistant_header(inputs, processor):
+    from read_vla.data.qa_collator import IGNORE_INDEX, DrivingQACollator
+
+    talks = conversations(inputs)
+    rows = [talks[i] for i in range(3)]
+    assert any(len(row["questions"]) > 1 for row in rows)
+    batch = DrivingQACollator(processor)(rows)
+    tokenizer = processor.tokenizer
+    end_of_turn = tokenizer.convert_tokens_to_ids("<|im_end|>")
+    for index, row in enumerate(rows):
+        expected = [
+            t
+            for answer in row["answers"]
+            for t in [*tokenizer(answer, add_special_tokens=False)["input_ids"], end_of_turn]
+        ]
+        supervised = batch["labels"][index] != IGNORE_INDEX
+        assert batch["labels"][index][supervised].tolist() == expected
+        text = tokenizer.decode(batch["input_ids"][index])
+        assert text.count("<|image_pad|>") == int(batch["image_grid_thw"][index].prod()) // 4  # one image
+        positions = [text.index(q) for q in row["questions"]]
+        assert positions == sorted(positions)  # the questions in the conversation's order
+
+
+def test_a_one_turn_conversation_is_the_single_question_batch(inputs, processor):
+    from read_vla.data.qa_collator import DrivingQACollator
+
+    single = samples(inputs, 2)
+    talk = [
+        dict(token=r["token"], image=r["image"], questions=[r["question"]], answers=[r["answer"]])
+        for r in single
+    ]
+    collate = DrivingQACollator(processor)
+    one, other = collate(single), collate(talk)
+    assert one.keys() == other.keys()
+    for key in one:
+        assert torch.equal(one[key], other[key]), key
+
+
+def test_conversations_keep_every_question_once_and_follow_ups_after_what_they_follow(inputs):
+    import numpy as np
+
+    from read_vla.data.driving_qa import FOLLOW_UPS, conversation_order
+    from read_vla.data.qa_builder import QAPairs, load_driving_qa
+
+    talks = conversations(inputs)
+    pairs = QAPairs(load_driving_qa(inputs / "qa", "train"))
+    assert talks.num_questions == len(pairs) and sorted(talks.answers) == sorted(pairs.answers)
+    kinds = [
+        "road_bend",
+        "bend_distance",
+        "junction_distance",
+        "junction_exits",
+        "lead_vehicle",
+        "lead_gap",
+        "pedestrian",
+    ]
+    orders = {tuple(conversation_order(kinds, np.random.default_rng(seed))) for seed in range(40)}
+    assert len(orders) > 1  # random
+    for order in orders:
+        assert sorted(order) == list(range(len(kinds)))
+        asked = [kinds[i] for i in order]
+        for follow_up, parent in FOLLOW_UPS.items():
+            assert asked.index(follow_up) == asked.index(parent) + 1
+    assert conversation_order(["lead_gap", "pedestrian"], np.random.default_rng(0)) in ([0, 1], [1, 0])
+
+
+def test_bad_conversations_are_named(inputs, processor):
+    from read_vla.data.qa_collator import DrivingQACollator
+
+    row = conversations(inputs)[0]
+    with pytest.raises(
+        ValueError, match=r"sample 0 \(token '.+'\): 'answers' must be a list with one answer per question"
+    ):
+        DrivingQACollator(processor)([dict(row, answers=[*row["answers"], "yes"])])
+    with pytest.raises(ValueError, match="sample 0.*every answer must be a non-empty string"):
+        DrivingQACollator(processor)([dict(row, answers=[""] * len(row["questions"]))])
+    with pytest.raises(ValueError, match="sample 0.*needs with_answers=True"):
+        DrivingQACollator(processor, with_answers=False)([row])
+
+
 # ---------------------------------------------------------------------------- scoring
 def test_accuracy_per_kind_balanced_and_against_the_majority_answer():
     from read_vla.eval.driving_qa import majority_answers, qa_accuracy

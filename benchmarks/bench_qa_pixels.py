@@ -17,8 +17,9 @@ so the CNN sees each image's answers together, as no language model is asked to.
 ``--tokens BASE`` (repeatable: a random tiny base, a stage-1 model) adds a linear probe of
 the image tokens that Qwen3-VL's vision tower hands its language model: a logistic regression
 on the tokens flattened over the token grid (standardised; its L2 penalty chosen on the
-validation split). It tells whether the image tokens hold an answer that the language model
-does not read out::
+validation split), and of their mean over the grid, which is all that a reader attending to
+every token alike gets. It tells whether the image tokens hold an answer that the language
+model does not read out, and whether reading it needs to look in one place::
 
     .venv/bin/python benchmarks/bench_qa_pixels.py --data outputs/data/driving_qa_tiny \
         --tokens outputs/tiny_base --tokens outputs/qa_tiny/model --stage1 outputs/qa_tiny
@@ -100,8 +101,9 @@ def accuracy(model: PixelCNN, pixels, labels, batch: int = 256) -> dict[str, flo
     return out
 
 
-def image_tokens(base: str, dataset, limit: int, batch: int = 64) -> np.ndarray:
-    """``(N, T * D)`` the image tokens of ``base``'s vision tower for the first ``limit`` rows, flattened."""
+def image_tokens(base: str, dataset, limit: int, pooled: bool = False, batch: int = 64) -> np.ndarray:
+    """``(N, T * D)`` the image tokens of ``base``'s vision tower for the first ``limit`` rows, flattened
+    (``pooled``: ``(N, D)``, their mean, what a reader that attends to every token alike gets)."""
     from transformers import AutoProcessor, Qwen3VLForConditionalGeneration
 
     model = Qwen3VLForConditionalGeneration.from_pretrained(base).eval()
@@ -114,7 +116,7 @@ def image_tokens(base: str, dataset, limit: int, batch: int = 64) -> np.ndarray:
         with torch.no_grad():
             tokens = model.model.get_image_features(inputs["pixel_values"], inputs["image_grid_thw"])
         tokens = tokens.pooler_output if hasattr(tokens, "pooler_output") else tokens[0]
-        out += [t.reshape(-1).numpy() for t in tokens]
+        out += [(t.mean(0) if pooled else t.reshape(-1)).numpy() for t in tokens]
     if len({len(t) for t in out}) != 1:
         raise SystemExit("bench_qa_pixels: the images give different numbers of tokens; resize them first")
     return np.stack(out)
@@ -206,17 +208,17 @@ def main() -> None:
         validation_labels = image_arrays(splits["validation"], kinds)[1]
         train_rows = splits["train"].select(range(min(PROBE_ROWS, len(splits["train"]))))
         for base in args.tokens:
-            probes[base] = linear_probe(
-                image_tokens(base, train_rows, PROBE_ROWS),
-                {k: v[: len(train_rows)] for k, v in train_labels.items()},
-                image_tokens(base, splits["validation"], len(splits["validation"])),
-                validation_labels,
-                image_tokens(base, splits["test"], len(splits["test"])),
-                test_labels,
-            )
-            print(
-                f"image-token probe of {base}: " + ", ".join(f"{k} {v:.3f}" for k, v in probes[base].items())
-            )
+            for pooled in (False, True):
+                name = f"tokens of {Path(base).name}" + (", mean-pooled" if pooled else "")
+                probes[name] = linear_probe(
+                    image_tokens(base, train_rows, PROBE_ROWS, pooled),
+                    {k: v[: len(train_rows)] for k, v in train_labels.items()},
+                    image_tokens(base, splits["validation"], len(splits["validation"]), pooled),
+                    validation_labels,
+                    image_tokens(base, splits["test"], len(splits["test"]), pooled),
+                    test_labels,
+                )
+                print(f"probe of the {name}: " + ", ".join(f"{k} {v:.3f}" for k, v in probes[name].items()))
     model = PixelCNN(kinds)
     optimizer = torch.optim.AdamW(model.parameters(), args.lr, weight_decay=1e-4)
     generator = torch.Generator().manual_seed(args.seed)
@@ -242,7 +244,7 @@ def main() -> None:
         path = Path(args.stage1) / "eval_results.json"
         stage1 = {kind: entry["accuracy"] for kind, entry in json.loads(path.read_text())["kinds"].items()}
     columns = {} if args.skip_cnn else {f"pixel CNN ({args.steps} steps)": result}
-    columns.update({f"tokens of {Path(base).name}": probe for base, probe in probes.items()})
+    columns.update(probes)
     if stage1:
         columns["stage 1 answers"] = stage1
     print("\nheld-out (test split) accuracy, each beside the commonest answer of the train split (majority):")

@@ -209,7 +209,7 @@ def main() -> None:
         train_rows = splits["train"].select(range(min(PROBE_ROWS, len(splits["train"]))))
         for base in args.tokens:
             for pooled in (False, True):
-                name = f"tokens of {Path(base).name}" + (", mean-pooled" if pooled else "")
+                name = f"tokens of {base}" + (", mean-pooled" if pooled else "")
                 probes[name] = linear_probe(
                     image_tokens(base, train_rows, PROBE_ROWS, pooled),
                     {k: v[: len(train_rows)] for k, v in train_labels.items()},

@@ -333,7 +333,7 @@ def interleaved(variants: dict, repeats: int) -> dict[str, float]:
     return {name: min(values) for name, values in times.items()}
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--points", type=int, default=64)
@@ -344,73 +344,61 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default: 1, as in CI)")
     parser.add_argument("--no-compile", action="store_true", help="leave out the compiled sampler")
     parser.add_argument("--dense-grid", action="store_true", help="also time dense_field over the batch")
-    args = parser.parse_args()
+    return parser.parse_args()
 
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(0)
-    grid = FieldGrid()
-    B, T, H, W = args.batch, grid.num_slices, grid.height, grid.width
-    shape = (B, T, H, W)
-    weight = torch.rand(shape)
-    sigma_x = 0.25 + 2.75 * torch.rand(shape)
-    sigma_y = 0.25 + 2.75 * torch.rand(shape)
-    field = GaussianRiskField(grid, weight, sigma_x, sigma_y)
-    baseline = BaselineField(grid, weight, sigma_x, sigma_y)
-    points = torch.rand(B, args.points, 2) * torch.tensor([80.0, 64.0]) - torch.tensor([0.0, 32.0])
-    index = torch.randint(0, T, (B, args.points))
 
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; batch {B}, grid {T}x{H}x{W}")
-    print(
-        f"cut-off radii {field.radius_x} rows x {field.radius_y} columns (baseline: {baseline.radius} rows, "
-        f"exact along y); query window {2 * field.query_radius + 1}^2 cells"
+def with_sampler(kind, use_compiled: bool, fn):
+    """``fn(kind)`` with the compiled sampler on or off."""
+
+    def run():
+        fused.compiled_sampling(use_compiled)
+        try:
+            return fn(kind)
+        finally:
+            fused.compiled_sampling(False)
+
+    return run
+
+
+def variants(fn, compiled: bool) -> dict:
+    """The compiled sampler (when it compiled), the block products and the baseline, each running ``fn``."""
+    out = {"new": with_sampler(GaussianRiskField, True, fn)} if compiled else {}
+    out["block"] = with_sampler(GaussianRiskField, False, fn)
+    out["baseline"] = with_sampler(BaselineField, False, fn)
+    return out
+
+
+def line(title: str, times: dict[str, float], target: float | None = None) -> str:
+    new = times.get("new", times["block"])
+    parts = [f"{title}: {new * 1e3:.1f} ms" + ("" if "new" in times else " (block products)")]
+    if "new" in times:
+        parts.append(f"block products {times['block'] * 1e3:.1f} ms ({times['block'] / new:.2f}x)")
+    parts.append(
+        f"baseline (c10f5dd row products) {times['baseline'] * 1e3:.1f} ms ({times['baseline'] / new:.2f}x faster)"
     )
+    if target is not None:
+        parts.append(f"target {target * 1e3:.0f} ms: {new / target:.2f}x of it")
+    return " | ".join(parts)
 
-    # ---- the samplers: compiled window sums (fused.py), block products, the c10f5dd baseline
-    params = [t.clone().requires_grad_() for t in (weight, sigma_x, sigma_y)]
-    compiled = False
-    if not args.no_compile:
-        fused.compiled_sampling(True)
-        start = time.perf_counter()  # the first call compiles every stage for this radius
-        GaussianRiskField(grid, *params).sample_grid().sum().backward()
-        first_s = time.perf_counter() - start
-        compiled = fused.compiled_sampling()
-        state = "compiled" if compiled else f"compiling FAILED ({fused._state['failed'][:120]})"
-        print(
-            f"compiled sampler: {state}; first forward+backward {first_s:.1f} s (compiles; inductor cache reused)"
-        )
+
+def compile_sampler(grid, params) -> bool:
+    """Compile the fused sampler for this radius (the first call); whether it compiled."""
+    fused.compiled_sampling(True)
+    start = time.perf_counter()  # the first call compiles every stage for this radius
+    GaussianRiskField(grid, *params).sample_grid().sum().backward()
+    first_s = time.perf_counter() - start
+    compiled = fused.compiled_sampling()
+    state = "compiled" if compiled else f"compiling FAILED ({fused._state['failed'][:120]})"
+    print(
+        f"compiled sampler: {state}; first forward+backward {first_s:.1f} s (compiles; inductor cache reused)"
+    )
     fused.compiled_sampling(False)
+    return compiled
 
-    def on(kind, use_compiled: bool, fn):
-        """``fn(kind)`` with the compiled sampler on or off."""
 
-        def run():
-            fused.compiled_sampling(use_compiled)
-            try:
-                return fn(kind)
-            finally:
-                fused.compiled_sampling(False)
-
-        return run
-
-    def variants(fn) -> dict:
-        out = {"new": on(GaussianRiskField, True, fn)} if compiled else {}
-        out["block"] = on(GaussianRiskField, False, fn)
-        out["baseline"] = on(BaselineField, False, fn)
-        return out
-
-    def line(title: str, times: dict[str, float], target: float | None = None) -> str:
-        new = times.get("new", times["block"])
-        parts = [f"{title}: {new * 1e3:.1f} ms" + ("" if "new" in times else " (block products)")]
-        if "new" in times:
-            parts.append(f"block products {times['block'] * 1e3:.1f} ms ({times['block'] / new:.2f}x)")
-        parts.append(
-            f"baseline (c10f5dd row products) {times['baseline'] * 1e3:.1f} ms ({times['baseline'] / new:.2f}x faster)"
-        )
-        if target is not None:
-            parts.append(f"target {target * 1e3:.0f} ms: {new / target:.2f}x of it")
-        return " | ".join(parts)
-
-    # ---- field + all five constraints, forward and backward
+def loss_targets(grid, B: int) -> FieldTargets:
+    """Two boxes on a road with non-drivable sides, and a gently curving trajectory at 8 m/s."""
+    T, H, W = grid.num_slices, grid.height, grid.width
     non_drivable = torch.zeros(B, H, W, dtype=torch.bool)
     non_drivable[:, :, :20] = True
     non_drivable[:, :, 44:] = True
@@ -421,14 +409,20 @@ def main() -> None:
     trajectory[..., 0] = 8.0 * times
     trajectory[..., 1] = 0.2 * times**2
     velocity = torch.tensor([[8.0, 0.0]]).repeat(B, 1)
-    targets = FieldTargets(trajectory, velocity, torch.full((T,), 2.0), non_drivable, occupancy)
+    return FieldTargets(trajectory, velocity, torch.full((T,), 2.0), non_drivable, occupancy)
+
+
+def time_sampling(grid, params, fields, compiled: bool, repeats: int) -> None:
+    """The field and its five losses, then sample_grid alone, forward and backward and forward only."""
+    B = fields[0].shape[0]
+    targets = loss_targets(grid, B)
 
     def loss_step(kind):
         total, _ = field_loss(kind(grid, *params), targets, FieldLossWeights())
         total.backward()
 
-    steps = interleaved(variants(loss_step), args.repeats)
-    memory = {name: peak_mb(fn) for name, fn in variants(loss_step).items()}
+    steps = interleaved(variants(loss_step, compiled), repeats)
+    memory = {name: peak_mb(fn) for name, fn in variants(loss_step, compiled).items()}
     print(
         "\n"
         + line(f"field + five losses, forward+backward, batch {B}", steps, TARGET_STEP_S)
@@ -439,51 +433,87 @@ def main() -> None:
     def grid_step(kind):
         kind(grid, *params).sample_grid().sum().backward()
 
-    print(line(f"sample_grid forward+backward, batch {B}", interleaved(variants(grid_step), args.repeats)))
+    print(
+        line(f"sample_grid forward+backward, batch {B}", interleaved(variants(grid_step, compiled), repeats))
+    )
 
     def grid_forward(kind):
         with torch.no_grad():
-            kind(grid, weight, sigma_x, sigma_y).sample_grid()
+            kind(grid, *fields).sample_grid()
 
-    print(line(f"sample_grid forward, batch {B}", interleaved(variants(grid_forward), args.repeats)))
+    print(line(f"sample_grid forward, batch {B}", interleaved(variants(grid_forward, compiled), repeats)))
 
-    with torch.no_grad():
-        queries = interleaved(
-            {
-                "new": lambda: field.query(points, index),
-                "baseline": lambda: baseline.query(points, index),
-                "dense": lambda: dense_field(
-                    grid, weight, sigma_x, sigma_y, points, index, dtype=torch.float32
-                ),
-            },
-            args.query_repeats,
-        )
+
+@torch.no_grad()
+def time_queries(grid, fields, field, baseline, points, index, repeats: int) -> None:
+    queries = interleaved(
+        {
+            "new": lambda: field.query(points, index),
+            "baseline": lambda: baseline.query(points, index),
+            "dense": lambda: dense_field(grid, *fields, points, index, dtype=torch.float32),
+        },
+        repeats,
+    )
+    B, P = points.shape[:2]
+    print(
+        f"query {B}x{P} points: {queries['new'] * 1e3:.2f} ms | dense_field (float32) "
+        f"{queries['dense'] * 1e3:.2f} ms: {queries['dense'] / queries['new']:.1f}x faster "
+        f"(target {TARGET_QUERY_SPEEDUP:.0f}x) | baseline query {queries['baseline'] * 1e3:.2f} ms "
+        f"({queries['dense'] / queries['baseline']:.1f}x dense)"
+    )
+
+
+@torch.no_grad()
+def check_accuracy(grid, fields, tolerance: float, compiled: bool, dense_grid: bool) -> None:
+    """The sampler's largest error against ``dense_field`` on sample 0, beside the stated bound."""
+    first = [t[:1] for t in fields]
+    exact = dense_field(grid, *first)
+    print()
+    for name, use in (("compiled", True), ("block products", False)):
+        if use and not compiled:
+            continue
+        fused.compiled_sampling(use)
+        values = GaussianRiskField(grid, *first).sample_grid()
+        fused.compiled_sampling(False)
+        error = float((values.double() - exact).abs().max() / exact.max())
+        verdict = "within" if error <= tolerance else "OUTSIDE"
         print(
-            f"query {B}x{args.points} points: {queries['new'] * 1e3:.2f} ms | dense_field (float32) "
-            f"{queries['dense'] * 1e3:.2f} ms: {queries['dense'] / queries['new']:.1f}x faster "
-            f"(target {TARGET_QUERY_SPEEDUP:.0f}x) | baseline query {queries['baseline'] * 1e3:.2f} ms "
-            f"({queries['dense'] / queries['baseline']:.1f}x dense)"
+            f"max |sample_grid - dense_field| / max field on sample 0, {name}: {error:.2e}, {verdict} "
+            f"the stated bound {tolerance:g} (E_grid(rx) + E_grid(ry))"
         )
+    if dense_grid:
+        start = time.perf_counter()
+        dense_field(grid, *fields, dtype=torch.float32)
+        print(f"dense_field (float32) over the batch: {time.perf_counter() - start:.1f} s")
 
-        exact = dense_field(grid, weight[:1], sigma_x[:1], sigma_y[:1])
-        print()
-        for name, use in (("compiled", True), ("block products", False)):
-            if use and not compiled:
-                continue
-            fused.compiled_sampling(use)
-            values = GaussianRiskField(grid, weight[:1], sigma_x[:1], sigma_y[:1]).sample_grid()
-            fused.compiled_sampling(False)
-            error = float((values.double() - exact).abs().max() / exact.max())
-            verdict = "within" if error <= field.tolerance else "OUTSIDE"
-            print(
-                f"max |sample_grid - dense_field| / max field on sample 0, {name}: {error:.2e}, {verdict} "
-                f"the stated bound {field.tolerance:g} (E_grid(rx) + E_grid(ry))"
-            )
-        if args.dense_grid:
-            start = time.perf_counter()
-            dense_field(grid, weight, sigma_x, sigma_y, dtype=torch.float32)
-            dense_s = time.perf_counter() - start
-            print(f"dense_field (float32) over the batch: {dense_s:.1f} s")
+
+def main() -> None:
+    args = parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    grid = FieldGrid()
+    B, T, H, W = args.batch, grid.num_slices, grid.height, grid.width
+    shape = (B, T, H, W)
+    weight = torch.rand(shape)
+    sigma_x = 0.25 + 2.75 * torch.rand(shape)
+    sigma_y = 0.25 + 2.75 * torch.rand(shape)
+    fields = (weight, sigma_x, sigma_y)
+    field = GaussianRiskField(grid, *fields)
+    baseline = BaselineField(grid, *fields)
+    points = torch.rand(B, args.points, 2) * torch.tensor([80.0, 64.0]) - torch.tensor([0.0, 32.0])
+    index = torch.randint(0, T, (B, args.points))
+
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; batch {B}, grid {T}x{H}x{W}")
+    print(
+        f"cut-off radii {field.radius_x} rows x {field.radius_y} columns (baseline: {baseline.radius} rows, "
+        f"exact along y); query window {2 * field.query_radius + 1}^2 cells"
+    )
+    # the samplers: compiled window sums (fused.py), block products, the c10f5dd baseline
+    params = [t.clone().requires_grad_() for t in fields]
+    compiled = False if args.no_compile else compile_sampler(grid, params)
+    time_sampling(grid, params, fields, compiled, args.repeats)
+    time_queries(grid, fields, field, baseline, points, index, args.query_repeats)
+    check_accuracy(grid, fields, field.tolerance, compiled, args.dense_grid)
 
 
 if __name__ == "__main__":

@@ -8,7 +8,7 @@ apart: a small convolutional network (four 3 x 3 blocks on a stride-2 stem, glob
 to a 2 x 4 grid, one linear head per kind) is fitted on the train split's images and answers,
 and scored on the test split, beside the commonest answer of each kind (the named baseline)::
 
-    .venv/bin/python benchmarks/bench_qa_pixels.py --data outputs/data/driving_qa_tiny
+    .venv/bin/python benchmarks/bench_qa_pixels.py --data outputs/data/driving_qa_tiny_v2
 
 ``--stage1 RUN`` adds a stage-1 run's own test accuracy (its ``eval_results.json``) to the
 table. Every kind of a row is trained at once on its image (one forward, one loss per kind),
@@ -21,7 +21,7 @@ validation split), and of their mean over the grid, which is all that a reader a
 every token alike gets. It tells whether the image tokens hold an answer that the language
 model does not read out, and whether reading it needs to look in one place::
 
-    .venv/bin/python benchmarks/bench_qa_pixels.py --data outputs/data/driving_qa_tiny \
+    .venv/bin/python benchmarks/bench_qa_pixels.py --data outputs/data/driving_qa_tiny_v2 \
         --tokens outputs/tiny_base --tokens outputs/qa_tiny/model --stage1 outputs/qa_tiny
 """
 

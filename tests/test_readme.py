@@ -98,7 +98,7 @@ VALIDATED = {
     "python recipes/ablate.py --suite paper --seeds 3 --out outputs/ablation": "every row on 3 seeds of the 1,200-step demo (hours)",
     "python recipes/ablate.py --suite paper --seeds 3 --out outputs/ablation --resume": "continues the run above (hours)",
     "python recipes/ablate.py --suite paper --out outputs/ablation --variant=-agent --seed 1": "one 1,200-step training and its scoring (10 min); tests/recipes/test_ablate.py runs the quick suite",
-    "accelerate launch --config_file recipes/accelerate/cpu.yaml --num_cpu_threads_per_process 1 recipes/train_qa.py": "qa_tiny: 1,500 steps on 1000 scenes (12 min); the qa_debug line before it runs the same recipe",
+    "accelerate launch --config_file recipes/accelerate/cpu.yaml --num_cpu_threads_per_process 1 recipes/train_qa.py": "qa_tiny: 3,000 steps on 6,000 scenes (a quarter of an hour or more); the qa_debug line before it runs the same recipe",
     "accelerate launch --config_file recipes/accelerate/cpu.yaml --num_cpu_threads_per_process 1 recipes/train_vla.py --set model.base=outputs/qa_tiny/model": "the 1,200-step demo on qa_tiny's model (9 min), which the line before makes",
     "accelerate launch --config_file recipes/accelerate/single_gpu.yaml recipes/train_vla.py --config recipes/configs/qwen3vl_2b_navsim.yaml --set data.path=DATA": NAVSIM_2B,
     "accelerate launch --config_file recipes/accelerate/multi_gpu.yaml recipes/train_vla.py --config recipes/configs/qwen3vl_2b_navsim.yaml --set data.path=DATA": NAVSIM_2B,

@@ -17,8 +17,8 @@ Qwen3-VL) and ``--batch`` synthetic scenes, in one process on one thread, times 
 
 ``--shape-2b`` also times both steps at the real Qwen3-VL-2B architecture
 (``../shared/qwen3_vl_2b_shape.json``, random weights, fp32, LoRA r=16 and the planner settings
-of ``qwen3vl_2b_navsim.yaml``, as ``bench_train.py`` builds it) on ``--batch-2b`` scenes and all
-threads. A plan is one forward of the prompt (prefill only: the planner generates no tokens).
+of ``qwen3vl_2b_navsim.yaml``, as ``bench_train.py`` builds it) on ``--batch-2b`` scenes, also on
+one thread. A plan is one forward of the prompt (prefill only: the planner generates no tokens).
 The frozen reference's forward is timed on the policy itself without gradients, which costs the
 same as the recipe's copy and spares another 8.8 GB here.
 
@@ -147,7 +147,6 @@ def main() -> None:
     import torch
     import yaml
 
-    threads = torch.get_num_threads()
     torch.set_num_threads(1)
     from read_vla.data.synthetic import make_scene
     from read_vla.model import ReadVLAConfig, ReadVLAForPlanning
@@ -173,7 +172,6 @@ def main() -> None:
 
         from read_vla.training.config import load_config
 
-        torch.set_num_threads(threads)
         shape_path = Path(args.shape)
         if not shape_path.is_file():
             raise SystemExit(f"bench_rl: no 2B shape file at {shape_path}; pass --shape")
@@ -192,7 +190,7 @@ def main() -> None:
         print()
         print_table(
             f"Qwen3-VL-2B shape (fp32, LoRA r=16), {args.batch_2b} scene(s) a step, {args.group_size} samples "
-            f"per scene, {threads} threads",
+            f"per scene, one thread",
             base, parts, total,
         )  # fmt: skip
 

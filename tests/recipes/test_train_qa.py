@@ -255,9 +255,15 @@ def test_every_qa_preset_is_valid():
     from read_vla.training.config import load_config
     from read_vla.training.qa_config import QATrainingConfig
 
-    for name in ("qa_debug", "qa_tiny", "qa_qwen3vl_2b_navsim"):
+    for name in ("qa_debug", "qa_tiny", "qa_small", "qa_qwen3vl_2b_navsim"):
         config = load_config(REPO / "recipes" / "configs" / f"{name}.yaml", schema=QATrainingConfig)
         assert config.preset == name and isinstance(config, QATrainingConfig)
+    tiny, small = (
+        load_config(REPO / "recipes" / "configs" / f"qa_{name}.yaml", schema=QATrainingConfig).to_dict()
+        for name in ("tiny", "small")
+    )
+    assert small["train"].pop("max_steps") == 7000 and tiny["train"].pop("max_steps") == 3000
+    assert {**small, "preset": "qa_tiny"} == tiny  # qa_small is qa_tiny trained longer, nothing else
     assert (
         load_config(
             REPO / "recipes" / "configs" / "qa_qwen3vl_2b_navsim.yaml", schema=QATrainingConfig
